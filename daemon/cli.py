@@ -23,6 +23,7 @@ import sys
 
 from daemon.config import AXES, default_socket_path, load_config, override
 from daemon.errors import ConfigError
+from lms_core.cli_args import OneLineParser, nonneg, number, positive
 
 
 def _axes_list(text: str) -> list[str]:
@@ -38,32 +39,14 @@ def _axes_list(text: str) -> list[str]:
     return names
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (v > 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
-    return v
+_positive = number(float, positive, "{text!r} is not a number", "{text!r}: expected a finite number > 0",
+                   "_positive")
+_nonneg = number(float, nonneg, "{text!r} is not a number", "{text!r}: expected a finite number >= 0",
+                 "_nonneg")
 
-
-def _nonneg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (v >= 0 and v < float("inf")):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number >= 0")
-    return v
-
-
-class _Parser(argparse.ArgumentParser):
-    """Bad arguments: one line naming the argument (``ambd: error: argument --rpm: ...``),
-    exit status 2; ``--help`` has the usage."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message}\n")
+#: bad arguments: one line naming the argument (``ambd: error: argument --rpm: ...``), exit
+#: status 2; ``--help`` has the usage
+_Parser = OneLineParser
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,66 +20,24 @@ import sys
 from pathlib import Path
 
 from drivers.sample import AXES
+from lms_core.cli_args import OneLineParser, nonneg, number, positive
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (no usage block) and exit status 2."""
+_Parser = OneLineParser   # one-line error (no usage block), exit status 2
 
-    def error(self, message: str):  # noqa: D401 - argparse API
-        self.exit(2, f"{self.prog}: error: {message}\n")
+_NAN = "{text!r} is not a number"
+_NOT_INT = "{text!r} is not an integer"
 
 
 def _positive_float(name: str):
-    def conv(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{text!r}: expected a number > 0")
-        return v
-    conv.__name__ = name
-    return conv
+    return number(float, positive, _NAN, "{text!r}: expected a number > 0", name)
 
 
-def _nonneg_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number >= 0")
-    return v
-
-
-def _finite_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
-    return v
-
-
-def _points(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 3 or v > 2000:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer in 3..2000")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
-    return v
+_nonneg_float = number(float, nonneg, _NAN, "{text!r}: expected a number >= 0", "_nonneg_float")
+_finite_float = number(float, math.isfinite, _NAN, "{text!r}: expected a finite number", "_finite_float")
+_points = number(int, lambda v: 3 <= v <= 2000, _NOT_INT, "{text!r}: expected an integer in 3..2000",
+                 "_points")
+_seed = number(int, lambda v: v >= 0, _NOT_INT, "{text!r}: expected an integer >= 0", "_seed")
 
 
 def _params_arg(p: argparse.ArgumentParser) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 
 from drivers.sample import AXES
 from lms_core import bank as B
+from lms_core.cli_args import nonneg, number
 from lms_core.measure import sync_amplitude
 
 LMS_CHOICES = ("off", "paper", "fxlms", "sync")
@@ -94,34 +95,12 @@ def _harmonics_arg(text: str) -> tuple[int, ...]:
     return tuple(sorted(hs))
 
 
-def _mu_arg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}; expected a number >= 0") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"got {text!r}; expected a finite number >= 0")
-    return v
-
-
-def _taps_arg(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}; expected an integer 1..4096") from None
-    if not 1 <= v <= 4096:
-        raise argparse.ArgumentTypeError(f"got {text!r}; expected an integer 1..4096")
-    return v
-
-
-def _time_arg(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"got {text!r}; expected seconds >= 0") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"got {text!r}; expected seconds >= 0")
-    return v
+_mu_arg = number(float, nonneg, "got {text!r}; expected a number >= 0",
+                 "got {text!r}; expected a finite number >= 0", "_mu_arg")
+_taps_arg = number(int, lambda v: 1 <= v <= 4096, "got {text!r}; expected an integer 1..4096",
+                   "got {text!r}; expected an integer 1..4096", "_taps_arg")
+_time_arg = number(float, nonneg, "got {text!r}; expected seconds >= 0",
+                   "got {text!r}; expected seconds >= 0", "_time_arg")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

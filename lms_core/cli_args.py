@@ -1,0 +1,57 @@
+"""argparse helpers shared by the command lines: ``amb-hil`` (hil_sim.cli), its ``--lms`` options
+(lms_core.closed_loop) and ``ambd`` (daemon.cli).
+
+They live in ``lms_core`` because it is the one package all three may import under the layering
+in docs/architecture.md (``lms_core`` imports nothing of ours but ``drivers.sample``; ``hil_sim``
+and ``daemon`` may import ``lms_core``).  Pure Python, no numba; not real-time code.
+
+``number(parse, accept, not_parsed, rejected, name)`` makes an argparse ``type=`` converter:
+``parse(text)`` (``float`` or ``int``), then ``accept(value)``; either failing raises
+``argparse.ArgumentTypeError`` with its message template formatted with ``text`` (the argument
+as typed, e.g. ``"{text!r}: expected a number > 0"``), so each command line keeps its own
+wording.  argparse prefixes the argument's name (``argument --rpm: ...``).
+``OneLineParser``: bad arguments print one line ``PROG: error: MESSAGE`` (no usage block) and
+exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Callable
+
+
+def number(parse: Callable[[str], float], accept: Callable[[float], bool], not_parsed: str,
+           rejected: str, name: str = "number") -> Callable[[str], float]:
+    """An argparse ``type=`` converter (see the module docstring).  ``not_parsed`` is the
+    message when ``parse`` raises ``ValueError``, ``rejected`` when ``accept`` is false."""
+
+    def conv(text: str):
+        try:
+            v = parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(not_parsed.format(text=text)) from None
+        if not accept(v):
+            raise argparse.ArgumentTypeError(rejected.format(text=text))
+        return v
+
+    conv.__name__ = name
+    return conv
+
+
+def positive(v: float) -> bool:
+    """Finite and > 0 (NaN and infinities are refused)."""
+    return math.isfinite(v) and v > 0
+
+
+def nonneg(v: float) -> bool:
+    """Finite and >= 0 (NaN and infinities are refused)."""
+    return math.isfinite(v) and v >= 0
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with a one-line error naming the argument (``PROG: error: argument --x: ...``),
+    no usage block, exit status 2; ``--help`` has the usage."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        self.exit(2, f"{self.prog}: error: {message}\n")
