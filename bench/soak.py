@@ -29,6 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from tests._procs import child_env as _env
+from tests._procs import wait_ready_line
+
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 AXES = ("1x", "1y", "2x", "2y")
@@ -40,16 +43,6 @@ CYCLE = ["tach_dropout@{t}+0.3", "corrupt@{t}+0.5:rate=0.05", "sensor_spike@{t}+
          "stall@{t}+0.1", "sensor_nan@{t}+0.05:axis=2y", "sensor_stuck@{t}+0.3:axis=2x", "duplicate@{t}+0.5:rate=0.2",
          "mass_shed@{t}:factor=0.7", "speed_step@{t}:rpm=9000", "speed_step@{t}:rpm=12000",
          "die@{t}"]
-
-
-def _env():
-    env = dict(os.environ)
-    env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba-cache"))
-    env.pop("NOTIFY_SOCKET", None)
-    for k in list(env):
-        if k.startswith("AMBD_"):
-            env.pop(k)
-    return env
 
 
 def rss_kb(pid: int) -> int | None:
@@ -94,17 +87,9 @@ class Bench:
         self.t0 = None
 
     def wait_ready(self, timeout: float = 120.0) -> float:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            with open(self.err_path) as f:
-                f.seek(self.mark)
-                if "ready:" in f.read():
-                    self.t0 = time.monotonic()
-                    return self.t0
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"bench exited {self.proc.returncode}")
-            time.sleep(0.05)
-        raise RuntimeError("bench did not become ready")
+        self.t0 = wait_ready_line(self.proc, self.err_path, timeout, mark=self.mark, poll_s=0.05,
+                                  tail=0, error=RuntimeError)
+        return self.t0
 
     def stop(self) -> dict | None:
         if self.proc.poll() is None:

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _procs import child_env as _env
 
 realtime = pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1",
                               reason="interpreted plant and bank cannot keep a 2 kHz real-time loop")
@@ -24,16 +25,6 @@ ROOT = Path(__file__).resolve().parents[1]
 AMBD = [sys.executable, "-m", "daemon.cli"]
 MAX_MISSED = 2             # samples a "clean" real-time run may miss (see the skip below)
 READY_TIMEOUT = 240.0       # a cold numba cache compiles the plant, bank and loop kernels
-
-
-def _env():
-    env = dict(os.environ)
-    env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba-cache"))
-    env.pop("NOTIFY_SOCKET", None)
-    for k in list(env):
-        if k.startswith("AMBD_"):
-            env.pop(k)
-    return env
 
 
 def _request(path: str, obj: dict, timeout: float = 10.0) -> dict:

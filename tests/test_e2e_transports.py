@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _procs import Poller, wait_ready_line
+from _procs import child_env as _env
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -65,16 +67,6 @@ pytestmark = [
                        reason="interpreted plant and bank cannot keep a 2 kHz real-time loop"),
     pytest.mark.timeout(900),
 ]
-
-
-def _env():
-    env = dict(os.environ)
-    env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba-cache"))
-    env.pop("NOTIFY_SOCKET", None)
-    for k in list(env):
-        if k.startswith("AMBD_"):
-            env.pop(k)
-    return env
 
 
 def _group():
@@ -101,14 +93,7 @@ class Bench:
         self.summary = None
 
     def wait_ready(self, timeout=120.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if "ready:" in self.err_path.read_text():
-                return
-            if self.proc.poll() is not None:
-                pytest.fail(f"bench exited {self.proc.returncode}: {self.err_path.read_text()[-2000:]}")
-            time.sleep(0.02)
-        pytest.fail("bench did not become ready")
+        wait_ready_line(self.proc, self.err_path, timeout)
 
     def stop(self) -> dict | None:
         """SIGTERM (clean stop, JSON summary on stdout); SIGKILL if it does not stop."""
@@ -190,45 +175,6 @@ class Daemon:
 
     def events(self) -> list[dict]:
         return [json.loads(ln) for ln in self.log_path.read_text().splitlines() if ln.startswith("{")]
-
-
-class Poller(threading.Thread):
-    """Polls ``status`` every ~10 ms; keeps (monotonic time, status) observations."""
-
-    def __init__(self, sock: str):
-        super().__init__(daemon=True)
-        from daemon.ambctl import Client
-        self.client = Client(sock, timeout=5.0)
-        self.obs: list[tuple[float, dict]] = []
-        self.stop_evt = threading.Event()
-
-    def run(self):
-        while not self.stop_evt.is_set():
-            try:
-                self.obs.append((time.monotonic(), self.client.call("status")))
-            except Exception:  # noqa: BLE001 - the daemon is stopping, or a slow reply
-                self.client.close()
-                time.sleep(0.05)
-            time.sleep(0.01)
-        self.client.close()
-
-    def latest(self) -> dict:
-        return self.obs[-1][1] if self.obs else {}
-
-    def wait_for(self, pred, timeout: float, what: str, proc=None) -> tuple[float, dict]:
-        i = len(self.obs)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            while i < len(self.obs):
-                t, st = self.obs[i]
-                i += 1
-                if pred(st):
-                    return t, st
-            if proc is not None and proc.poll() is not None:
-                break
-            time.sleep(0.005)
-        pytest.fail(f"timed out after {timeout} s waiting for {what}; last status: "
-                    f"{json.dumps(self.latest())[:1500]}")
 
 
 class Sniffer(threading.Thread):

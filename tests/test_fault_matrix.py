@@ -36,12 +36,14 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _procs import Poller as _Poller
+from _procs import child_env as _env
+from _procs import wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -86,16 +88,6 @@ T_RESET2, T_STUCK, D_STUCK = 1.0, 4.0, 0.3
 BENCH2 = [f"sensor_stuck@{T_STUCK}+{D_STUCK}:axis=2x"]
 
 
-def _env():
-    env = dict(os.environ)
-    env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba-cache"))
-    env.pop("NOTIFY_SOCKET", None)
-    for k in list(env):
-        if k.startswith("AMBD_"):
-            env.pop(k)
-    return env
-
-
 class Bench:
     """One ``amb-hil serve`` process on the pty link (stderr kept in a file)."""
 
@@ -111,15 +103,7 @@ class Bench:
         self.ready_mono = None
 
     def wait_ready(self, timeout=120.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if "ready:" in self.err_path.read_text():
-                self.ready_mono = time.monotonic()
-                return
-            if self.proc.poll() is not None:
-                pytest.fail(f"bench exited {self.proc.returncode}: {self.err_path.read_text()[-2000:]}")
-            time.sleep(0.02)
-        pytest.fail("bench did not become ready")
+        self.ready_mono = wait_ready_line(self.proc, self.err_path, timeout)
 
     def stop(self):
         if self.proc.poll() is None:
@@ -128,43 +112,11 @@ class Bench:
         self.err.close()
 
 
-class Poller(threading.Thread):
-    """Polls ``status`` every few ms; keeps (wall time, status) observations."""
+class Poller(_Poller):
+    """Polls ``status`` every 8 ms; keeps (monotonic time, status) observations."""
 
     def __init__(self, sock: str):
-        super().__init__(daemon=True)
-        from daemon.ambctl import Client
-        self.client = Client(sock, timeout=5.0)
-        self.obs: list[tuple[float, dict]] = []
-        self.stop_evt = threading.Event()
-        self.errors = 0
-
-    def run(self):
-        while not self.stop_evt.is_set():
-            try:
-                self.obs.append((time.monotonic(), self.client.call("status")))
-            except Exception:  # noqa: BLE001 - the daemon is stopping, or a slow reply
-                self.errors += 1
-                self.client.close()
-                time.sleep(0.05)
-            time.sleep(0.008)
-
-    def latest(self) -> dict:
-        return self.obs[-1][1] if self.obs else {}
-
-    def wait_for(self, pred, timeout: float, what: str) -> tuple[float, dict]:
-        """The first observation (from now on) satisfying ``pred``; fail after ``timeout``."""
-        i = len(self.obs)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            while i < len(self.obs):
-                t, st = self.obs[i]
-                i += 1
-                if pred(st):
-                    return t, st
-            time.sleep(0.005)
-        pytest.fail(f"timed out after {timeout} s waiting for {what}; last status: "
-                    f"{json.dumps(self.latest())[:1500]}")
+        super().__init__(sock, period_s=0.008)
 
 
 def _segments(seq: np.ndarray) -> list[slice]:
