@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 from tests._procs import child_env as _env
-from tests._procs import wait_ready_line
+from tests._procs import wait_control, wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -120,8 +120,6 @@ def schedule(minutes: float, interval: float) -> list[tuple[float, str]]:
 
 def run(minutes: float = 30.0, interval: float = 60.0, out: str | None = None, fs: float = 2000.0,
         reset_after: float = 5.0, seed: int = 0, quiet: bool = False) -> dict:
-    from daemon.ambctl import Client
-
     def say(*a):
         if not quiet:
             print("soak:", *a, flush=True)
@@ -149,19 +147,8 @@ def run(minutes: float = 30.0, interval: float = 60.0, out: str | None = None, f
                               "--summary-json", "--log-format", "json"],
                              stdout=subprocess.PIPE, stderr=daemon_log, text=True, env=_env(),
                              cwd=ROOT)
-        ctl = Client(sock, timeout=5.0)
-        end = time.monotonic() + 300
-        while True:
-            if d.poll() is not None:
-                raise RuntimeError(f"ambd exited {d.returncode} at start")
-            try:
-                ctl.call("version")
-                break
-            except Exception:  # noqa: BLE001
-                ctl.close()
-                if time.monotonic() > end:
-                    raise RuntimeError("ambd did not become ready")
-                time.sleep(0.2)
+        ctl = wait_control(d, sock, 300, poll_s=0.2, exited=lambda rc: f"ambd exited {rc} at start",
+                           error=RuntimeError)
         # the real bench, with the schedule relative to the soak's start; the placeholder
         # is stopped and the daemon re-opens the link (a restart like any other)
         def start_bench(elapsed: float):

@@ -56,6 +56,27 @@ def wait_ready_line(proc, err_path, timeout: float, *, mark: int = 0, poll_s: fl
     raise error("bench did not become ready")
 
 
+def wait_control(proc, sock: str, timeout: float, *, poll_s: float, exited, error=_failed):
+    """Wait until ``ambd`` (``proc``) answers ``version`` on its control socket ``sock``; the
+    connected ``daemon.ambctl.Client`` (5 s call timeout).  Raises ``error(exited(returncode))``
+    if ambd exits first, ``error("ambd did not become ready")`` once ``timeout`` s have passed;
+    ``error`` defaults to a pytest failure."""
+    from daemon.ambctl import Client
+    end = time.monotonic() + timeout
+    ctl = Client(sock, timeout=5.0)
+    while True:
+        if proc.poll() is not None:
+            raise error(exited(proc.returncode))
+        try:
+            ctl.call("version")
+            return ctl
+        except Exception:  # noqa: BLE001 - not listening yet
+            ctl.close()
+            if time.monotonic() > end:
+                raise error("ambd did not become ready")
+            time.sleep(poll_s)
+
+
 class Poller(threading.Thread):
     """Polls ``ambd``'s ``status`` every ``period_s`` (plus the reply time); keeps (monotonic
     time, status) observations in ``obs``; ``errors`` counts failed calls (the daemon is

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _procs import Poller, wait_ready_line
+from _procs import Poller, wait_control, wait_ready_line
 from _procs import child_env as _env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,21 +137,8 @@ class Daemon:
         self.poller = None
 
     def wait_ready(self):
-        from daemon.ambctl import Client
-        end = time.monotonic() + READY_TIMEOUT
-        ctl = Client(self.sock, timeout=5.0)
-        while True:
-            if self.proc.poll() is not None:
-                pytest.fail(f"ambd exited {self.proc.returncode}: {self.log_path.read_text()[-3000:]}")
-            try:
-                ctl.call("version")
-                break
-            except Exception:  # noqa: BLE001 - not listening yet
-                ctl.close()
-                if time.monotonic() > end:
-                    pytest.fail("ambd did not become ready")
-                time.sleep(0.05)
-        ctl.close()
+        wait_control(self.proc, self.sock, READY_TIMEOUT, poll_s=0.05,
+                     exited=lambda rc: f"ambd exited {rc}: {self.log_path.read_text()[-3000:]}").close()
         self.poller = Poller(self.sock)
         self.poller.start()
 

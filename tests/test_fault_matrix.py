@@ -43,7 +43,7 @@ import numpy as np
 import pytest
 from _procs import Poller as _Poller
 from _procs import child_env as _env
-from _procs import wait_ready_line
+from _procs import wait_control, wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -179,20 +179,8 @@ def matrix(tmp_path_factory):
                               "--enable-at", "0.3", "--summary-json", "--log-format", "json"],
                              stdout=subprocess.PIPE, stderr=daemon_err, text=True, env=_env(),
                              cwd=ROOT)
-        from daemon.ambctl import Client
-        end = time.monotonic() + READY_TIMEOUT
-        ctl = Client(sock, timeout=5.0)
-        while True:
-            if d.poll() is not None:
-                pytest.fail(f"ambd exited {d.returncode}: {(tmp / 'ambd.log').read_text()[-3000:]}")
-            try:
-                ctl.call("version")
-                break
-            except Exception:  # noqa: BLE001
-                ctl.close()
-                if time.monotonic() > end:
-                    pytest.fail("ambd did not become ready")
-                time.sleep(0.1)
+        ctl = wait_control(d, sock, READY_TIMEOUT, poll_s=0.1,
+                           exited=lambda rc: f"ambd exited {rc}: {(tmp / 'ambd.log').read_text()[-3000:]}")
         res["record_start"] = ctl.call("record", action="start", path=rec)
         poller = Poller(sock)
         poller.start()
