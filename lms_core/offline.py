@@ -57,6 +57,19 @@ def _pos(name, v, allow_zero=True):
     return v
 
 
+def _taps(taps):
+    if not (isinstance(taps, (int, np.integer)) and 1 <= taps <= 4096):
+        raise ValueError(f"taps must be an integer in 1..4096, got {taps!r}")
+    return int(taps)
+
+
+def _leak(leak):
+    v = _pos("leak", leak)
+    if v >= 1:
+        raise ValueError(f"leak must be < 1, got {leak!r}")
+    return v
+
+
 def _fir_arg(name, h):
     h = _vec(name, h)
     if not (1 <= h.size <= 4096):
@@ -138,13 +151,9 @@ class PaperLMS:
 
     def __init__(self, taps: int = 20, mu: float = 0.01, leak: float = 0.0, normalise: bool = False,
                  eps: float = 1e-6, clamp: float | None = None, w0=None):
-        if not (isinstance(taps, (int, np.integer)) and 1 <= taps <= 4096):
-            raise ValueError(f"taps must be an integer in 1..4096, got {taps!r}")
-        self.taps = int(taps)
+        self.taps = _taps(taps)
         self.mu = _pos("mu", mu)
-        self.leak = _pos("leak", leak)
-        if self.leak >= 1:
-            raise ValueError(f"leak must be < 1, got {leak!r}")
+        self.leak = _leak(leak)
         self.normalise = bool(normalise)
         self.eps = _pos("eps", eps, allow_zero=False)
         self.clamp = 0.0 if clamp is None else _pos("clamp", clamp, allow_zero=False)
@@ -172,13 +181,9 @@ class FxLMS:
 
     def __init__(self, taps: int = 20, mu: float = 0.01, path_model=(1.0,), true_path=None,
                  leak: float = 0.0, normalise: bool = False, eps: float = 1e-6, w0=None):
-        if not (isinstance(taps, (int, np.integer)) and 1 <= taps <= 4096):
-            raise ValueError(f"taps must be an integer in 1..4096, got {taps!r}")
-        self.taps = int(taps)
+        self.taps = _taps(taps)
         self.mu = _pos("mu", mu)
-        self.leak = _pos("leak", leak)
-        if self.leak >= 1:
-            raise ValueError(f"leak must be < 1, got {leak!r}")
+        self.leak = _leak(leak)
         self.path_model = _fir_arg("path_model", path_model)
         self.true_path = self.path_model.copy() if true_path is None else _fir_arg("true_path", true_path)
         self.normalise = bool(normalise)
@@ -217,9 +222,7 @@ class SyncCanceller:
             raise ValueError(f"harmonics must be positive integers, got {harmonics!r}")
         self.harmonics = h
         self.mu = _pos("mu", mu)
-        self.leak = _pos("leak", leak)
-        if self.leak >= 1:
-            raise ValueError(f"leak must be < 1, got {leak!r}")
+        self.leak = _leak(leak)
         g = np.broadcast_to(np.asarray(path_gain, dtype=np.complex128), h.shape).copy()
         if not np.all(np.isfinite(g)) or np.any(g == 0):
             raise ValueError(f"path_gain must be finite and non-zero per harmonic, got {path_gain!r}")
