@@ -9,13 +9,20 @@ Frames (all little-endian, fixed size)::
     sample  board -> PC, one per tick   62 bytes  sync A5 5A | ver | 'S' | seq u32 | t_ns u64 |
                                                   sensor f32 x4 | control f32 x4 | tach f32 |
                                                   edge_age f32 | edges u16 | flags u16 | crc u16
-    command PC -> board, one per sample 30 bytes  sync A5 5A | ver | 'C' | seq u32 |
-                                                  correction f32 x4 | flags u16 | wd_us u16 | crc u16
+    command PC -> board, one per sample 62 bytes  sync A5 5A | ver 2 | 'C' | seq u32 |
+                                                  correction f32 x4 | flags u16 | wd_us u16 |
+                                                  ahead i16 x (4 rows x 4 axes) | crc u16
+
+Command frames are version 2 (the look-ahead block: predicted corrections for the next
+:data:`drivers.sample.AHEAD` periods, int16 at 0.5 mV per LSB, -32768 = no prediction, which
+the board applies when the next command is late; see :meth:`BoardWatchdog.output_for`).
+Decoders also accept version-1 command frames (30 bytes, no look-ahead: all "no prediction");
+encoders send version 2 unless asked otherwise.  Sample frames are version 1.
 
 The CRC is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor; check
 value 0x29B1 over ``b"123456789"``) over every byte after the sync word up to the CRC.  On CAN
 (FD) the frame is sent without its sync word and zero-padded to the next CAN FD length
-(sample: 60 -> 64 bytes, command: 28 -> 32 bytes).
+(sample: 60 -> 64 bytes, command v2: 60 -> 64 bytes, command v1: 28 -> 32 bytes).
 
 Real-time notes: the ``*_into`` / ``encode_*`` functions and :class:`StreamParser` work on
 preallocated ``bytearray``/``memoryview`` buffers with ``struct.Struct.pack_into`` /
@@ -36,15 +43,25 @@ from drivers import sample as S
 # --- constants -----------------------------------------------------------------------------
 SYNC = b"\xa5\x5a"              # on the wire in this order
 SYNC_U16 = 0x5AA5               # the same two bytes read as little-endian uint16
-VERSION = 1
+SAMPLE_VERSION = 1
+COMMAND_VERSION = 2             # what the encoders send (with the look-ahead block)
+COMMAND_VERSION_V1 = 1          # still decoded: no look-ahead
+VERSION = SAMPLE_VERSION        # the sample frame's version (kept name)
 TYPE_SAMPLE = 0x53              # 'S'
 TYPE_COMMAND = 0x43             # 'C'
 
 SAMPLE_STRUCT = struct.Struct("<HBBIQ4f4fffHHH")
-COMMAND_STRUCT = struct.Struct("<HBBI4fHHH")
-SAMPLE_FRAME_LEN = SAMPLE_STRUCT.size     # 62
-COMMAND_FRAME_LEN = COMMAND_STRUCT.size   # 30
+COMMAND_STRUCT = struct.Struct(f"<HBBI4fHH{S.AHEAD * S.N_AXES}hH")   # version 2
+COMMAND_V1_STRUCT = struct.Struct("<HBBI4fHHH")                      # version 1
+SAMPLE_FRAME_LEN = SAMPLE_STRUCT.size           # 62
+COMMAND_FRAME_LEN = COMMAND_STRUCT.size         # 62 (version 2)
+COMMAND_V1_FRAME_LEN = COMMAND_V1_STRUCT.size   # 30 (version 1)
 _CRC_STRUCT = struct.Struct("<H")
+_CMD_HEAD = struct.Struct("<HBBI4fHH")          # serial command up to the look-ahead block
+_CMD_HEAD_NOSYNC = struct.Struct("<BBI4fHH")
+N_AHEAD = S.AHEAD * S.N_AXES                    # 16 look-ahead values
+_AHEAD_STRUCT = struct.Struct(f"<{N_AHEAD}h")
+_AHEAD_OFF = _CMD_HEAD.size                     # 24: look-ahead block offset in the serial frame
 
 # command flags (u16)
 CMD_ARM = 0x0001                # arm / re-arm the board watchdog (clears TRIPPED)
@@ -55,6 +72,9 @@ CMD_DISARM = 0x0002             # disarm: outputs to zero, watchdog off
 SAMPLE_VOLT_LIMIT = 12.0        # |sensor|, |control|, |tach| <= 12 V (the +-10 V analog range + 20 %)
 EDGE_AGE_MAX_S = 60.0           # 0 <= edge age <= 60 s, or NaN (board does not time-stamp edges)
 COMMAND_VOLT_LIMIT = 10.0       # |correction| <= 10 V (board rejects frames beyond; PC clamps)
+AHEAD_LSB_V = 0.0005            # look-ahead: 0.5 mV per int16 step (range +-16.3835 V on the wire)
+AHEAD_NONE = -32768             # look-ahead raw value "no prediction" (the board holds)
+AHEAD_RAW_LIMIT = 20000         # |raw| <= 20000 (= the +-10 V corr rule); beyond: frame rejected
 WATCHDOG_DEFAULT_S = 0.005      # board default when a command carries wd_us == 0
 WATCHDOG_MAX_US = 0xFFFF
 
@@ -63,7 +83,8 @@ CAN_ID_BASE_DEFAULT = 0x100
 CAN_ID_COMMAND_OFFSET = 0       # PC -> board, the higher priority of the two
 CAN_ID_SAMPLE_OFFSET = 1        # board -> PC
 CAN_SAMPLE_DLEN = 64            # CAN FD data length (DLC 15)
-CAN_COMMAND_DLEN = 32           # CAN FD data length (DLC 13)
+CAN_COMMAND_DLEN = 64           # CAN FD data length (DLC 15), command version 2
+CAN_COMMAND_V1_DLEN = 32        # CAN FD data length (DLC 13) of a version-1 command (still decoded)
 
 # decode status codes (0 = a good frame); the drivers count each kind
 OK = 0
@@ -84,7 +105,9 @@ CMD_SEQ = 0
 CMD_CORR = 1                    # 1..4
 CMD_FLAGS = 5
 CMD_WD_US = 6
-COMMAND_REC_LEN = 8
+CMD_VERSION = 7                 # the frame's version (1: no look-ahead, 2)
+CMD_AHEAD = 8                   # 8..23: look-ahead volts, row-major [row j][axis], NaN = no prediction
+COMMAND_REC_LEN = CMD_AHEAD + N_AHEAD   # 24
 
 
 # --- CRC-16/CCITT-FALSE --------------------------------------------------------------------
@@ -166,27 +189,81 @@ def encode_sample_into(buf, sample, offset: int = 0, *, sync: bool = True) -> in
 
 
 _SAMPLE_NOSYNC = struct.Struct("<BBIQ4f4fffHHH")
-_COMMAND_NOSYNC = struct.Struct("<BBI4fHHH")
+_COMMAND_NOSYNC = struct.Struct(f"<BBI4fHH{N_AHEAD}hH")
+_COMMAND_V1_NOSYNC = struct.Struct("<BBI4fHHH")
+_NO_AHEAD_RAW = (AHEAD_NONE,) * N_AHEAD
+_AHEAD_SCALE = 1.0 / AHEAD_LSB_V      # 2000 steps per volt
+
+
+def ahead_to_raw(v: float) -> int:
+    """One look-ahead value in volts -> its int16 wire value: NaN/inf -> :data:`AHEAD_NONE`
+    (no prediction), beyond +-10 V clamped to +-10 V (+-20000), else round(v / 0.5 mV).  RT-safe."""
+    if v != v or v == math.inf or v == -math.inf:
+        return AHEAD_NONE
+    r = int(round(v * _AHEAD_SCALE))
+    if r > AHEAD_RAW_LIMIT:
+        return AHEAD_RAW_LIMIT
+    if r < -AHEAD_RAW_LIMIT:
+        return -AHEAD_RAW_LIMIT
+    return r
+
+
+def _ahead_raws(ahead):
+    if ahead is None:
+        return _NO_AHEAD_RAW
+    flat = ahead.reshape(-1) if hasattr(ahead, "reshape") else ahead
+    if len(flat) != N_AHEAD:
+        raise ValueError(f"look-ahead of {len(flat)} values: expected {S.AHEAD} rows x "
+                         f"{S.N_AXES} axes = {N_AHEAD} (float64[AHEAD, N_AXES] or flat)")
+    return tuple([ahead_to_raw(float(flat[i])) for i in range(N_AHEAD)])
 
 
 def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: float,
                         flags: int = 0, wd_us: int = 0, offset: int = 0, *,
-                        sync: bool = True) -> int:
-    """Pack a command frame (echoed ``seq``, four correction volts, flags, watchdog µs).
+                        sync: bool = True, ahead=None, version: int = COMMAND_VERSION) -> int:
+    """Pack a command frame (echoed ``seq``, four correction volts, flags, watchdog µs, and in
+    version 2 the look-ahead block).
 
-    The caller passes values already checked (the drivers clamp and zero non-finite values;
-    see :meth:`drivers.base.Driver.write`).  Returns bytes written (30, or 28 without sync).
-    RT-safe (no buffer allocation).
+    ``ahead``: the predictions, ``float64[AHEAD, N_AXES]`` volts (or a flat sequence of 16,
+    row-major), NaN = no prediction; None = no prediction at all.  Each value goes through
+    :func:`ahead_to_raw` (non-finite -> -32768, clamped to +-10 V).  The caller passes
+    corrections already checked (the drivers clamp and zero non-finite values; see
+    :meth:`drivers.base.Driver.write`).  ``version=1`` writes the old 30-byte frame without
+    look-ahead (for tests and old boards; ``ahead`` must then be None).  Returns bytes written
+    (62, or 60 without sync; version 1: 30 / 28).  RT-safe (no buffer allocation; a small
+    transient tuple of the 16 raw values).
     """
     seq &= 0xFFFFFFFF
+    flags &= 0xFFFF
+    wd_us &= 0xFFFF
+    if version == COMMAND_VERSION_V1:
+        if ahead is not None:
+            raise ValueError("encode_command_into(version=1): a version-1 frame has no look-ahead "
+                             "(ahead must be None)")
+        if sync:
+            COMMAND_V1_STRUCT.pack_into(buf, offset, SYNC_U16, COMMAND_VERSION_V1, TYPE_COMMAND,
+                                        seq, c0, c1, c2, c3, flags, wd_us, 0)
+            crc = crc16_fast(buf, offset + 2, offset + COMMAND_V1_FRAME_LEN - 2)
+            _CRC_STRUCT.pack_into(buf, offset + COMMAND_V1_FRAME_LEN - 2, crc)
+            return COMMAND_V1_FRAME_LEN
+        _COMMAND_V1_NOSYNC.pack_into(buf, offset, COMMAND_VERSION_V1, TYPE_COMMAND, seq,
+                                     c0, c1, c2, c3, flags, wd_us, 0)
+        crc = crc16_fast(buf, offset, offset + COMMAND_V1_FRAME_LEN - 4)
+        _CRC_STRUCT.pack_into(buf, offset + COMMAND_V1_FRAME_LEN - 4, crc)
+        return COMMAND_V1_FRAME_LEN - 2
+    if version != COMMAND_VERSION:
+        raise ValueError(f"encode_command_into(version={version!r}): expected 1 or 2")
+    raws = _ahead_raws(ahead)
     if sync:
-        COMMAND_STRUCT.pack_into(buf, offset, SYNC_U16, VERSION, TYPE_COMMAND, seq,
-                                 c0, c1, c2, c3, flags & 0xFFFF, wd_us & 0xFFFF, 0)
+        _CMD_HEAD.pack_into(buf, offset, SYNC_U16, COMMAND_VERSION, TYPE_COMMAND, seq,
+                            c0, c1, c2, c3, flags, wd_us)
+        _AHEAD_STRUCT.pack_into(buf, offset + _AHEAD_OFF, *raws)
         crc = crc16_fast(buf, offset + 2, offset + COMMAND_FRAME_LEN - 2)
         _CRC_STRUCT.pack_into(buf, offset + COMMAND_FRAME_LEN - 2, crc)
         return COMMAND_FRAME_LEN
-    _COMMAND_NOSYNC.pack_into(buf, offset, VERSION, TYPE_COMMAND, seq, c0, c1, c2, c3,
-                              flags & 0xFFFF, wd_us & 0xFFFF, 0)
+    _CMD_HEAD_NOSYNC.pack_into(buf, offset, COMMAND_VERSION, TYPE_COMMAND, seq,
+                               c0, c1, c2, c3, flags, wd_us)
+    _AHEAD_STRUCT.pack_into(buf, offset + _AHEAD_OFF - 2, *raws)
     crc = crc16_fast(buf, offset, offset + COMMAND_FRAME_LEN - 4)
     _CRC_STRUCT.pack_into(buf, offset + COMMAND_FRAME_LEN - 4, crc)
     return COMMAND_FRAME_LEN - 2
@@ -231,11 +308,18 @@ def _decode_sample_at(buf, p: int, out) -> int:
 
 
 _C = COMMAND_VOLT_LIMIT
+_NAN = math.nan
 
 
-def _store_command(seq, c0, c1, c2, c3, flags, wd_us, out) -> int:
+def _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out) -> int:
+    """Range-check and store one command; ``raws`` = the 16 look-ahead int16 values or None
+    (version 1).  Nothing is written unless the whole frame is good."""
     if not (-_C <= c0 <= _C and -_C <= c1 <= _C and -_C <= c2 <= _C and -_C <= c3 <= _C):
         return BAD_VALUE
+    if raws is not None:
+        for r in raws:
+            if r != AHEAD_NONE and not (-AHEAD_RAW_LIMIT <= r <= AHEAD_RAW_LIMIT):
+                return BAD_VALUE
     out[CMD_SEQ] = seq
     out[CMD_CORR] = c0
     out[CMD_CORR + 1] = c1
@@ -243,12 +327,29 @@ def _store_command(seq, c0, c1, c2, c3, flags, wd_us, out) -> int:
     out[CMD_CORR + 3] = c3
     out[CMD_FLAGS] = flags
     out[CMD_WD_US] = wd_us
+    out[CMD_VERSION] = version
+    if raws is None:
+        for i in range(N_AHEAD):
+            out[CMD_AHEAD + i] = _NAN
+    else:
+        i = CMD_AHEAD
+        for r in raws:
+            out[i] = _NAN if r == AHEAD_NONE else r * AHEAD_LSB_V
+            i += 1
     return OK
 
 
 def _decode_command_at(buf, p: int, out) -> int:
-    (_, _, _, seq, c0, c1, c2, c3, flags, wd_us, _) = COMMAND_STRUCT.unpack_from(buf, p)
-    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, out)
+    """Version-2 serial command frame at ``p`` (CRC checked)."""
+    (_, _, _, seq, c0, c1, c2, c3, flags, wd_us) = _CMD_HEAD.unpack_from(buf, p)
+    raws = _AHEAD_STRUCT.unpack_from(buf, p + _AHEAD_OFF)
+    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, COMMAND_VERSION, raws, out)
+
+
+def _decode_command_v1_at(buf, p: int, out) -> int:
+    """Version-1 serial command frame at ``p`` (CRC checked): no look-ahead."""
+    (_, _, _, seq, c0, c1, c2, c3, flags, wd_us, _) = COMMAND_V1_STRUCT.unpack_from(buf, p)
+    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, COMMAND_VERSION_V1, None, out)
 
 
 def decode_sample_frame(buf, out, offset: int = 0) -> int:
@@ -263,17 +364,31 @@ def decode_sample_frame(buf, out, offset: int = 0) -> int:
 
 
 def decode_command_frame(buf, out, offset: int = 0) -> int:
-    """Check and decode one complete 30-byte serial command frame into ``out``
-    (float64[COMMAND_REC_LEN]).  RT-safe."""
-    if len(buf) - offset < COMMAND_FRAME_LEN:
+    """Check and decode one complete serial command frame at ``buf[offset:]`` into ``out``
+    (float64[COMMAND_REC_LEN]): version 2 (62 bytes, with look-ahead) or version 1 (30 bytes,
+    look-ahead stored as NaN = no prediction).  The version byte fixes the length; fewer bytes
+    than that is BAD_LENGTH.  ``out`` is written only on :data:`OK`.  RT-safe."""
+    avail = len(buf) - offset
+    if avail < COMMAND_V1_FRAME_LEN:
         return BAD_LENGTH
-    return _check_and_decode(buf, offset, COMMAND_FRAME_LEN, TYPE_COMMAND, _decode_command_at, out)
+    if buf[offset] != 0xA5 or buf[offset + 1] != 0x5A:
+        return BAD_SYNC
+    v = buf[offset + 2]
+    if v == COMMAND_VERSION:
+        n, decoder = COMMAND_FRAME_LEN, _decode_command_at
+    elif v == COMMAND_VERSION_V1:
+        n, decoder = COMMAND_V1_FRAME_LEN, _decode_command_v1_at
+    else:
+        return BAD_VERSION
+    if avail < n:
+        return BAD_LENGTH
+    return _check_and_decode(buf, offset, n, TYPE_COMMAND, decoder, out, v)
 
 
-def _check_and_decode(buf, p, n, typ, decoder, out) -> int:
+def _check_and_decode(buf, p, n, typ, decoder, out, version=SAMPLE_VERSION) -> int:
     if buf[p] != 0xA5 or buf[p + 1] != 0x5A:
         return BAD_SYNC
-    if buf[p + 2] != VERSION:
+    if buf[p + 2] != version:
         return BAD_VERSION
     if buf[p + 3] != typ:
         return BAD_TYPE
@@ -287,7 +402,7 @@ def decode_sample_can(data, out) -> int:
     n = len(data)
     if n != CAN_SAMPLE_DLEN:
         return BAD_LENGTH
-    if data[0] != VERSION:
+    if data[0] != SAMPLE_VERSION:
         return BAD_VERSION
     if data[1] != TYPE_SAMPLE:
         return BAD_TYPE
@@ -299,25 +414,42 @@ def decode_sample_can(data, out) -> int:
 
 
 def decode_command_can(data, out) -> int:
-    """Check and decode the data field of a CAN FD command frame (32 bytes). RT-safe."""
-    if len(data) != CAN_COMMAND_DLEN:
+    """Check and decode the data field of a CAN FD command frame: version 2 in 64 bytes, or
+    version 1 in 32 bytes (look-ahead stored as NaN); any other length, or a version whose
+    length does not match, is BAD_LENGTH.  RT-safe."""
+    n = len(data)
+    if n != CAN_COMMAND_DLEN and n != CAN_COMMAND_V1_DLEN:
         return BAD_LENGTH
-    if data[0] != VERSION:
+    v = data[0]
+    if v == COMMAND_VERSION:
+        if n != CAN_COMMAND_DLEN:
+            return BAD_LENGTH
+        m = COMMAND_FRAME_LEN - 4
+    elif v == COMMAND_VERSION_V1:
+        if n != CAN_COMMAND_V1_DLEN:
+            return BAD_LENGTH
+        m = COMMAND_V1_FRAME_LEN - 4
+    else:
         return BAD_VERSION
     if data[1] != TYPE_COMMAND:
         return BAD_TYPE
-    m = COMMAND_FRAME_LEN - 4
     if crc16_fast(data, 0, m) != _CRC_STRUCT.unpack_from(data, m)[0]:
         return BAD_CRC
-    (_, _, seq, c0, c1, c2, c3, flags, wd_us, _) = _COMMAND_NOSYNC.unpack_from(data, 0)
-    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, out)
+    if v == COMMAND_VERSION:
+        (_, _, seq, c0, c1, c2, c3, flags, wd_us) = _CMD_HEAD_NOSYNC.unpack_from(data, 0)
+        raws = _AHEAD_STRUCT.unpack_from(data, _AHEAD_OFF - 2)
+        return _store_command(seq, c0, c1, c2, c3, flags, wd_us, v, raws, out)
+    (_, _, seq, c0, c1, c2, c3, flags, wd_us, _) = _COMMAND_V1_NOSYNC.unpack_from(data, 0)
+    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, v, None, out)
 
 
 # --- stream parser (serial) -------------------------------------------------------------------
 class StreamParser:
     """Finds, checks and decodes fixed-size frames in a byte stream, resynchronising on the sync word.
 
-    ``kind`` is ``"sample"`` (the PC side) or ``"command"`` (the board/bench side).  Bytes go
+    ``kind`` is ``"sample"`` (the PC side) or ``"command"`` (the board/bench side; command frames
+    of version 2 and version 1 are both decoded, the version byte fixing the length, and
+    :attr:`frame_len` is the longer one).  Bytes go
     into a preallocated buffer: either :meth:`writable` + :meth:`commit` (zero-copy, e.g.
     ``os.readv(fd, [parser.writable()])``) or :meth:`feed` (copies).  :meth:`next_into`
     returns :data:`OK` with the frame decoded into ``out``, :data:`NEED_MORE`, or a BAD_* code
@@ -331,12 +463,17 @@ class StreamParser:
     """
 
     def __init__(self, kind: str = "sample", capacity: int = 8192):
+        # version byte -> (frame length, decoder)
         if kind == "sample":
-            self.frame_len, self._type, self._decoder = SAMPLE_FRAME_LEN, TYPE_SAMPLE, _decode_sample_at
+            self._type = TYPE_SAMPLE
+            self._versions = {SAMPLE_VERSION: (SAMPLE_FRAME_LEN, _decode_sample_at)}
         elif kind == "command":
-            self.frame_len, self._type, self._decoder = COMMAND_FRAME_LEN, TYPE_COMMAND, _decode_command_at
+            self._type = TYPE_COMMAND
+            self._versions = {COMMAND_VERSION: (COMMAND_FRAME_LEN, _decode_command_at),
+                              COMMAND_VERSION_V1: (COMMAND_V1_FRAME_LEN, _decode_command_v1_at)}
         else:
             raise ValueError(f"StreamParser kind {kind!r}: expected 'sample' or 'command'")
+        self.frame_len = max(n for n, _ in self._versions.values())
         if capacity < 4 * self.frame_len:
             raise ValueError(f"StreamParser capacity {capacity}: expected >= {4 * self.frame_len}")
         self.capacity = capacity
@@ -403,7 +540,7 @@ class StreamParser:
         """Decode the next complete frame into ``out``: :data:`OK`, :data:`NEED_MORE` or a BAD_*
         code (call again after a BAD_*: the damaged bytes are consumed).  RT-safe."""
         buf = self._buf
-        L = self.frame_len
+        versions = self._versions
         while True:
             h, t = self._head, self._tail
             if t - h < 2:
@@ -426,30 +563,36 @@ class StreamParser:
                 continue
             if t - p < 4:
                 return NEED_MORE
-            if buf[p + 2] != VERSION:
-                st = self._reject(BAD_VERSION, p)
-            elif buf[p + 3] != self._type:
-                st = self._reject(BAD_TYPE, p)
+            ent = versions.get(buf[p + 2])
+            if ent is None:
+                st = self._reject(BAD_VERSION, p, self.frame_len)
+                if st != SILENT:
+                    return st
+                continue
+            L = ent[0]
+            if buf[p + 3] != self._type:
+                st = self._reject(BAD_TYPE, p, L)
             elif t - p < L:
                 return NEED_MORE
             elif crc16_fast(buf, p + 2, p + L - 2) != _CRC_STRUCT.unpack_from(buf, p + L - 2)[0]:
-                st = self._reject(BAD_CRC, p)
+                st = self._reject(BAD_CRC, p, L)
             else:
                 self._head = p + L
                 self._quiet_until = self._base + p + L
                 self._fresh = False
-                return self._decoder(buf, p, out)
+                return ent[1](buf, p, out)
             if st != SILENT:
                 return st
 
-    def _reject(self, code: int, p: int) -> int:
-        """A bad frame candidate at p: skip its sync and report it (once per damaged frame)."""
+    def _reject(self, code: int, p: int, length: int) -> int:
+        """A bad frame candidate of ``length`` bytes at p: skip its sync and report it (once per
+        damaged frame)."""
         self._head = p + 1
         self.bytes_skipped += 1
         a = self._base + p
         if a < self._quiet_until:
             return SILENT
-        self._quiet_until = a + self.frame_len
+        self._quiet_until = a + length
         return code
 
     def _error(self, code: int, start: int, n: int) -> int:
@@ -464,14 +607,33 @@ class StreamParser:
 
 
 # --- the board-side watchdog (shared by drivers.sim and the HIL bench) -----------------------
+_AHEAD = S.AHEAD
+_NAX = S.N_AXES
+
+
 class BoardWatchdog:
-    """The board's end of the arm/watchdog contract (docs/protocol.md, "Watchdog").
+    """The board's end of the arm/watchdog contract and of the look-ahead rule (docs/protocol.md,
+    "The board watchdog" and "Look-ahead").
 
     Outputs are zero unless armed.  A valid command with ``CMD_ARM`` arms (or re-arms, clearing
     TRIPPED) with the timeout it carries (``wd_us``, 0 = 5 ms default); ``CMD_DISARM`` disarms.
     While armed, every valid command feeds the watchdog; when none arrives for longer than the
     timeout, :meth:`check` trips it: outputs zero, ARMED cleared, TRIPPED set, until an explicit
-    re-arm.  Times are in seconds on the board's clock.  RT-safe (no allocation).
+    re-arm.  Times are in seconds on the board's clock.
+
+    Look-ahead: the newest valid command answers sample ``s`` and carries ``corr`` plus
+    ``ahead[j]`` (the predicted correction for the period starting at sample ``s + 1 + j``).
+    :meth:`output_for` ``(n)`` is the correction to apply over the period that starts at
+    sample ``n`` (the newest sample sent): ``corr`` when ``n == s`` (or ``s`` is ahead of ``n``
+    or unknown); ``ahead[n - s - 1]`` when ``0 < n - s <= AHEAD``, per axis falling back to the
+    newest available earlier value (an earlier row, else ``corr``) where a row is "no
+    prediction" (NaN); past the horizon the last row is held (with the same fallback).
+    ``lookahead_used`` counts armed periods where at least one axis took a predicted value,
+    ``lookahead_exhausted`` armed periods past the horizon, ``late_periods`` every armed period
+    with ``n != s`` (the command for that period had not arrived).
+
+    ``out`` (a list of 4) is the correction being applied: set to ``corr`` by a command, to the
+    chosen value by :meth:`output_for`, to zero by a trip or disarm.  RT-safe (no allocation).
     """
 
     def __init__(self, default_timeout_s: float = WATCHDOG_DEFAULT_S):
@@ -485,10 +647,21 @@ class BoardWatchdog:
         self.trips = 0
         self.trip_time = math.nan
         self.out = [0.0, 0.0, 0.0, 0.0]       # the correction volts actually applied
+        self.corr = [0.0, 0.0, 0.0, 0.0]      # the newest valid command's corr
+        self.ahead = [math.nan] * N_AHEAD     # ... and its look-ahead (row-major), NaN = none
+        self.cmd_seq = -1                     # ... and the sample it answers (-1: unknown)
+        self.lookahead_used = 0
+        self.lookahead_exhausted = 0
+        self.late_periods = 0
 
     def command(self, c0: float, c1: float, c2: float, c3: float, flags: int, wd_us: int,
-                now: float) -> None:
-        """Apply one valid command frame received at ``now`` (board seconds).  RT-safe."""
+                now: float, seq: int = -1, ahead=None) -> None:
+        """Apply one valid command frame received at ``now`` (board seconds).
+
+        ``seq``: the sample it answers (-1 = unknown: its corr applies whatever the period);
+        ``ahead``: its 16 look-ahead volts (a flat row-major sequence, e.g. the decoded record's
+        ``rec[CMD_AHEAD:]``, or float64[AHEAD, N_AXES]), NaN = no prediction, None = none at
+        all (a version-1 command).  RT-safe."""
         if flags & CMD_DISARM:
             self.armed = False
             self.tripped = False
@@ -502,10 +675,66 @@ class BoardWatchdog:
             return
         self.last_feed = now
         o = self.out
-        o[0] = c0
-        o[1] = c1
-        o[2] = c2
-        o[3] = c3
+        c = self.corr
+        c[0] = o[0] = c0
+        c[1] = o[1] = c1
+        c[2] = o[2] = c2
+        c[3] = o[3] = c3
+        self.cmd_seq = int(seq) & 0xFFFFFFFF if seq >= 0 else -1
+        a = self.ahead
+        if ahead is None:
+            for i in range(N_AHEAD):
+                a[i] = math.nan
+        elif getattr(ahead, "ndim", 1) == 2:
+            for j in range(_AHEAD):
+                for k in range(_NAX):
+                    a[j * _NAX + k] = float(ahead[j, k])
+        else:
+            for i in range(N_AHEAD):
+                a[i] = float(ahead[i])
+
+    def command_rec(self, rec, now: float) -> None:
+        """:meth:`command` from a decoded command record (float64[COMMAND_REC_LEN]).  RT-safe."""
+        self.command(rec[CMD_CORR], rec[CMD_CORR + 1], rec[CMD_CORR + 2], rec[CMD_CORR + 3],
+                     int(rec[CMD_FLAGS]), int(rec[CMD_WD_US]), now, int(rec[CMD_SEQ]), None)
+        if self.armed:
+            a = self.ahead
+            for i in range(N_AHEAD):
+                a[i] = rec[CMD_AHEAD + i]
+
+    def output_for(self, n: int) -> list:
+        """The correction to apply over the period that starts at sample ``n`` (the newest
+        sample the board sent), written into and returned as :attr:`out` (zero unless armed).
+        Call once per period, after :meth:`check`.  RT-safe."""
+        o = self.out
+        if not self.armed:
+            o[0] = o[1] = o[2] = o[3] = 0.0
+            return o
+        c = self.corr
+        s = self.cmd_seq
+        d = (int(n) - s) & 0xFFFFFFFF if s >= 0 else 0
+        if d == 0 or d >= 0x80000000:       # answered (or the command is ahead / unknown)
+            o[0], o[1], o[2], o[3] = c[0], c[1], c[2], c[3]
+            return o
+        self.late_periods += 1
+        past = d > _AHEAD
+        if past:
+            self.lookahead_exhausted += 1
+            d = _AHEAD
+        a = self.ahead
+        used = False
+        for k in range(_NAX):
+            v = c[k]
+            for j in range(d - 1, -1, -1):   # row d-1, else the newest earlier row, else corr
+                r = a[j * _NAX + k]
+                if r == r:
+                    v = r
+                    used = True
+                    break
+            o[k] = v
+        if used and not past:
+            self.lookahead_used += 1
+        return o
 
     def check(self, now: float) -> bool:
         """Trip if armed and starved past the timeout; True when it tripped on this call.  RT-safe."""

@@ -18,6 +18,9 @@ import numpy as np
 AXES: tuple[str, ...] = ("1x", "1y", "2x", "2y")
 N_AXES = 4
 
+# --- look-ahead (command frame version 2, docs/protocol.md) ----------------------------------
+AHEAD = 4          # rows of predicted corrections a command carries besides the answer itself
+
 # --- sample layout (float64[SAMPLE_LEN]) ---------------------------------------------------
 SEQ = 0            # board sequence number (uint32 carried exactly in a float64)
 T = 1              # board timestamp of the sample instant, s
@@ -56,3 +59,11 @@ def new_sample() -> np.ndarray:
 def new_command() -> np.ndarray:
     """A zeroed command buffer: four correction voltages (allocates: set-up only)."""
     return np.zeros(N_AXES, dtype=np.float64)
+
+
+def new_ahead() -> np.ndarray:
+    """A look-ahead buffer ``float64[AHEAD, N_AXES]``, all NaN = "no prediction" (allocates:
+    set-up only).  Row ``j`` (0-based) is the predicted correction (V) for the period that
+    starts at sample ``seq + 1 + j``, where ``seq`` is the sample the command answers; NaN in
+    an element means no prediction for that axis and row (the board holds the last value)."""
+    return np.full((AHEAD, N_AXES), np.nan, dtype=np.float64)

@@ -1,4 +1,5 @@
-"""Wire protocol: CRC, frame round trips, the stream parser under garbage, and the DBC file."""
+"""Wire protocol: CRC, frame round trips (command v2 with the look-ahead, v1 still decoded), the
+stream parser under garbage, the board watchdog and its look-ahead rule, and the DBC file."""
 
 from __future__ import annotations
 
@@ -50,8 +51,11 @@ def test_crc_check_value_table_and_fast_agree():
 
 
 def test_layout_sizes_match_the_doc():
-    assert P.SAMPLE_FRAME_LEN == 62 and P.COMMAND_FRAME_LEN == 30
+    assert P.SAMPLE_FRAME_LEN == 62 and P.COMMAND_FRAME_LEN == 62 and P.COMMAND_V1_FRAME_LEN == 30
     assert P.SAMPLE_FRAME_LEN - 2 <= P.CAN_SAMPLE_DLEN and P.COMMAND_FRAME_LEN - 2 <= P.CAN_COMMAND_DLEN
+    assert P.CAN_COMMAND_DLEN == 64 and P.CAN_COMMAND_V1_DLEN == 32
+    assert S.AHEAD == 4 and S.new_ahead().shape == (4, 4) and np.all(np.isnan(S.new_ahead()))
+    assert P.COMMAND_REC_LEN == P.CMD_AHEAD + 16
 
 
 def test_worked_example_in_docs_is_what_the_encoder_produces():
@@ -61,10 +65,23 @@ def test_worked_example_in_docs_is_what_the_encoder_produces():
     hexed = frame(s).hex(" ")
     doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text().replace("\n", " ")
     assert hexed in doc
+    a = S.new_ahead()
+    a[0] = (0.4, -0.3, 0.0, 0.0)
+    a[1] = (0.25, -0.35, 0.0, 0.0)
     c = bytearray(P.COMMAND_FRAME_LEN)
-    P.encode_command_into(c, 7, 0.5, -0.25, 0.0, 0.0, P.CMD_ARM, 5000)
+    P.encode_command_into(c, 7, 0.5, -0.25, 0.0, 0.0, P.CMD_ARM, 5000, ahead=a)
     assert c.hex(" ") in doc
-    assert f"CRC 0x{P.crc16_ccitt(frame(s)[2:60]):04X}" in doc and f"CRC 0x{P.crc16_ccitt(c[2:28]):04X}" in doc
+    v1 = bytearray(P.COMMAND_V1_FRAME_LEN)
+    P.encode_command_into(v1, 7, 0.5, -0.25, 0.0, 0.0, P.CMD_ARM, 5000, version=1)
+    assert v1.hex(" ") in doc
+    assert f"CRC 0x{P.crc16_ccitt(frame(s)[2:60]):04X}" in doc
+    assert f"CRC 0x{P.crc16_ccitt(c[2:60]):04X}" in doc and f"CRC 0x{P.crc16_ccitt(v1[2:28]):04X}" in doc
+    # the raw values the doc spells out
+    assert [P.ahead_to_raw(v) for v in (0.4, -0.3, 0.25, -0.35)] == [800, -600, 500, -700]
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    assert P.decode_command_frame(c, rec) == P.OK
+    np.testing.assert_allclose(rec[P.CMD_AHEAD:P.CMD_AHEAD + 8], [0.4, -0.3, 0, 0, 0.25, -0.35, 0, 0])
+    assert np.all(np.isnan(rec[P.CMD_AHEAD + 8:]))
 
 
 @settings(max_examples=200, deadline=None)
@@ -89,21 +106,133 @@ def test_sample_round_trip_serial_and_can(seq, t_ns, s, c, tach, age, edges, fla
         assert (math.isnan(age) and math.isnan(o[S.TACH_EDGE_AGE])) or o[S.TACH_EDGE_AGE] == age
 
 
+# look-ahead values: anything, including NaN / inf (-> no prediction) and beyond +-10 V (clamped)
+ahead_v = st.one_of(st.just(math.nan), st.just(math.inf), st.just(-math.inf),
+                    st.floats(-10.0, 10.0), st.floats(-1e6, 1e6, allow_nan=False),
+                    st.integers(-20000, 20000).map(lambda r: r * 0.0005))
+
+
+def expected_ahead(v: float) -> float:
+    """Independent of the codec: what the board gets for a look-ahead value sent as v."""
+    if not math.isfinite(v):
+        return math.nan
+    v = min(max(v, -10.0), 10.0)
+    q = v / 0.0005
+    return round(q) * 0.0005
+
+
 @settings(max_examples=200, deadline=None)
 @given(seq=st.integers(0, 2**32 - 1), c=st.lists(corr, min_size=4, max_size=4),
-       flags=st.integers(0, 0xFFFF), wd=st.integers(0, 0xFFFF))
-def test_command_round_trip_serial_and_can(seq, c, flags, wd):
+       flags=st.integers(0, 0xFFFF), wd=st.integers(0, 0xFFFF),
+       ahead=st.one_of(st.none(), st.lists(ahead_v, min_size=16, max_size=16)))
+def test_command_round_trip_serial_and_can(seq, c, flags, wd, ahead):
+    a = None if ahead is None else np.array(ahead).reshape(S.AHEAD, S.N_AXES)
     b = bytearray(P.COMMAND_FRAME_LEN)
-    P.encode_command_into(b, seq, *c, flags, wd)
+    assert P.encode_command_into(b, seq, *c, flags, wd, ahead=a) == 62
     rec = np.zeros(P.COMMAND_REC_LEN)
     assert P.decode_command_frame(b, rec) == P.OK
     cb = bytearray(P.CAN_COMMAND_DLEN)
-    P.encode_command_into(cb, seq, *c, flags, wd, sync=False)
+    assert P.encode_command_into(cb, seq, *c, flags, wd, sync=False, ahead=a) == 60
     rec2 = np.zeros(P.COMMAND_REC_LEN)
     assert P.decode_command_can(cb, rec2) == P.OK
+    want = np.full(16, np.nan) if ahead is None else np.array([expected_ahead(v) for v in ahead])
     for r in (rec, rec2):
         assert r[P.CMD_SEQ] == seq and r[P.CMD_FLAGS] == flags and r[P.CMD_WD_US] == wd
+        assert r[P.CMD_VERSION] == 2
         np.testing.assert_array_equal(r[P.CMD_CORR:P.CMD_CORR + 4], c)
+        got = r[P.CMD_AHEAD:P.CMD_AHEAD + 16]
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+        np.testing.assert_allclose(got[~np.isnan(got)], want[~np.isnan(want)], rtol=0, atol=1e-12)
+        assert np.all(np.abs(got[~np.isnan(got)]) <= 10.0)
+    # the no-prediction sentinel on the wire is -32768 exactly
+    raws = struct.unpack_from("<16h", b, 28)
+    for v, raw in zip(ahead if ahead is not None else [math.nan] * 16, raws):
+        assert (raw == -32768) == (not math.isfinite(v))
+
+
+def test_ahead_quantisation_is_half_a_millivolt():
+    b = bytearray(P.COMMAND_FRAME_LEN)
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    rng = np.random.default_rng(3)
+    vals = rng.uniform(-10, 10, size=(S.AHEAD, S.N_AXES))
+    P.encode_command_into(b, 1, 0, 0, 0, 0, ahead=vals)
+    assert P.decode_command_frame(b, rec) == P.OK
+    err = np.abs(rec[P.CMD_AHEAD:].reshape(4, 4) - vals)
+    assert err.max() <= 0.00025 + 1e-12 and err.max() > 1e-5   # rounded to the LSB, not exact
+
+
+def test_ahead_wrong_shape_is_a_clear_error():
+    b = bytearray(P.COMMAND_FRAME_LEN)
+    with pytest.raises(ValueError, match="16"):
+        P.encode_command_into(b, 1, 0, 0, 0, 0, ahead=np.zeros(5))
+    with pytest.raises(ValueError, match="version-1"):
+        P.encode_command_into(b, 1, 0, 0, 0, 0, ahead=np.zeros((4, 4)), version=1)
+    with pytest.raises(ValueError, match="version"):
+        P.encode_command_into(b, 1, 0, 0, 0, 0, version=3)
+
+
+def test_v1_command_frames_still_decoded_as_no_prediction():
+    rec = np.full(P.COMMAND_REC_LEN, -7.0)
+    b = bytearray(P.COMMAND_V1_FRAME_LEN)
+    assert P.encode_command_into(b, 42, 0.5, -0.25, 1.0, -1.0, P.CMD_ARM, 2000, version=1) == 30
+    assert P.decode_command_frame(b, rec) == P.OK
+    assert rec[P.CMD_SEQ] == 42 and rec[P.CMD_VERSION] == 1 and rec[P.CMD_WD_US] == 2000
+    np.testing.assert_array_equal(rec[P.CMD_CORR:P.CMD_CORR + 4], [0.5, -0.25, 1.0, -1.0])
+    assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
+    cb = bytearray(P.CAN_COMMAND_V1_DLEN)
+    assert P.encode_command_into(cb, 43, 0.5, 0, 0, 0, version=1, sync=False) == 28
+    rec[:] = -7.0
+    assert P.decode_command_can(cb, rec) == P.OK and rec[P.CMD_SEQ] == 43 and rec[P.CMD_VERSION] == 1
+    assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
+    # a v1 frame in a 64-byte CAN field, or a v2 frame in a 32-byte one: the length is wrong
+    assert P.decode_command_can(bytes(cb) + bytes(32), rec) == P.BAD_LENGTH
+    c2 = bytearray(P.CAN_COMMAND_DLEN)
+    P.encode_command_into(c2, 1, 0, 0, 0, 0, sync=False)
+    assert P.decode_command_can(c2[:32], rec) == P.BAD_LENGTH
+    assert P.decode_command_can(c2[:40], rec) == P.BAD_LENGTH
+    bad = bytearray(c2); bad[0] = 3
+    assert P.decode_command_can(bad, rec) == P.BAD_VERSION
+    # serial: a v2 header with only v1's worth of bytes is incomplete
+    s2 = bytearray(P.COMMAND_FRAME_LEN)
+    P.encode_command_into(s2, 1, 0, 0, 0, 0)
+    assert P.decode_command_frame(s2[:30], rec) == P.BAD_LENGTH
+    assert P.decode_command_frame(s2[:29], rec) == P.BAD_LENGTH
+
+
+def test_v1_and_v2_commands_mixed_in_one_stream_with_damage():
+    frames = []
+    for i in range(12):
+        if i % 3 == 0:
+            b = bytearray(P.COMMAND_V1_FRAME_LEN)
+            P.encode_command_into(b, i, 0.1 * i, 0, 0, 0, version=1)
+        else:
+            a = S.new_ahead()
+            a[0, 0] = 0.01 * i
+            b = bytearray(P.COMMAND_FRAME_LEN)
+            P.encode_command_into(b, i, 0.1 * i, 0, 0, 0, ahead=a)
+        frames.append(bytes(b))
+    damaged = list(frames)
+    b = bytearray(damaged[2]); b[40] ^= 0x08; damaged[2] = bytes(b)      # v2 CRC
+    b = bytearray(damaged[3]); b[12] ^= 0x01; damaged[3] = bytes(b)      # v1 CRC
+    damaged[7] = damaged[7][:45]                                         # v2 truncated
+    b = bytearray(damaged[10]); b[2] = 7; damaged[10] = bytes(b)         # unknown version
+    p = P.StreamParser("command")
+    p.feed(b"".join(damaged))
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    seqs, bad = [], []
+    while (st_ := p.next_into(rec)) != P.NEED_MORE:
+        if st_ == P.OK:
+            i = int(rec[P.CMD_SEQ])
+            seqs.append(i)
+            assert rec[P.CMD_VERSION] == (1 if i % 3 == 0 else 2)
+            assert rec[P.CMD_CORR] == pytest.approx(0.1 * i, abs=1e-6)
+            if i % 3:
+                assert rec[P.CMD_AHEAD] == pytest.approx(0.01 * i, abs=0.00025)
+        else:
+            bad.append(st_)
+    assert seqs == [0, 1, 4, 5, 6, 8, 9, 11]
+    assert len(bad) == 4 and bad.count(P.BAD_CRC) >= 2 and P.BAD_VERSION in bad, \
+        [P.STATUS_NAMES[c] for c in bad]
 
 
 @pytest.mark.parametrize("field,value", [(S.SENSOR, math.nan), (S.SENSOR + 3, math.inf),
@@ -129,6 +258,28 @@ def test_bad_command_values_rejected():
     for bad in (math.nan, math.inf, 10.5, -11.0):
         P.encode_command_into(b, 1, 0.0, bad, 0.0, 0.0)
         assert P.decode_command_frame(b, rec) == P.BAD_VALUE
+        P.encode_command_into(b, 1, 0.0, bad, 0.0, 0.0, version=1)
+        assert P.decode_command_frame(b, rec) == P.BAD_VALUE
+
+
+@pytest.mark.parametrize("raw,ok", [(-32768, True), (-20000, True), (20000, True), (0, True),
+                                    (20001, False), (-20001, False), (-32767, False), (32767, False)])
+def test_ahead_raw_beyond_ten_volts_rejects_the_frame(raw, ok):
+    """Raw look-ahead values are checked like corr's +-10 V; -32768 is the only exception."""
+    rec = np.full(P.COMMAND_REC_LEN, -7.0)
+    for sync in (True, False):
+        b = bytearray(P.COMMAND_FRAME_LEN if sync else P.CAN_COMMAND_DLEN)
+        P.encode_command_into(b, 5, 0.25, 0, 0, 0, sync=sync)
+        base = 2 if sync else 0
+        struct.pack_into("<h", b, base + 26 + 2 * 9, raw)               # row 2, axis 1y
+        struct.pack_into("<H", b, base + 58, P.crc16_ccitt(bytes(b[base:base + 58])))
+        st_ = P.decode_command_frame(b, rec) if sync else P.decode_command_can(b, rec)
+        if ok:
+            assert st_ == P.OK
+            v = rec[P.CMD_AHEAD + 9]
+            assert (math.isnan(v) if raw == -32768 else v == raw * 0.0005)
+        else:
+            assert st_ == P.BAD_VALUE and np.all(rec == -7.0)
 
 
 def test_every_single_bit_flip_is_detected():
@@ -138,6 +289,31 @@ def test_every_single_bit_flip_is_detected():
         b = bytearray(good)
         b[i // 8] ^= 1 << (i % 8)
         assert P.decode_sample_frame(b, out) != P.OK, f"bit {i} flip not detected"
+
+
+def test_every_single_bit_flip_of_a_v2_command_is_detected():
+    a = S.new_ahead()
+    a[0] = (0.4, -0.3, 1.0, -1.0)
+    a[1, :2] = (0.25, -0.35)
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    good = bytearray(P.COMMAND_FRAME_LEN)
+    P.encode_command_into(good, 77, 0.5, -0.25, 0.125, 9.0, P.CMD_ARM, 5000, ahead=a)
+    assert P.decode_command_frame(good, rec) == P.OK
+    can = bytearray(P.CAN_COMMAND_DLEN)
+    P.encode_command_into(can, 77, 0.5, -0.25, 0.125, 9.0, P.CMD_ARM, 5000, ahead=a, sync=False)
+    assert P.decode_command_can(can, rec) == P.OK
+    for i in range(len(good) * 8):
+        b = bytearray(good)
+        b[i // 8] ^= 1 << (i % 8)
+        assert P.decode_command_frame(b, rec) != P.OK, f"serial bit {i} flip not detected"
+        p = P.StreamParser("command")
+        p.feed(bytes(b))
+        while (st_ := p.next_into(rec)) != P.NEED_MORE:
+            assert st_ != P.OK, f"stream: serial bit {i} flip not detected"
+    for i in range(60 * 8):               # the CRC-covered bytes and the CRC (not the padding)
+        b = bytearray(can)
+        b[i // 8] ^= 1 << (i % 8)
+        assert P.decode_command_can(b, rec) != P.OK, f"CAN bit {i} flip not detected"
 
 
 def test_can_length_version_type_checks():
@@ -208,6 +384,52 @@ def test_stream_fuzz_random_bytes_never_crash_and_recover(junk, cut, chunk):
         assert s_ == 100 and cut == 62 or junk.find(P.SYNC) >= 0
 
 
+def _v2_frame(seq, c, ahead, sync=True):
+    b = bytearray(P.COMMAND_FRAME_LEN if sync else P.CAN_COMMAND_DLEN)
+    P.encode_command_into(b, seq, *c, ahead=np.array(ahead).reshape(4, 4), sync=sync)
+    return b
+
+
+@settings(max_examples=300, deadline=None)
+@given(seq=st.integers(0, 2**32 - 1), c=st.lists(corr, min_size=4, max_size=4),
+       ahead=st.lists(ahead_v, min_size=16, max_size=16), sync=st.booleans(),
+       edits=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 255)), max_size=6),
+       reseal=st.booleans(), cut=st.one_of(st.none(), st.integers(0, 64)))
+def test_fuzz_decoders_with_mutated_v2_commands(seq, c, ahead, sync, edits, reseal, cut):
+    """v2 frames with random byte edits (optionally re-sealed with a good CRC) and cuts: the
+    decoders return OK or a BAD_* code, never raise, and an OK record holds only in-range values
+    and a rejected frame leaves the record untouched; the next good frame in a stream after it
+    always comes out."""
+    b = _v2_frame(seq, c, ahead, sync)
+    n = len(b)
+    for pos, val in edits:
+        if pos < n:
+            b[pos] = val
+    base = 2 if sync else 0
+    if reseal:
+        struct.pack_into("<H", b, base + 58, P.crc16_ccitt(bytes(b[base:base + 58])))
+    if cut is not None:
+        b = b[:cut]
+    rec = np.full(P.COMMAND_REC_LEN, -7.0)
+    st_ = P.decode_command_frame(b, rec) if sync else P.decode_command_can(b, rec)
+    assert st_ in (P.OK,) + P.BAD_CODES
+    if st_ == P.OK:
+        cr = rec[P.CMD_CORR:P.CMD_CORR + 4]
+        ah = rec[P.CMD_AHEAD:]
+        assert np.all(np.isfinite(cr)) and np.all(np.abs(cr) <= 10.0)
+        assert np.all(np.isnan(ah) | (np.abs(ah) <= 10.0))
+        assert rec[P.CMD_VERSION] in (1, 2)
+    else:
+        assert np.all(rec == -7.0)
+    p = P.StreamParser("command")
+    p.feed(bytes(b) + bytes(_v2_frame(seq ^ 1, c, ahead)))      # and the next good frame comes out
+    got = []
+    while (st_ := p.next_into(rec)) != P.NEED_MORE:
+        if st_ == P.OK:
+            got.append(int(rec[P.CMD_SEQ]))
+    assert got and got[-1] == seq ^ 1
+
+
 @settings(max_examples=200, deadline=None)
 @given(data=st.binary(min_size=0, max_size=300))
 def test_fuzz_fixed_decoders_never_crash(data):
@@ -259,13 +481,29 @@ def test_dbc_loads_and_decodes_our_frames():
     assert d["tach_edges"] == 4242 and d["flags"] == 0x13 and d["version"] == P.VERSION
     assert d["crc"] == struct.unpack_from("<H", data, 58)[0]
     cdata = bytearray(P.CAN_COMMAND_DLEN)
-    P.encode_command_into(cdata, 99, 0.5, -0.25, 1.0, -9.5, P.CMD_ARM, 5000, sync=False)
+    a = S.new_ahead()
+    a[0] = (0.5, -0.25, 1.0, -9.5)
+    a[2, 3] = 3.0005
+    P.encode_command_into(cdata, 99, 0.5, -0.25, 1.0, -9.5, P.CMD_ARM, 5000, sync=False, ahead=a)
     d = cmsg.decode(bytes(cdata))
     assert d["seq"] == 99 and d["flags"] == P.CMD_ARM and d["wd_timeout_us"] == 5000
+    assert d["version"] == P.COMMAND_VERSION == 2
     assert [d[f"corr_{ax}"] for ax in S.AXES] == [0.5, -0.25, 1.0, -9.5]
+    assert [d[f"ahead1_{ax}"] for ax in S.AXES] == pytest.approx([0.5, -0.25, 1.0, -9.5], abs=1e-12)
+    assert d["ahead3_2y"] == pytest.approx(3.0005, abs=1e-12)
+    for j in range(S.AHEAD):
+        for i, ax in enumerate(S.AXES):
+            if math.isnan(a[j, i]):
+                assert str(d[f"ahead{j + 1}_{ax}"]) == "no_prediction"    # raw -32768
+    assert d["crc"] == struct.unpack_from("<H", cdata, 58)[0]
     # and the other way: cantools encodes, we decode
-    enc = cmsg.encode({**d, "corr_1x": 1.25})
+    enc = cmsg.encode({**d, "corr_1x": 1.25, "ahead2_1y": -0.75, "ahead4_2x": "no_prediction"})
     rec = np.zeros(P.COMMAND_REC_LEN)
     enc = bytearray(enc)
-    struct.pack_into("<H", enc, 26, P.crc16_fast(enc, 0, 26))
+    assert len(enc) == P.CAN_COMMAND_DLEN
+    struct.pack_into("<H", enc, 58, P.crc16_fast(enc, 0, 58))
     assert P.decode_command_can(enc, rec) == P.OK and rec[P.CMD_CORR] == 1.25
+    got = rec[P.CMD_AHEAD:].reshape(S.AHEAD, S.N_AXES)
+    want = a.copy()
+    want[1, 1] = -0.75
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)     # NaN where NaN
