@@ -10,7 +10,10 @@ command sanitising; a backend (``sim``, ``serial``, ``can``) fills only the priv
                                     "only what is already buffered, do not wait or produce");
                                     count damaged frames with ``self._bad(code)``; return False
                                     on timeout
-    _send(seq, cmd, flags, wd_us)   send one command frame (``cmd``: float64[4], already clean)
+    _send(seq, cmd, flags, wd_us, ahead)
+                                    send one command frame (``cmd``: float64[4], already clean;
+                                    ``ahead``: float64[AHEAD, 4] look-ahead volts, already
+                                    clean, NaN = no prediction)
     _close()                        release the transport
 
 A driver never imports ``lms_core`` or ``daemon``.
@@ -62,6 +65,8 @@ class Driver:
         self._stage = S.new_sample()
         self._cmd = np.zeros(S.N_AXES)
         self._zero_cmd = np.zeros(S.N_AXES)
+        self._ahead = S.new_ahead()          # the sanitised look-ahead of the next write
+        self._no_ahead = S.new_ahead()       # all NaN: "no prediction" (arm/disarm/close, ahead=None)
         self._is_open = False
         self._last_seq = -1
         self._lost = True          # accept the next frame's sequence as it is
@@ -93,7 +98,8 @@ class Driver:
         """Release the transport (idempotent; sends a DISARM first when possible).  Not RT-safe."""
         if self._is_open:
             try:
-                self._send(self._echo_seq(), self._zero_cmd, P.CMD_DISARM, self._wd_us)
+                self._send(self._echo_seq(), self._zero_cmd, P.CMD_DISARM, self._wd_us,
+                           self._no_ahead)
             except Exception:
                 pass
             self._is_open = False
@@ -181,11 +187,19 @@ class Driver:
         self._last_seq = seq
         return True
 
-    def write(self, cmd: np.ndarray) -> None:
-        """Send the four correction volts ``cmd`` (float64[4]), echoing the last sample's sequence.
+    def write(self, cmd: np.ndarray, ahead: np.ndarray | None = None) -> None:
+        """Send the four correction volts ``cmd`` (float64[4]), echoing the last sample's sequence,
+        with the look-ahead ``ahead``: float64[AHEAD, 4] (``drivers.sample.new_ahead()``), row j
+        the predicted correction for the period starting at sample seq + 1 + j, NaN = no
+        prediction for that axis and row; None = no prediction at all (the board holds ``cmd``
+        over late periods, as with protocol version 1).
 
-        Bad values never go out: a non-finite value is sent as 0 V (counted ``cmd_nonfinite``),
-        one beyond +-10 V is clamped (counted ``cmd_clamped``).  RT-safe (no allocation).
+        Bad values never go out: a non-finite correction is sent as 0 V (counted
+        ``cmd_nonfinite``), one beyond +-10 V is clamped (counted ``cmd_clamped``).  In the
+        look-ahead, NaN is "no prediction" (not counted), +-inf is sent as "no prediction"
+        (counted ``cmd_nonfinite``), beyond +-10 V is clamped (counted ``cmd_clamped``).
+        A wrong ``ahead`` shape raises ValueError naming it.  RT-safe (no allocation: the
+        values are copied into preallocated buffers).
         """
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: write() on a closed driver")
@@ -203,7 +217,31 @@ class Driver:
                 v = -lim
                 self._clamped += 1
             c[i] = v
-        self._send_counted(c, 0)
+        if ahead is None:
+            self._send_counted(c, 0, self._no_ahead)
+            return
+        if getattr(ahead, "shape", None) != (S.AHEAD, S.N_AXES):
+            raise ValueError(f"{self.kind} driver: write(ahead) of shape "
+                             f"{getattr(ahead, 'shape', type(ahead).__name__)}: expected "
+                             f"float64[{S.AHEAD}, {S.N_AXES}] (drivers.sample.new_ahead()) or None")
+        a = self._ahead
+        nan = math.nan
+        for j in range(S.AHEAD):
+            for i in range(S.N_AXES):
+                v = float(ahead[j, i])
+                if v != v:
+                    pass                      # no prediction: passes as NaN
+                elif v == math.inf or v == -math.inf:
+                    v = nan
+                    self._nonfinite += 1
+                elif v > lim:
+                    v = lim
+                    self._clamped += 1
+                elif v < -lim:
+                    v = -lim
+                    self._clamped += 1
+                a[j, i] = v
+        self._send_counted(c, 0, a)
 
     def arm(self) -> None:
         """Arm (or re-arm after a trip) the board watchdog: one command frame, zero correction,
@@ -211,19 +249,19 @@ class Driver:
         and drop to zero again if no valid command arrives within the timeout.  RT-safe."""
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: arm() on a closed driver")
-        self._send_counted(self._zero_cmd, P.CMD_ARM)
+        self._send_counted(self._zero_cmd, P.CMD_ARM, self._no_ahead)
 
     def disarm(self) -> None:
         """Disarm the board watchdog: outputs to zero now.  RT-safe."""
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: disarm() on a closed driver")
-        self._send_counted(self._zero_cmd, P.CMD_DISARM)
+        self._send_counted(self._zero_cmd, P.CMD_DISARM, self._no_ahead)
 
     def _echo_seq(self) -> int:
         return self._last_seq if self._last_seq >= 0 else 0
 
-    def _send_counted(self, cmd, flags: int) -> None:
-        if self._send(self._echo_seq(), cmd, flags, self._wd_us):
+    def _send_counted(self, cmd, flags: int, ahead) -> None:
+        if self._send(self._echo_seq(), cmd, flags, self._wd_us, ahead):
             self._n_out += 1
         else:
             self._tx_errors += 1
@@ -275,7 +313,7 @@ class Driver:
     def _recv_into(self, stage: np.ndarray, deadline: float) -> bool:
         raise NotImplementedError
 
-    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int) -> bool:
+    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
         raise NotImplementedError
 
     def _close(self) -> None:

@@ -108,9 +108,10 @@ class CanDriver(Driver):
                 return True
             self._bad(st)
 
-    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int) -> bool:
+    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
         msg = self._msg
-        P.encode_command_into(msg.data, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us, sync=False)
+        P.encode_command_into(msg.data, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us,
+                              sync=False, ahead=ahead)
         try:
             self._bus.send(msg, timeout=0.001)
             return True

@@ -209,10 +209,11 @@ class SerialDriver(Driver):
             if n == 0 and time.monotonic() >= deadline:
                 return False
 
-    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int) -> bool:
+    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
         if self._hangup or self._ser is None:
             return False
-        P.encode_command_into(self._tx, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us)
+        P.encode_command_into(self._tx, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us,
+                              ahead=ahead)
         try:
             if self._fd >= 0:
                 n = os.write(self._fd, self._txv)

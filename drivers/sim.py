@@ -14,7 +14,11 @@ Two clocks:
 
 The board's watchdog is emulated exactly as on the wire (``drivers.protocol.BoardWatchdog``) on
 the plant's clock: outputs are zero until :meth:`arm`, and drop to zero (TRIPPED in the sample
-flags) when no write comes for ``watchdog_ms`` of plant time.
+flags) when no write comes for ``watchdog_ms`` of plant time.  The look-ahead of each write
+(``write(cmd, ahead)``) is applied as the board does: over a period whose command has not come
+(a late reader in real time, or a read with no write in lockstep) the plant gets the predicted
+correction for that period (``BoardWatchdog.output_for``); ``health()`` counts those periods
+(``lookahead_used``) and the ones past the look-ahead horizon (``lookahead_exhausted``).
 
 Config: ``fs``, ``rpm``, ``rpm_ramp``, ``rpm_end``, ``imbalance``, ``seed``, ``noise``,
 ``pid_enabled`` (as ``hil_sim.plant.Plant``), ``params`` (a loaded parameter set or None for
@@ -95,10 +99,11 @@ class SimDriver(Driver):
         self._has_pending = False
 
     def _step(self, buf: np.ndarray) -> None:
-        """Advance the plant one period with the board's output held; sample k+1 into buf."""
+        """Advance the plant one period with the board's output for it (the answer to sample k,
+        or its look-ahead when that has not come); sample k+1 into buf."""
         wd = self._wd
         wd.check(self._k / self.fs)
-        o = wd.out
+        o = wd.output_for(self._k)
         u = self._u
         u[0] = o[0]
         u[1] = o[1]
@@ -148,9 +153,9 @@ class SimDriver(Driver):
         self._step(stage)
         return True
 
-    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int) -> bool:
+    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
         self._wd.command(float(cmd[0]), float(cmd[1]), float(cmd[2]), float(cmd[3]),
-                         flags, wd_us, self._k / self.fs)
+                         flags, wd_us, self._k / self.fs, seq, ahead)
         if not self.realtime and not (flags & (P.CMD_ARM | P.CMD_DISARM)) and not self._has_pending:
             self._step(self._pending)
             self._has_pending = True
@@ -159,4 +164,7 @@ class SimDriver(Driver):
     def _health_extra(self) -> dict:
         return {"mode": "realtime" if self.realtime else "lockstep", "fs": self.fs,
                 "plant_steps": self._k, "samples_dropped_late": self._dropped,
-                "watchdog_trips": self._wd.trips}
+                "watchdog_trips": self._wd.trips,
+                "lookahead_used": self._wd.lookahead_used,
+                "lookahead_exhausted": self._wd.lookahead_exhausted,
+                "late_periods": self._wd.late_periods}

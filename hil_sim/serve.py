@@ -78,12 +78,15 @@ class Board:
         return self.n / self.fs
 
     def tick(self, board_now: float, sent: bool = True) -> None:
-        """Check the watchdog, step the plant with the held output, fill ``sample`` (n+1).
-        ``sent=False``: a skipped (late) tick whose sample is not sent (no sample faults)."""
+        """Check the watchdog, step the plant over the period that starts at sample n with the
+        board's output for it (the answer to sample n, or the newest command's look-ahead for
+        this period when the answer is late: ``BoardWatchdog.output_for``), fill ``sample``
+        (n+1).  ``sent=False``: a skipped (late) tick whose sample is not sent (no sample
+        faults)."""
         wd = self.wd
         if wd.check(board_now):
             self.trip_delays.append(board_now - wd.last_feed)
-        o = wd.out
+        o = wd.output_for(self.n)
         u = self.u
         u[0], u[1], u[2], u[3] = o[0], o[1], o[2], o[3]
         inj = self.injector
@@ -113,8 +116,7 @@ class Board:
             self.arms += 1
         if not (self.wd.armed or flags & P.CMD_ARM):
             self.cmds_unarmed += 1
-        self.wd.command(r[P.CMD_CORR], r[P.CMD_CORR + 1], r[P.CMD_CORR + 2], r[P.CMD_CORR + 3],
-                        flags, int(r[P.CMD_WD_US]), board_now)
+        self.wd.command_rec(r, board_now)
         if seq == (self.n & _M32):
             if not (flags & (P.CMD_ARM | P.CMD_DISARM)) and not self.answered:
                 self.answered = True
@@ -430,6 +432,8 @@ class Bench:
             "watchdog": {"armed": wd.armed, "tripped": wd.tripped, "trips": wd.trips,
                          "timeout_ms": round(wd.timeout_s * 1e3, 3),
                          "trip_delay_ms": [round(d * 1e3, 3) for d in b.trip_delays if d == d]},
+            "lookahead": {"used": wd.lookahead_used, "exhausted": wd.lookahead_exhausted,
+                          "late_periods": wd.late_periods},
             "command_latency": b.latency_percentiles(),
             "injected": dict(b.injector.counts) if b.injector else {},
         }
