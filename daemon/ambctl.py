@@ -270,6 +270,24 @@ def render_status(st: dict) -> str:
                      f"{_fmt(a.get('fault')):<15}{_fmt(a.get('runout_um'), '.2f'):>10}"
                      f"{_fmt(a.get('attenuation_db'), '.1f'):>10}{_fmt(a.get('correction_v'), '.3f'):>9}"
                      f"{_fmt(a.get('weight_norm'), '.3g'):>9}")
+    ar = (st.get("safety") or {}).get("auto_reset")
+    if isinstance(ar, dict) and isinstance(ar.get("axes"), dict):
+        faults = ", ".join(ar.get("faults") or []) or "none"
+        parts = []
+        for name in AXES:
+            x = ar["axes"].get(name)
+            if not isinstance(x, dict):
+                continue
+            txt = f"{name} {_fmt(x.get('auto_resets'))}"
+            if x.get("exhausted"):
+                txt += " EXHAUSTED (ambctl reset)"
+            elif x.get("pending"):
+                txt += f" pending {x['pending']}"
+            parts.append(txt)
+        lines.append("")
+        lines.append(f"auto reset of {faults} after {_fmt(ar.get('after_s'), 'g')} s, at most "
+                     f"{_fmt(ar.get('max_resets'))} per {_fmt(ar.get('window_s'), 'g')} s: "
+                     + ", ".join(parts))
     return "\n".join(lines)
 
 

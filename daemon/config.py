@@ -167,6 +167,34 @@ class AxesConfig:
         return [(a, self[a]) for a in AXES]
 
 
+#: latched per-axis faults (lms_core.bank FAULT_NAMES) the supervisor may reset by itself
+LATCHED_FAULTS = ("nonfinite_input", "nonfinite_state", "error_growth", "weight_limit",
+                  "saturation_timeout", "displacement_limit", "sensor_stuck")
+LatchedFault = Literal["nonfinite_input", "nonfinite_state", "error_growth", "weight_limit",
+                       "saturation_timeout", "displacement_limit", "sensor_stuck"]
+
+
+@dataclass(frozen=True)
+class AutoResetConfig:
+    """Bounded automatic recovery (`daemon/supervisor.py`, docs/safety.md): when an axis latches
+    one of `faults`, the supervisor waits `after_s` (the correction has faded to zero), then
+    resets that axis as `ambctl reset AXIS` does (weights zeroed, fault cleared, it
+    re-converges); at most `max_resets` per axis within a sliding `window_s`, after which the
+    fault stays latched (`auto_reset_exhausted` in the log and in `status.safety`)."""
+    faults: tuple[LatchedFault, ...] = opt(
+        ("displacement_limit", "error_growth"), "Latched faults reset automatically ([] = none: "
+        "every latched fault waits for `ambctl reset`).  Default: the two a single late or "
+        "missed command on the real-time link can latch (the rotor kick, docs/safety.md).")
+    after_s: float = opt(1.0, "Wait this long after the fault latched before the reset (loop "
+                         "time, ticks/fs); at least every axis's `fade_s`, so the correction "
+                         "has faded to zero.", lo=0.0, hi=3600.0)
+    max_resets: int = opt(3, "At most this many automatic resets per axis within `window_s` "
+                          "(0 = off); past that the fault stays latched until `ambctl reset`.",
+                          lo=0, hi=1000)
+    window_s: float = opt(600.0, "Sliding window of `max_resets`, s (loop time, ticks/fs).",
+                          lo=0.0, lo_open=True, hi=7 * 86400.0)
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """Fault thresholds (issue 6).  Output clamp and slew limit are always on (per axis)."""
@@ -194,9 +222,14 @@ class SafetyConfig:
                                       "its value at enable by more than this (converted to volts "
                                       "by eq. 7; 145 µm, the backup bearing is at 200 µm).",
                                       lo=0.0, lo_open=True, hi=0.4e-3)
-    saturation_fault_s: float = opt(0.0, "An axis held at its clamp this long faults "
-                                    "(`saturation_timeout`); 0 = never (it stays `saturated`).",
+    saturation_fault_s: float = opt(10.0, "An axis held at its clamp this long faults "
+                                    "(`saturation_timeout`, latched: correction faded out); 0 = "
+                                    "never (it stays `saturated`).  10 s: long enough for a run-up "
+                                    "through a speed where the actuator runs out, short enough "
+                                    "that a stuck canceller does not sit at `clamp_v` for minutes.",
                                     lo=0.0, hi=3600.0)
+    auto_reset: AutoResetConfig = opt(factory=AutoResetConfig, doc="Bounded automatic recovery "
+                                      "from latched axis faults.")
     shutdown_timeout_s: float = opt(3.0, "SIGTERM: fade, stop the loop and close the driver "
                                     "within this time, then exit regardless.", lo=0.1, hi=60.0)
 
@@ -232,8 +265,10 @@ class LmsConfig:
     secondary_path_file: str | None = opt(
         None, "The identified secondary-path table (JSON, `docs/lms.md`): `identify` writes it "
         "here and the bank loads it at start-up when it exists (otherwise the shipped "
-        "`lms_core/secondary_path.json`); null = `secondary_path.json` in "
-        "`telemetry.record_dir`.")
+        "`lms_core/secondary_path.json`); null = `secondary_path.json` in the daemon's "
+        "persistent state directory: `$STATE_DIRECTORY` under systemd (`StateDirectory=ambd` → "
+        "`/var/lib/ambd`), else `$XDG_STATE_HOME/ambd`, else `~/.local/state/ambd` (never a "
+        "record directory in `/tmp`, which `PrivateTmp=` hides and reboots clear).")
     identify_points: int = opt(48, "Probe frequencies (log-spaced from `identify_fmin_hz` to "
                                "0.49·fs); each of the 4 axes is probed at each in turn.",
                                lo=2, hi=512)
@@ -292,10 +327,11 @@ class Config:
                     "exclusive": d.serial.exclusive}
         return dict(d.can.bus)
 
-    def secondary_path_file(self) -> str:
-        """Where ``identify`` stores the secondary-path table (and the bank loads it from)."""
+    def secondary_path_file(self, environ: Mapping[str, str] | None = None) -> str:
+        """Where ``identify`` stores the secondary-path table (and the bank loads it from):
+        ``lms.secondary_path_file``, else ``secondary_path.json`` in :func:`default_state_dir`."""
         p = self.lms.secondary_path_file
-        return p if p else os.path.join(self.telemetry.record_dir, "secondary_path.json")
+        return p if p else os.path.join(default_state_dir(environ), "secondary_path.json")
 
     def to_dict(self) -> dict:
         """Plain nested dict in the file's own shape (axes keyed 1x..2y)."""
@@ -438,7 +474,10 @@ def _type_text(tp) -> str:
         args = [a for a in get_args(tp) if a is not type(None)]
         return _type_text(args[0]) + " or null"
     if origin is tuple:
-        return "a list of " + {int: "integers", float: "numbers", str: "strings"}[get_args(tp)[0]]
+        inner = get_args(tp)[0]
+        if get_origin(inner) is Literal:
+            return "a list, each " + _type_text(inner)
+        return "a list of " + {int: "integers", float: "numbers", str: "strings"}[inner]
     return {float: "a finite number", int: "an integer", bool: "true or false",
             str: "a string", dict: "a mapping"}.get(tp, getattr(tp, "__name__", str(tp)))
 
@@ -599,6 +638,11 @@ def _cross_checks(cfg: Config, errs: _Errors):
             if cfg.axes[a].taps != t0:
                 errs.add(f"axes.{a}.taps", cfg.axes[a].taps,
                          f"the same taps on every axis (one FIR length for the bank; 1x has {t0})")
+    fade = max(cfg.axes[a].fade_s for a in AXES)
+    if cfg.safety.auto_reset.after_s < fade:
+        errs.add("safety.auto_reset.after_s", cfg.safety.auto_reset.after_s,
+                 f">= the longest axes.*.fade_s ({fade:g} s): the correction must have faded "
+                 "out before an automatic reset")
     if cfg.safety.rpm_min >= cfg.safety.rpm_max:
         errs.add("safety.rpm_min", cfg.safety.rpm_min,
                  f"< safety.rpm_max ({cfg.safety.rpm_max:g})")
@@ -759,6 +803,21 @@ def default_socket_path(environ: Mapping[str, str] | None = None) -> str:
     if xdg:
         return os.path.join(xdg, "ambd", "control.sock")
     return f"/tmp/ambd-{os.getuid()}/control.sock"
+
+
+def default_state_dir(environ: Mapping[str, str] | None = None) -> str:
+    """The daemon's persistent state directory: ``$STATE_DIRECTORY`` (systemd
+    ``StateDirectory=ambd`` → ``/var/lib/ambd``; the first entry when it lists several), else
+    ``$XDG_STATE_HOME/ambd``, else ``~/.local/state/ambd``."""
+    env = os.environ if environ is None else environ
+    sd = env.get("STATE_DIRECTORY")
+    if sd:
+        return sd.split(":")[0]
+    xdg = env.get("XDG_STATE_HOME")
+    if xdg:
+        return os.path.join(xdg, "ambd")
+    home = env.get("HOME") or os.path.expanduser("~")
+    return os.path.join(home, ".local", "state", "ambd")
 
 
 # ------------------------------------------------------------------------------------------

@@ -201,6 +201,16 @@ class Supervisor:
         self._axes = {a: cfg.axes[a] for a in AXES}
         self._enabled = {a: cfg.axes[a].enabled for a in AXES}
         self._reset_counts = np.zeros(N_AXES)
+        # automatic recovery (safety.auto_reset): per axis, the tick and name of the fault now
+        # in the records, the ticks of the automatic resets (sliding window), the tick of the
+        # last one, whether the budget ran out for the latch now held
+        self._fault_tick = {a: 0 for a in AXES}
+        self._fault_code = {a: 0 for a in AXES}
+        self._ar_ticks: dict[str, list[int]] = {a: [] for a in AXES}
+        self._ar_total = {a: 0 for a in AXES}
+        self._ar_reset_tick = {a: -1 for a in AXES}
+        self._ar_exhausted: dict[str, int | None] = {a: None for a in AXES}   # its latch tick
+        self._ar_last: dict[str, dict | None] = {a: None for a in AXES}
         self._baseline_v = {a: math.nan for a in AXES}
         self._before: dict[str, np.ndarray] = {}
         self._proc = None
@@ -605,7 +615,90 @@ class Supervisor:
                 "read_timeouts": st.get(shm.S_TIMEOUT_TICKS), "link_holds": st.get(shm.S_LINK_HOLDS),
                 "seq_gaps": st.get(shm.S_SEQ_GAPS), "frames_bad": st.get(shm.S_FRAMES_BAD),
                 "faults_raised": dict(getattr(self, "faults_raised", {a: 0 for a in AXES})),
-                "faults_cleared": dict(getattr(self, "faults_cleared", {a: 0 for a in AXES}))}
+                "faults_cleared": dict(getattr(self, "faults_cleared", {a: 0 for a in AXES})),
+                "auto_reset": self._auto_reset_status()}
+
+    # ------------------------------------------------------------------ automatic recovery
+    def _auto_reset_status(self) -> dict:
+        """``status.safety.auto_reset``: the policy and, per axis, ``auto_resets`` (since start),
+        ``in_window`` (within the sliding window), ``exhausted`` (the latch now held stays:
+        the budget is spent), ``pending`` (the fault waiting for its automatic reset) and
+        ``last`` (fault, loop time of the last automatic reset)."""
+        ar = self.cfg.safety.auto_reset
+        now = int(self._last[shm.R_TICK]) if self._have_last else 0
+        win = int(round(ar.window_s * self.cfg.fs))
+        names = self._B.FAULT_NAMES
+        axes = {}
+        for a in AXES:
+            code = self._fault_code[a]
+            name = names[code] if 0 < code < len(names) else None
+            exhausted = code != 0 and self._ar_exhausted[a] == self._fault_tick[a]
+            pending = (name if name in ar.faults and self._enabled[a] and not exhausted
+                       and self._fault_tick[a] > self._ar_reset_tick[a] and ar.max_resets > 0
+                       else None)
+            axes[a] = {"auto_resets": self._ar_total[a],
+                       "in_window": sum(1 for t in self._ar_ticks[a] if t > now - win),
+                       "exhausted": exhausted, "pending": pending,
+                       "last": self._ar_last[a]}
+        return {"faults": list(ar.faults), "after_s": ar.after_s, "max_resets": ar.max_resets,
+                "window_s": ar.window_s, "axes": axes}
+
+    def _auto_reset_poll(self) -> None:
+        """Called by the monitor after each drain (never the hard loop).  An axis whose records
+        show a latched fault listed in ``safety.auto_reset.faults`` is reset through
+        :meth:`reset` — the path of ``ambctl reset AXIS`` — once ``after_s`` of loop time has
+        passed since the fault latched (the correction has faded out), unless the operator
+        disabled it, the daemon is in a safe state (``samples_lost``/``link_degraded``: wait
+        until it ends), stalled or stopping, or an identification runs.  At most ``max_resets``
+        per axis in a sliding ``window_s``; past that the fault stays latched and one error line
+        ``auto_reset_exhausted`` says so."""
+        if not self._have_last or self.state != "running":
+            return
+        ar = self.cfg.safety.auto_reset
+        fs = self.cfg.fs
+        now = int(self._last[shm.R_TICK])
+        names = self._B.FAULT_NAMES
+        for a in AXES:
+            code = self._fault_code[a]
+            if code == 0:
+                continue
+            name = names[code] if code < len(names) else None
+            if (name not in ar.faults or ar.max_resets <= 0
+                    or self._ar_exhausted[a] == self._fault_tick[a]
+                    or self._fault_tick[a] <= self._ar_reset_tick[a]):
+                continue        # not ours, off, given up, or records from before our reset
+            if now - self._fault_tick[a] < ar.after_s * fs:
+                continue        # the correction is still fading out
+            if self._daemon_state() != "running" or self._identifying:
+                continue        # safe state / stalled: wait until it ends
+            win = int(round(ar.window_s * fs))
+            with self._lock:
+                if not self._enabled[a] or self._identifying:
+                    continue    # the operator disabled it meanwhile: theirs now
+                ticks = [t for t in self._ar_ticks[a] if t > now - win]
+                self._ar_ticks[a] = ticks
+                if len(ticks) >= ar.max_resets:
+                    self._ar_exhausted[a] = self._fault_tick[a]     # this latch stays
+                    log.error("auto_reset_exhausted", axis=a, fault=name, count=len(ticks),
+                              max_resets=ar.max_resets, window_s=ar.window_s,
+                              action="fault stays latched until `ambctl reset " + a + "`")
+                    continue
+                n = len(ticks) + 1
+                try:
+                    self.reset([a], {"uid": os.getuid(), "gid": os.getgid(), "pid": os.getpid(),
+                                     "via": "auto_reset"})
+                except ControlError as exc:
+                    if self._limiter.ready("auto_reset_failed_" + a):
+                        log.warning("auto_reset_failed", axis=a, fault=name, reason=str(exc))
+                    continue
+                self._ar_reset_tick[a] = now
+                self._ar_ticks[a].append(now)
+                self._ar_total[a] += 1
+                t = round(float(self._last[shm.R_T]), 4)
+                self._ar_last[a] = {"fault": name, "t": t, "tick": now}
+            log.warning("axis_auto_reset", axis=a, fault=name, attempt=n, of=ar.max_resets,
+                        window_s=ar.window_s,
+                        waited_s=round((now - self._fault_tick[a]) / fs, 4), t=t)
 
     def _daemon_state(self) -> str:
         if self.state != "running":
@@ -1067,6 +1160,8 @@ class Supervisor:
             logged = 0
             for j in np.flatnonzero(col != prev):
                 old, new = int(prev[j]), int(col[j])
+                self._fault_tick[a] = int(blk[j, shm.R_TICK])
+                self._fault_code[a] = new
                 if new:
                     self.faults_raised[a] += 1
                 if old:
@@ -1105,6 +1200,7 @@ class Supervisor:
         while not self._monitor_stop.is_set() and self.ring is not None:
             try:
                 self._drain()
+                self._auto_reset_poll()
                 now_ns = time.monotonic_ns()
                 alive_ns = st.get(shm.S_ALIVE_NS)
                 proc_alive = self._proc.is_alive()

@@ -43,7 +43,12 @@ safety:
   error_growth_limit: 3.0
   displacement_limit_m: 0.000145
   weight_limit: 10000.0
-  saturation_fault_s: 0.0
+  saturation_fault_s: 10.0            # s at the clamp before `saturation_timeout`; 0 = never
+  auto_reset:                         # bounded automatic recovery (docs/safety.md)
+    faults: [displacement_limit, error_growth]
+    after_s: 1.0                      # wait: the correction has faded out
+    max_resets: 3                     # per axis within window_s, then it stays latched
+    window_s: 600.0
 control:
   socket: null                # per-user default path, printed at start
   mode: 0o660

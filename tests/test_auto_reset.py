@@ -1,0 +1,215 @@
+"""Bounded automatic recovery from latched axis faults (``safety.auto_reset``), the finite
+``saturation_fault_s`` default, the status attenuation baseline, and the state-directory
+default of the identified secondary path — through the real supervisor and its spawn'd hard loop
+on the embedded simulated rig (lockstep: deterministic, as fast as the loop runs).
+
+The displacement fault is a real one: a driver that, at scheduled ticks, writes 0 V instead of
+the loop's command for a few periods — the board output dropping out, as a watchdog trip or a
+starved link does — kicks the balanced rotor past the 145 µm guard (docs/safety.md).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from daemon.config import build_config, default_state_dir
+from daemon.errors import ConfigError
+
+AXES = ("1x", "1y", "2x", "2y")
+
+
+# ------------------------------------------------------------------------------------------
+# a driver that drops the board output for a few ticks on a schedule (built in the loop process)
+# ------------------------------------------------------------------------------------------
+
+def kick_driver(**kw):
+    """The sim driver whose written command is replaced by 0 V on all four axes for
+    ``KICK_TICKS`` writes starting at each write index in ``KICK_AT`` (comma list)."""
+    import numpy as np
+
+    from drivers.sim import SimDriver
+
+    class Kick(SimDriver):
+        def __init__(self, **k):
+            super().__init__(**k)
+            self.n_writes = 0
+            self.kick_at = [int(x) for x in os.environ["KICK_AT"].split(",") if x]
+            self.kick_ticks = int(os.environ["KICK_TICKS"])
+            self.silent_at = int(os.environ.get("SILENT_AT", "-1"))     # after this write ...
+            self.silent_reads = int(os.environ.get("SILENT_READS", "0"))  # ... this many reads
+            self.n_silent = 0
+            self.zero = np.zeros(4)
+
+        def read(self, sample, timeout_s, latest=False):
+            if 0 <= self.silent_at <= self.n_writes and self.n_silent < self.silent_reads:
+                self.n_silent += 1          # the board fell silent: a read timeout each time
+                time.sleep(timeout_s)
+                return False
+            return super().read(sample, timeout_s, latest)
+
+        def write(self, cmd):
+            n = self.n_writes
+            self.n_writes += 1
+            if any(k <= n < k + self.kick_ticks for k in self.kick_at):
+                return super().write(self.zero)
+            return super().write(cmd)
+
+    return Kick(**kw)
+
+
+class _Log:
+    """Stands in for the supervisor's structlog logger: keeps (level, event, fields)."""
+
+    def __init__(self):
+        self.lines = []
+
+    def _add(self, level, event, **kw):
+        self.lines.append((level, event, kw))
+
+    def info(self, event, **kw):
+        self._add("info", event, **kw)
+
+    def warning(self, event, **kw):
+        self._add("warning", event, **kw)
+
+    def error(self, event, **kw):
+        self._add("error", event, **kw)
+
+    def debug(self, event, **kw):
+        self._add("debug", event, **kw)
+
+    def events(self, name, axis=None):
+        return [kw | {"level": lv} for lv, ev, kw in self.lines
+                if ev == name and (axis is None or kw.get("axis") == axis)]
+
+
+def _supervisor(monkeypatch, safety=None, axes=None, **env):
+    from daemon import supervisor as S
+    for k, v in env.items():
+        monkeypatch.setenv(k, str(v))
+    rec = _Log()
+    monkeypatch.setattr(S, "log", rec)
+    cfg = build_config({"loop": {"mlockall": False, "priority": 0},
+                        "driver": {"sim": {"mode": "lockstep"}},
+                        "safety": safety or {},
+                        "axes": axes or {"default": {"enabled": True}}})
+    sup = S.Supervisor(cfg, serve_control=False, driver_factory="test_auto_reset:kick_driver")
+    return sup, rec
+
+
+def _run_until(sup, t_end, wall_s=90.0, every=None):
+    """Poll status until the plant time passes t_end; returns the (t, status) samples."""
+    out = []
+    end = time.monotonic() + wall_s
+    while time.monotonic() < end:
+        st = sup.status()
+        if st["t"] is not None:
+            out.append((st["t"], st, time.monotonic()))
+            if every:
+                every(st)
+            if st["t"] >= t_end:
+                return out
+        time.sleep(0.003)
+    pytest.fail(f"the plant did not reach t = {t_end} s within {wall_s} s (at {out[-1][0] if out else None})")
+
+
+@pytest.mark.slow
+def test_displacement_fault_is_reset_automatically_then_the_budget_runs_out(monkeypatch):
+    """Three 3 ms output drop-outs 6 s apart kick the balanced rotor past the displacement guard
+    (a real latch, on bearing 1).  With max_resets 2: the first two latches are reset by the
+    supervisor 1 s (loop time) later and the axis re-converges; the third stays latched with
+    an `auto_reset_exhausted` error line."""
+    sup, log = _supervisor(monkeypatch, {"auto_reset": {"max_resets": 2, "after_s": 1.0,
+                                                        "window_s": 600.0}},
+                           KICK_AT="8000,20000,32000", KICK_TICKS=6)
+    try:
+        sup.start()
+        trace = _run_until(sup, 19.5)
+        final = sup.status()
+    finally:
+        sup.request_stop()
+        sup.shutdown()
+        sup.close()
+    faults = log.events("axis_fault", "1x")
+    print("1x faults:", [(f["fault"], f["t"]) for f in faults])
+    latches = [f for f in faults if f["fault"] == "displacement_limit"]
+    assert len(latches) == 3, faults                 # one per kick: the kick is real
+    assert [round(f["t"]) for f in latches] == [4, 10, 16]
+    resets = log.events("axis_auto_reset", "1x")
+    print("1x auto resets:", resets)
+    assert [r["attempt"] for r in resets] == [1, 2] and all(r["of"] == 2 for r in resets)
+    assert all(r["level"] == "warning" and r["fault"] == "displacement_limit" for r in resets)
+    for latch, r in zip(latches, resets):
+        # after_s of loop time after the latch (the correction faded out), not before
+        assert 1.0 <= r["t"] - latch["t"] < 1.2, (latch, r)
+    # the same path as `ambctl reset 1x`: the supervisor's reset, logged as such
+    assert sum(1 for lv, ev, kw in log.lines if ev == "reset" and kw["axes"] == ["1x"]) == 2
+    # while latched and waiting, the correction is zero (faded), and the status says pending
+    waiting = [st for t, st, _ in trace if latches[0]["t"] + 0.2 < t < resets[0]["t"] - 0.01]
+    assert waiting and all(st["axes"]["1x"]["correction_v"] == 0.0 for st in waiting)
+    assert all(st["safety"]["auto_reset"]["axes"]["1x"]["pending"] == "displacement_limit"
+               for st in waiting)
+    # re-converged between the kicks: locked again with the runout back down
+    for r, nxt in zip(resets, latches[1:]):
+        between = [st["axes"]["1x"] for t, st, _ in trace if r["t"] + 0.1 < t < nxt["t"] - 0.01]
+        locked = [ax for ax in between if ax["state"] == "locked"]
+        assert locked, [ax["state"] for ax in between][-5:]
+        print("1x runout when re-locked (um):", locked[-1]["runout_um"])
+        assert locked[-1]["runout_um"] < 5.0          # 75 um uncorrected at bearing 1
+        assert locked[-1]["fault"] is None
+    # the third latch stays: exhausted, logged once, counted, visible in status
+    ex = log.events("auto_reset_exhausted", "1x")
+    assert len(ex) == 1 and ex[0]["level"] == "error", ex
+    assert ex[0]["fault"] == "displacement_limit" and ex[0]["count"] == 2
+    assert ex[0]["window_s"] == 600.0
+    a = final["safety"]["auto_reset"]["axes"]["1x"]
+    print("status.safety.auto_reset:", final["safety"]["auto_reset"])
+    assert a["auto_resets"] == 2 and a["in_window"] == 2 and a["exhausted"] is True
+    assert a["pending"] is None and a["last"]["fault"] == "displacement_limit"
+    assert final["axes"]["1x"]["fault"] == "displacement_limit"
+    assert final["axes"]["1x"]["state"] == "faulted" and final["axes"]["1x"]["correction_v"] == 0.0
+    assert final["t"] > latches[2]["t"] + 3.0      # well past after_s: it really stayed
+
+
+@pytest.mark.slow
+def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
+    """One kick; the operator disables 1x while its fault waits; the board then falls silent
+    (samples_lost) for 0.5 s of wall time.  1x is never reset automatically; the other
+    latched axes are, but only after the samples are back."""
+    sup, log = _supervisor(monkeypatch, {"auto_reset": {"after_s": 2.0}},
+                           KICK_AT="8000", KICK_TICKS=6, SILENT_AT=8300, SILENT_READS=50)
+    seen = {"disabled": False, "safe_wall": []}
+
+    def watch(st):
+        if st["axes"]["1x"]["fault"] == "displacement_limit" and not seen["disabled"]:
+            sup.disable(["1x"], {"uid": 0, "pid": os.getpid()})
+            seen["disabled"] = True
+        if st["state"] == "safe":
+            seen["safe_wall"].append(time.monotonic())
+
+    try:
+        sup.start()
+        trace = _run_until(sup, 10.0, every=watch)
+        final = sup.status()
+    finally:
+        sup.request_stop()
+        sup.shutdown()
+        sup.close()
+    assert seen["disabled"]
+    assert log.events("axis_auto_reset", "1x") == []
+    assert final["safety"]["auto_reset"]["axes"]["1x"]["auto_resets"] == 0
+    assert final["axes"]["1x"]["enabled"] is False
+    others = [a for a in AXES[1:] if log.events("axis_fault", a)]
+    assert others, "the kick latched no other axis"
+    assert seen["safe_wall"], "the silence never showed as a safe state"
+    safe_end = max(seen["safe_wall"])
+    for a in others:
+        r = log.events("axis_auto_reset", a)
+        assert len(r) == 1, (a, r)
+        # reset when its record time says so, and only once the samples were back
+        walls = [w for t, st, w in trace if st["safety"]["auto_reset"]["axes"][a]["auto_resets"]]
+        assert walls and min(walls) > safe_end, a
+        assert final["safety"]["auto_reset"]["axes"][a]["auto_resets"] == 1
