@@ -57,7 +57,7 @@ telemetry:
   ring_records: 8192
   decimation: 1
   subscribe_max_hz: 100.0
-  record_dir: /tmp
+  record_dir: /var/lib/ambd     # systemd StateDirectory=ambd (PrivateTmp= would hide /tmp)
 sensor:                       # paper eq. 7
   lin_v_per_m: 5000.0
   cubic_v_per_m3: 24.0e+9

@@ -315,7 +315,9 @@ def test_live_daemon_mu_and_twenty_clients(tmp_path):
     20 clients at once (one sending garbage, one subscribing and never reading) get correct,
     timely replies and leave the loop's deadline misses where they were."""
     sock = str(tmp_path / "c.sock")
-    env = dict(os.environ, NUMBA_CACHE_DIR=os.path.join(ROOT, ".numba-cache"))
+    # the example records to the service's state directory; here, to the test's own
+    env = dict(os.environ, NUMBA_CACHE_DIR=os.path.join(ROOT, ".numba-cache"),
+               AMBD_RECORD_DIR=str(tmp_path))
     env.pop("NOTIFY_SOCKET", None)
     proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "--config",
                              os.path.join(ROOT, "systemd", "ambd-sim.yaml"), "--socket", sock,

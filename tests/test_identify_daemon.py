@@ -1,6 +1,7 @@
 """``ambctl identify`` end to end on ``ambd --sim --lockstep`` (the embedded rig): the probe runs
 in the hard loop, the fit in the supervisor, the table is stored where ``lms.secondary_path_file``
-says, loaded by the bank, and the balancer still converges afterwards; refusals are clear.
+says (default: `$STATE_DIRECTORY`, set here as systemd does), loaded by the bank, and the
+balancer still converges afterwards; refusals are clear.
 
 The daemon's grid is small (12 points from 40 Hz: an 11 s probe schedule, a second or two in
 lockstep); the reference is lms_core's own offline identification of the same plant at the same
@@ -43,7 +44,9 @@ def _start(tmp: Path, *extra: str, **lms):
     log = open(tmp / "ambd.log", "w")
     proc = subprocess.Popen(AMBD + ["--sim", "--lockstep", "--config", str(_config(tmp, **lms)),
                                     "--socket", sock, "--log-format", "json", *extra],
-                            stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT))
+                            stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT),
+                            # as systemd's StateDirectory= does: the table's default home
+                            env=dict(os.environ, STATE_DIRECTORY=str(tmp)))
     end = time.monotonic() + READY_TIMEOUT
     while not os.path.exists(sock):
         if proc.poll() is not None:
