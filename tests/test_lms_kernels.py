@@ -43,10 +43,14 @@ def test_paper_lms_equals_eq_11_12(taps, n, mu, leak, normalise, clamp, seed):
     p = rng.normal(size=n)
     y0, e0, wh0, w0 = numpy_paper_lms(x, p, taps, mu, leak, normalise, 1e-6, clamp)
     res = PaperLMS(taps, mu, leak=leak, normalise=normalise, clamp=clamp or None).run(x, p)
-    np.testing.assert_allclose(res.y, y0, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(res.e, e0, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(res.w, wh0, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(res.w_final, w0, rtol=1e-12, atol=1e-12)
+    # the kernels' dot products may be reassociated (fastmath "reassoc"), numpy's are summed in
+    # another order; over 120 adaptive steps that leaves a few ulp-level 1e-12 differences
+    # (hypothesis found 2.0e-12 on 0.59), any algorithmic difference is O(1)
+    tol = dict(rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(res.y, y0, **tol)
+    np.testing.assert_allclose(res.e, e0, **tol)
+    np.testing.assert_allclose(res.w, wh0, **tol)
+    np.testing.assert_allclose(res.w_final, w0, **tol)
 
 
 @settings(max_examples=60, deadline=None)
