@@ -127,6 +127,11 @@ PATH_FIR = 1
 
 MAX_HARMONICS = 8
 
+#: look-ahead depth: each tick the bank predicts its output for the next AHEAD periods
+#: (``Bank.ahead``); the daemon sends them with the command so that the board has the right
+#: correction for a period whose command is late (docs/protocol.md, "Look-ahead")
+AHEAD = 4                 # the prediction code (_ahead) is unrolled for exactly four rows
+
 DEFAULT_SETTINGS = np.array([
     0.0,        # enable
     ALGO_SYNC,  # algorithm
@@ -258,9 +263,14 @@ RH_N = 64             # raw reference history for the filtered-x path filter
 G_TAPS = TACH_LEN + 0
 G_TICKS = TACH_LEN + 1
 G_PATHVER = TACH_LEN + 2       # incremented by load_path (invalidates the gain caches)
+G_HOLD = TACH_LEN + 3          # 1 while the daemon holds the link (fade out, weights frozen)
+G_LOOKAHEAD = TACH_LEN + 4     # 1: compute Bank.ahead every tick (the default); 0: rows stay NaN
 G_COS = TACH_LEN + 8          # cos(kθ), k = 1..MAX_HARMONICS, this tick
 G_SIN = G_COS + MAX_HARMONICS  # sin(kθ)
-G_LEN = G_SIN + MAX_HARMONICS
+G_RCOS = G_SIN + MAX_HARMONICS     # cos(k·ω·dt): the rotation of harmonic k over one period
+G_RSIN = G_RCOS + MAX_HARMONICS    # sin(k·ω·dt)
+G_AHEAD = G_RSIN + MAX_HARMONICS   # predicted outputs, row j = period n+1+j, column = axis (4)
+G_LEN = G_AHEAD + AHEAD * N_AXES
 
 # --- one flat memory block: header, settings, per-axis state, g, path (fixed capacity) ------------
 MAX_PATH_FREQS = 512
@@ -436,6 +446,128 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
 
 
 @njit(cache=True)
+def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_step, o, omega, dt):
+    """Predict this axis's output for the next AHEAD (= 4) periods into
+    ``m[G + G_AHEAD + j*4 + a]``, j = 0..3 (RT-safe; unrolled for the four rows).
+
+    The weights just updated are the ones the next ticks start from; the reference is carried
+    forward on the tach's rotor angle (``θ + j·ω·dt``): sin/cos of kθ rotated by the per-period
+    rotation (sync and sine references), the pulse train from where the angle wraps (pulse
+    references).  The fade continues as it is going (``on``), then clamp and slew as in the
+    output stage.  Exact for a constant speed and unchanged weights — what the board needs for a
+    period whose command is late (docs/protocol.md, "Look-ahead").
+    """
+    base = G + G_AHEAD + a
+    if gain <= 0.0 and not on:
+        m[base] = 0.0
+        m[base + N_AXES] = 0.0
+        m[base + 2 * N_AXES] = 0.0
+        m[base + 3 * N_AXES] = 0.0
+        return
+    y0 = 0.0
+    y1 = 0.0
+    y2 = 0.0
+    y3 = 0.0
+    if algo == ALGO_SYNC:
+        so = A + _W0 + 5 * taps + 2 * RH_N
+        for k in range(1, MAX_HARMONICS + 1):
+            if not ((hmask >> (k - 1)) & 1):
+                continue
+            c = m[G + G_COS + k - 1]
+            sn = m[G + G_SIN + k - 1]
+            rc = m[G + G_RCOS + k - 1]
+            rs = m[G + G_RSIN + k - 1]
+            wr = m[so + 2 * (k - 1)]
+            wi = m[so + 2 * (k - 1) + 1]
+            c, sn = c * rc - sn * rs, sn * rc + c * rs
+            y0 += wr * c - wi * sn
+            c, sn = c * rc - sn * rs, sn * rc + c * rs
+            y1 += wr * c - wi * sn
+            c, sn = c * rc - sn * rs, sn * rc + c * rs
+            y2 += wr * c - wi * sn
+            c, sn = c * rc - sn * rs, sn * rc + c * rs
+            y3 += wr * c - wi * sn
+    else:
+        # the predicted reference x(n+1) .. x(n+4)
+        x0 = 0.0
+        x1 = 0.0
+        x2 = 0.0
+        x3 = 0.0
+        ref = int(m[S + SET_REFERENCE])
+        if ref == REF_PULSE or ref == REF_PULSE_ZERO_MEAN:
+            two_pi = 2.0 * math.pi
+            wd = omega * dt
+            off = 0.0
+            if ref == REF_PULSE_ZERO_MEAN:
+                spr = two_pi / wd if wd > 0.0 else 0.0
+                off = 1.0 / spr if spr > 1.0 else 0.0
+            r0 = math.floor(m[G + TS_ANGLE] / two_pi)
+            r1 = math.floor((m[G + TS_ANGLE] + wd) / two_pi)
+            r2 = math.floor((m[G + TS_ANGLE] + 2.0 * wd) / two_pi)
+            r3 = math.floor((m[G + TS_ANGLE] + 3.0 * wd) / two_pi)
+            r4 = math.floor((m[G + TS_ANGLE] + 4.0 * wd) / two_pi)
+            x0 = (1.0 if r1 > r0 else 0.0) - off
+            x1 = (1.0 if r2 > r1 else 0.0) - off
+            x2 = (1.0 if r3 > r2 else 0.0) - off
+            x3 = (1.0 if r4 > r3 else 0.0) - off
+        else:
+            for k in range(1, MAX_HARMONICS + 1):
+                if not ((hmask >> (k - 1)) & 1):
+                    continue
+                c = m[G + G_COS + k - 1]
+                sn = m[G + G_SIN + k - 1]
+                rc = m[G + G_RCOS + k - 1]
+                rs = m[G + G_RSIN + k - 1]
+                c, sn = c * rc - sn * rs, sn * rc + c * rs
+                x0 += sn
+                c, sn = c * rc - sn * rs, sn * rc + c * rs
+                x1 += sn
+                c, sn = c * rc - sn * rs, sn * rc + c * rs
+                x2 += sn
+                c, sn = c * rc - sn * rs, sn * rc + c * rs
+                x3 += sn
+        # y(n+1+j) = Σ_i w_i x(n+1+j-i): the history x(n-r) = m[xb + r] carries w_{r+1+j}
+        wo = A + _W0
+        xb = wo + taps + int(m[A + _POS])
+        stop = taps - 4 if taps > 4 else 0
+        for r in range(stop):
+            x = m[xb + r]
+            y0 += m[wo + r + 1] * x
+            y1 += m[wo + r + 2] * x
+            y2 += m[wo + r + 3] * x
+            y3 += m[wo + r + 4] * x
+        for r in range(stop, taps - 1):
+            x = m[xb + r]
+            y0 += m[wo + r + 1] * x
+            if r + 2 < taps:
+                y1 += m[wo + r + 2] * x
+            if r + 3 < taps:
+                y2 += m[wo + r + 3] * x
+            if r + 4 < taps:
+                y3 += m[wo + r + 4] * x
+        w0 = m[wo]
+        w1 = m[wo + 1] if taps > 1 else 0.0
+        w2 = m[wo + 2] if taps > 2 else 0.0
+        w3 = m[wo + 3] if taps > 3 else 0.0
+        y0 += w0 * x0
+        y1 += w0 * x1 + w1 * x0
+        y2 += w0 * x2 + w1 * x1 + w2 * x0
+        y3 += w0 * x3 + w1 * x2 + w2 * x1 + w3 * x0
+    g = K.fade_gain(gain, on, fade_step)
+    p = K.output_stage(y0, o, g, clamp_v, slew_step) if math.isfinite(y0) else math.nan
+    m[base] = p
+    g = K.fade_gain(g, on, fade_step)
+    p = K.output_stage(y1, p, g, clamp_v, slew_step) if math.isfinite(y1) else math.nan
+    m[base + N_AXES] = p
+    g = K.fade_gain(g, on, fade_step)
+    p = K.output_stage(y2, p, g, clamp_v, slew_step) if math.isfinite(y2) else math.nan
+    m[base + 2 * N_AXES] = p
+    g = K.fade_gain(g, on, fade_step)
+    p = K.output_stage(y3, p, g, clamp_v, slew_step) if math.isfinite(y3) else math.nan
+    m[base + 3 * N_AXES] = p
+
+
+@njit(cache=True)
 def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     """Second pass for one axis: reference, output, update, guard, output stage; returns volts.
 
@@ -497,7 +629,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     m[A + ST_PATH_RE] = g_re
     m[A + ST_PATH_IM] = g_im
 
-    running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok
+    running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok and m[G + G_HOLD] == 0.0
     gain = K.fade_gain(m[A + ST_FADE], running, fade_step)
     m[A + ST_FADE] = gain
     adapting = running and gain >= 1.0 and math.isfinite(e)
@@ -671,6 +803,9 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     o = K.output_stage(y, m[A + _OUT], gain, clamp_v, slew_step)
     m[A + _OUT] = o
     m[A + ST_CORRECTION_V] = o
+    if m[G + G_LOOKAHEAD] != 0.0:
+        _ahead(m, a, S, A, G, algo, hmask, taps, running and m[A + _LATCH] == 0.0, gain, fade_step,
+               clamp_v, slew_step, o, omega, dt)
 
     # ---- state ------------------------------------------------------------------------------
     latch = m[A + _LATCH]
@@ -728,12 +863,19 @@ def _bank_tick(m, sample, out):
     tach_ok = tstate == TACH_LOCKED
     c1 = math.cos(theta)
     s1 = math.sin(theta)
+    r1 = math.cos(omega * dt)
+    q1 = math.sin(omega * dt)
     ck = c1
     sk = s1
+    rk = r1
+    qk = q1
     for k in range(MAX_HARMONICS):
         m[G + G_COS + k] = ck
         m[G + G_SIN + k] = sk
+        m[G + G_RCOS + k] = rk
+        m[G + G_RSIN + k] = qk
         ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+        rk, qk = rk * r1 - qk * q1, qk * r1 + rk * q1
     for a in range(n):
         _axis_pre(m, O_S + a * N_SETTINGS, O_A + a * axl, sample[SENSOR + a], sample[CONTROL + a],
                   c1, s1, tach_ok, dt)
@@ -826,6 +968,12 @@ class Bank:
         self.status = self._ax[:, :N_STATUS]
         #: float64[N_TACH_STATUS] view (read-only by convention)
         self.tach_status = self._g[:N_TACH_STATUS]
+        #: float64[AHEAD, 4] view: row j = the output predicted for the period after this
+        #: tick's by j+1 periods (what ``tick`` would write then with the weights and speed of
+        #: now); NaN for axes the bank does not have.  Refreshed by every ``tick``; the daemon
+        #: sends it with the command (``Driver.write(out, ahead)``).  Read-only by convention.
+        self.ahead = self._g[G_AHEAD:G_AHEAD + AHEAD * N_AXES].reshape(AHEAD, N_AXES)
+        self.set_lookahead(True)
         # bound fast path: one C-level partial call into the jitted tick (3 arguments)
         self.tick = functools.partial(_bank_tick, self._mem)
 
@@ -854,6 +1002,31 @@ class Bank:
         if axis is not None and not (0 <= int(axis) < self.n_axes):
             raise ValueError(f"Bank.reset: axis must be in 0..{self.n_axes - 1} or None, got {axis!r}")
         _bank_reset(self._mem, -1 if axis is None else int(axis))
+
+    def set_lookahead(self, on: bool) -> None:
+        """Not RT (call before the loop starts): compute :attr:`ahead` every tick (``on``, the
+        default) or not (every row NaN = "no prediction": a board then holds the last command
+        over a late period, as protocol v1 did).  Costs a few tenths of a µs per tick (four
+        rows × four axes; ``make bench`` reports the tick with and without it); the in-process
+        ``sim`` driver never has a late command, so the daemon switches it off there."""
+        self._g[G_LOOKAHEAD] = 1.0 if on else 0.0
+        self.ahead[:] = math.nan
+        if on:
+            self.ahead[:, :self.n_axes] = 0.0
+
+    @property
+    def lookahead(self) -> bool:
+        return bool(self._g[G_LOOKAHEAD] != 0.0)
+
+    def set_hold(self, on: bool) -> None:
+        """RT-safe: hold every axis (``on``): adaptation frozen, the correction fading to zero
+        over ``fade_s`` as on a fault, but no fault code; clearing it fades back in with the
+        weights kept.  The daemon holds while the link is degraded."""
+        self._g[G_HOLD] = 1.0 if on else 0.0
+
+    @property
+    def holding(self) -> bool:
+        return bool(self._g[G_HOLD] != 0.0)
 
     def reset_tach(self) -> None:
         """RT-safe: forget the tach tracker's speed and phase."""
@@ -927,6 +1100,8 @@ class Bank:
         self.reset(0)
         self.reset_tach()
         self._ax[:] = 0.0
+        self.set_hold(False)
+        self.set_lookahead(self.lookahead)
         self.apply(saved)
 
 
