@@ -110,6 +110,19 @@ def settings_block(cfg: Config, axes_cfg: dict[str, AxisConfig], enabled: dict[s
     return s
 
 
+def _runs(ok: np.ndarray, carry: int) -> tuple[np.ndarray, int]:
+    """Length of the run of True ending at each row of ``ok`` (a run ``carry`` rows long was
+    going on before the first row); returns (runs, the run at the last row)."""
+    n = len(ok)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), carry
+    idx = np.arange(1, n + 1)
+    last_false = np.maximum.accumulate(np.where(ok, 0, idx))
+    run = idx - last_false
+    run = np.where(last_false == 0, run + carry, run)
+    return run, int(run[-1])
+
+
 class StopRequested(RuntimeError):
     """A stop signal arrived while the daemon was starting."""
 
@@ -155,11 +168,15 @@ class Subscription:
         self._sup._unsubscribe(self)
 
 
+#: _History columns: tick, t, sensor V ×4, angle, correction V ×4, tach state, loop flags
+H_TICK, H_T, H_SENSOR, H_ANGLE, H_CORR, H_TACH, H_FLAGS, H_LEN = 0, 1, 2, 6, 7, 11, 12, 13
+
+
 class _History:
-    """The last few seconds of (tick, t, sensor V ×4, angle) for the runout figures."""
+    """The last few seconds of records (``H_*`` columns) for the runout figures."""
 
     def __init__(self, n: int):
-        self.buf = np.zeros((n, 7))
+        self.buf = np.zeros((n, H_LEN))
         self.n = n
         self.w = 0
 
@@ -211,7 +228,13 @@ class Supervisor:
         self._ar_reset_tick = {a: -1 for a in AXES}
         self._ar_exhausted: dict[str, int | None] = {a: None for a in AXES}   # its latch tick
         self._ar_last: dict[str, dict | None] = {a: None for a in AXES}
+        # attenuation_db's reference: the settled 1× runout with no correction (see
+        # _track_open_loop); NaN until one was measured (or estimated from the path model)
         self._baseline_v = {a: math.nan for a in AXES}
+        self._baseline_src: dict[str, str | None] = {a: None for a in AXES}
+        self._lock_run = 0
+        self._open_run = 0
+        self._path_model = None
         self._before: dict[str, np.ndarray] = {}
         self._proc = None
         self._conn = None
@@ -572,6 +595,10 @@ class Supervisor:
                 now_v = float(rec[shm.R_RUNOUT + i])
                 if now_v > 0:
                     att = round(20 * math.log10(base / now_v), 2)
+            ref = None
+            if base == base and base > 0:
+                ref = {"runout_um": round(self._v_to_um(base), 3),
+                       "source": self._baseline_src[a]}
             axes[a] = {
                 "enabled": bool(self._enabled[a]),
                 "algorithm": ax.algorithm,
@@ -580,6 +607,7 @@ class Supervisor:
                 "fault": B.FAULT_NAMES[fcode] if 0 <= fcode < len(B.FAULT_NAMES) else fcode,
                 "runout_um": None if runout_um is None else round(runout_um, 3),
                 "attenuation_db": att,
+                "attenuation_ref": ref,
                 "correction_v": round(corr, 5),
                 "weight_norm": round(wn, 5),
             }
@@ -776,6 +804,11 @@ class Supervisor:
                 raise ControlError(f"harmonics {list(v)}: {top}× at {rpm:.0f} rpm is "
                                    f"{top * rpm / 60:.0f} Hz, not below fs/2 = {nyq:g} Hz")
         with self._lock:
+            if field == "error":        # the attenuation reference was in the other signal
+                for a in axes:
+                    if self._axes[a].error != v:
+                        self._baseline_v[a] = math.nan
+                        self._baseline_src[a] = None
             new_axes = dict(self._axes)
             for a in axes:
                 ax = new_axes[a]
@@ -813,11 +846,10 @@ class Supervisor:
             if on:
                 # the runout the attenuation is measured against: just before switching on
                 window = self._hist.last(int(RUNOUT_WINDOW_S * self.cfg.fs))
+                # (attenuation_db's reference is not taken here: the record's 1× runout is
+                # only meaningful once its demodulator settled; see _track_open_loop)
                 for a in axes:
                     if not self._enabled[a]:
-                        i = AXES.index(a)
-                        self._baseline_v[a] = float(self._last[shm.R_RUNOUT + i]) \
-                            if self._have_last else math.nan
                         self._before[a] = window
             changed = [a for a in axes if self._enabled[a] != on]
             prev = dict(self._enabled)
@@ -1128,12 +1160,16 @@ class Supervisor:
             self._last = blk[-1].copy()       # one reference swap: readers never see a torn record
             self._have_last = True
             self._log_faults(blk)
-            h = np.empty((n, 7))
-            h[:, 0] = blk[:, shm.R_TICK]
-            h[:, 1] = blk[:, shm.R_T]
-            h[:, 2:6] = blk[:, shm.R_SENSOR:shm.R_SENSOR + 4]
-            h[:, 6] = blk[:, shm.R_ANGLE]
+            h = np.empty((n, H_LEN))
+            h[:, H_TICK] = blk[:, shm.R_TICK]
+            h[:, H_T] = blk[:, shm.R_T]
+            h[:, H_SENSOR:H_SENSOR + 4] = blk[:, shm.R_SENSOR:shm.R_SENSOR + 4]
+            h[:, H_ANGLE] = blk[:, shm.R_ANGLE]
+            h[:, H_CORR:H_CORR + 4] = blk[:, shm.R_CORR:shm.R_CORR + 4]
+            h[:, H_TACH] = blk[:, shm.R_TACH_STATE]
+            h[:, H_FLAGS] = blk[:, shm.R_FLAGS]
             self._hist.add(h)
+            self._track_open_loop(blk)
             with self._rec_lock:
                 if self._recorder is not None and not self._recorder.done:
                     try:
@@ -1144,6 +1180,81 @@ class Supervisor:
             if n < len(self._buf):
                 break
         return total
+
+    def _track_open_loop(self, blk: np.ndarray) -> None:
+        """The reference of ``status.axes.*.attenuation_db``: the axis's 1× runout with the
+        balancer off, once the bank's runout demodulator has settled on it — the record's
+        ``R_RUNOUT`` after 5 time constants of the demodulator (``lms_core.bank.TAU_DEMOD_S``,
+        0.5 s) with the tach locked, the loop out of its safe state and all four corrections
+        exactly 0 (disabled, or faded out by faults; one axis off alone is not enough: the other
+        bearing's correction moves this sensor too).  The latest such value is the reference.
+
+        An axis enabled before one was measured (enabled in the config, or switched on before
+        the tach had locked for 0.5 s: the demodulator still read ~0) gets an estimate instead,
+        once the tach has been locked 0.5 s: the uncorrected runout d = s − Ĝ·u from the last
+        0.5 s of sensor and correction 1× phasors and the secondary-path model the bank runs
+        with (displacement error only); a later measurement replaces it."""
+        from lms_core.tach import TACH_LOCKED
+        need = self._settle_ticks()
+        ok = (blk[:, shm.R_TACH_STATE] == TACH_LOCKED) & \
+            ((blk[:, shm.R_FLAGS].astype(np.int64) & shm.F_SAFE) == 0)
+        _, self._lock_run = _runs(ok, self._lock_run)
+        off = ok & np.all(blk[:, shm.R_CORR:shm.R_CORR + N_AXES] == 0.0, axis=1)
+        run, self._open_run = _runs(off, self._open_run)
+        settled = np.flatnonzero(run >= need)
+        pending = []
+        for i, a in enumerate(AXES):
+            if settled.size:
+                v = float(blk[settled[-1], shm.R_RUNOUT + i])
+                if v > 0.0:
+                    self._baseline_v[a] = v
+                    self._baseline_src[a] = "measured"
+            if self._enabled[a] and self._baseline_src[a] is None and \
+                    self._axes[a].error == "displacement":
+                pending.append(i)
+        if pending and self._lock_run >= need:
+            est = self._model_open_runout_v(need)
+            if est is not None:
+                for i in pending:
+                    if est[i] > 0.0:
+                        self._baseline_v[AXES[i]] = float(est[i])
+                        self._baseline_src[AXES[i]] = "model"
+
+    def _settle_ticks(self) -> int:
+        return int(math.ceil(5.0 * self._B.TAU_DEMOD_S * self.cfg.fs))
+
+    def _model_open_runout_v(self, n: int):
+        """Zero-to-peak 1× sensor runout (V) per axis that the last ``n`` recorded ticks would
+        have shown with no correction: d = s − Ĝ(f)·u on the 1× phasors (``sync_amplitude`` on
+        the rotor angle), Ĝ the bank's secondary-path table (4×4, displacement) at the running
+        speed.  None when it cannot be formed."""
+        from lms_core.measure import sync_amplitude
+        from lms_core.path import SecondaryPath
+        w = self._hist.last(n)
+        rpm = float(self._last[shm.R_RPM]) if self._have_last else 0.0
+        if len(w) < n or not (rpm > 0.0):
+            return None
+        try:
+            if self._path_model is None or self._path_model[0] != self.path_file:
+                sp = SecondaryPath.load(self.path_file) if self.path_file else \
+                    SecondaryPath.default()
+                self._path_model = (self.path_file, sp)
+            g = self._path_model[1].at(rpm / 60.0, 0)
+            s = np.empty(N_AXES, dtype=np.complex128)
+            u = np.empty(N_AXES, dtype=np.complex128)
+            for i in range(N_AXES):
+                amp, ph = sync_amplitude(w[:, H_SENSOR + i], w[:, H_ANGLE], 1)
+                s[i] = amp * np.exp(1j * ph)
+                if np.any(w[:, H_CORR + i] != 0.0):
+                    amp, ph = sync_amplitude(w[:, H_CORR + i], w[:, H_ANGLE], 1)
+                    u[i] = amp * np.exp(1j * ph)
+                else:
+                    u[i] = 0.0
+        except Exception as exc:  # noqa: BLE001 - a figure in status must not stop the monitor
+            if self._limiter.ready("baseline_model"):
+                log.warning("attenuation_baseline_unavailable", reason=f"{type(exc).__name__}: {exc}")
+            return None
+        return np.abs(s - g @ u)
 
     def _log_faults(self, blk: np.ndarray) -> None:
         """One log line per axis fault raised (error) or cleared (info), found in the records'

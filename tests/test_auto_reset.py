@@ -50,12 +50,14 @@ def kick_driver(**kw):
                 return False
             return super().read(sample, timeout_s, latest)
 
-        def write(self, cmd):
+        def write(self, cmd, *more, **kw):
             n = self.n_writes
             self.n_writes += 1
             if any(k <= n < k + self.kick_ticks for k in self.kick_at):
-                return super().write(self.zero)
-            return super().write(cmd)
+                # the output drops to 0 V (and so does anything sent along to stand in for it)
+                more = tuple(np.zeros_like(np.asarray(x, dtype=float)) for x in more)
+                return super().write(self.zero, *more, **kw)
+            return super().write(cmd, *more, **kw)
 
     return Kick(**kw)
 
@@ -213,3 +215,49 @@ def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
         walls = [w for t, st, w in trace if st["safety"]["auto_reset"]["axes"][a]["auto_resets"]]
         assert walls and min(walls) > safe_end, a
         assert final["safety"]["auto_reset"]["axes"][a]["auto_resets"] == 1
+
+
+@pytest.mark.slow
+def test_attenuation_reference_when_enabled_before_the_demodulator_settled(monkeypatch):
+    """Axes enabled from the first tick (the config's `enabled: true`; like `--enable-at 0.3`):
+    the record's 1× runout was still ~0 then.  attenuation_db is nevertheless reported once
+    converged, against the uncorrected runout estimated from the path model, and that estimate
+    agrees with the runout measured when the balancer is switched off again."""
+    import math
+    sup, log = _supervisor(monkeypatch, KICK_AT="", KICK_TICKS=0)
+    try:
+        sup.start()
+        _run_until(sup, 6.0)
+        conv = sup.status()
+        sup.disable(None, {"uid": 0, "pid": os.getpid()})
+        t_off = sup.status()["t"]
+        _run_until(sup, t_off + 1.5)
+        off = sup.status()
+    finally:
+        sup.request_stop()
+        sup.shutdown()
+        sup.close()
+    for a in AXES:
+        ax = conv["axes"][a]
+        print(a, ax["state"], ax["runout_um"], ax["attenuation_db"], ax["attenuation_ref"])
+        assert ax["state"] == "locked" and ax["fault"] is None
+        ref = ax["attenuation_ref"]
+        assert ref is not None and ref["source"] == "model"
+        assert ax["attenuation_db"] is not None and ax["attenuation_db"] > 30.0
+        # the same ratio as the two runouts status shows (µm vs V: eq. 7's cubic term, < 0.5 dB;
+        # plus the rounding of runout_um to 1 nm)
+        r = ax["runout_um"]
+        tol = 0.5 + 20 * math.log10((r + 0.0005) / r)
+        assert ax["attenuation_db"] == pytest.approx(20 * math.log10(ref["runout_um"] / r),
+                                                     abs=tol)
+    # uncorrected: the paper imbalance's runout (75 µm at bearing 1, ~51 µm at bearing 2)
+    assert 60.0 < conv["axes"]["1x"]["attenuation_ref"]["runout_um"] < 90.0
+    assert 40.0 < conv["axes"]["2x"]["attenuation_ref"]["runout_um"] < 62.0
+    # switched off: measured with no correction on any axis, the model estimate within 10 %
+    ref = off["axes"]["1x"]["attenuation_ref"]
+    print("1x measured with the correction off:", ref, "runout", off["axes"]["1x"]["runout_um"])
+    assert ref["source"] == "measured"
+    assert ref["runout_um"] == pytest.approx(off["axes"]["1x"]["runout_um"], rel=0.05)
+    assert ref["runout_um"] == pytest.approx(conv["axes"]["1x"]["attenuation_ref"]["runout_um"],
+                                             rel=0.10)
+    assert off["axes"]["1x"]["attenuation_db"] is None       # disabled: no attenuation shown
