@@ -5,7 +5,9 @@ shares no interpreter (no GIL) with the supervisor's threads.
 Per tick (driver-clocked, the default): wait for the driver's next sample (``read(...,
 latest=True)``: after an overrun only the newest buffered sample is kept — skip ahead, never
 burst) → take a newly published parameter block if there is one (seqlock, never waits) →
-``bank.tick(sample, out)`` → ``driver.write(out)`` → acknowledge the parameter block → one
+``bank.tick(sample, out)`` → ``driver.write(out, bank.ahead)`` (the correction and its
+predictions for the next four periods, which the board applies over a period whose command is
+late: docs/protocol.md) → acknowledge the parameter block → one
 telemetry record into the shared ring and the three timing histograms (one jitted call).
 Timer-clocked: the same after an absolute deadline (sleep, then spin the last ``spin_us``); a
 deadline already more than a period past is skipped (counted), never caught up in a burst.
@@ -17,9 +19,11 @@ and the correction fades back in from zero (the bank's fade, once the tach locks
 board watchdog is re-armed if it tripped.  Board sequence gaps (samples the loop never saw) are
 counted; the bank's tach clock, which advances one period per tick, is kept in step by ticking it
 over the missing samples with the last sample held (nothing is written for them; at most 10 ms,
-a longer gap re-acquires the tach and fades the correction back in).  Link degradation (board sequence gaps or bad frames
-above ``safety.max_seq_gaps_per_s`` / ``safety.max_bad_frame_rate`` over one second) holds the
-same safe state for the next second.
+a longer gap re-acquires the tach and fades the correction back in).  Link degradation (board
+sequence gaps or bad frames above ``safety.max_seq_gaps_per_s`` / ``safety.max_bad_frame_rate``
+over one second) holds the bank for the next second (``Bank.set_hold``): the weights freeze and
+the correction fades out over ``fade_s`` (an abrupt zero kicks the rotor as hard as a wrong
+command), then fades back in with the same weights when the hold ends.
 
 Timing (ns, ``time.monotonic_ns``): *wake latency* = wake-up − the sample's expected instant
 (timer: the deadline; driver: the board timestamp mapped onto the host clock by the earliest
@@ -263,8 +267,9 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
     anchor = None            # driver clocking: host ns - board ns of the earliest arrival
     last_bseq = -1
     safe = False             # no samples
-    recover = False          # a link hold ended: re-acquire and fade in
-    hold_until = 0           # link degraded: safe until this tick count
+    hold_until = 0           # link degraded: hold (fade out, weights frozen) until this tick
+    hold_on = False          # the bank's hold flag as last set
+    ahead = bank.ahead       # the bank's predictions, sent with every command (protocol v2)
     gaps_window = 0
     bad_prev = 0
     in_prev = 0
@@ -321,14 +326,18 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
             continue
         flags = 0
         holding = hold_until > tick
-        if safe or (recover and not holding):
+        if holding != hold_on:
+            # a degraded link: the bank fades the correction out over fade_s and freezes the
+            # weights (no abrupt zero: that is a kick of its own); when the hold ends it fades
+            # back in with the weights it had
+            bank.set_hold(holding)
+            hold_on = holding
+        if safe:
             # samples are back: re-acquire the tach, fade the correction in from zero (the
             # bank's own fade starts again once its tach locks)
-            if safe:
-                last_bseq = -1
-                anchor = None
+            last_bseq = -1
+            anchor = None
             safe = False
-            recover = False
             bank.reset_tach()
             bstatus[:, ST_FADE] = 0.0
             st[shm.S_SAFE] = 1 if holding else 0
@@ -388,41 +397,39 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
                 I.swap_path(bank, ipath, int(ihdr[I.H_PATH_LEN]))
             ihdr[I.H_PATH_ACK] = path_seq
         if holding:
-            # degraded link: correction zero, weights frozen (the bank is not stepped)
-            out[:] = 0.0
+            # degraded link: the bank is held (above); it still ticks so the correction fades
+            # out smoothly and the predictions stay in step
             flags |= shm.F_SAFE
-            recover = True
             if id_on:
                 id_on = False
                 ihdr[I.H_ABORT_WHY] = 2
                 ihdr[I.H_ABORT] = id_seq
-        else:
-            if missing:
-                # The bank's tach clock advances one period per tick: over missing samples
-                # hold the last one (ZOH of the input) so the rotor angle stays in step —
-                # internal state only, nothing is written for them.  A long gap re-acquires.
-                if missing <= max_catchup:
-                    for _ in range(missing):
-                        tick_fn(prev, scratch)
-                else:
-                    bank.reset_tach()
-                    bstatus[:, ST_FADE] = 0.0
-            tick_fn(sample, out)
-            prev[:] = sample
-            if id_on:
-                # the probe on top of the (faded-out) balancer output
-                idf.tick(sample, probe)
-                np.add(out, probe, out)
-                ihdr[I.H_PROGRESS] = idf._k
-                if idf._k >= idf.n_ticks:
-                    id_on = False
-                    ihdr[I.H_DONE] = id_seq
-                elif ihdr[I.H_CANCEL] == id_seq:
-                    id_on = False
-                    ihdr[I.H_ABORT_WHY] = 3
-                    ihdr[I.H_ABORT] = id_seq
+        if missing:
+            # The bank's tach clock advances one period per tick: over missing samples
+            # hold the last one (ZOH of the input) so the rotor angle stays in step —
+            # internal state only, nothing is written for them.  A long gap re-acquires.
+            if missing <= max_catchup:
+                for _ in range(missing):
+                    tick_fn(prev, scratch)
+            else:
+                bank.reset_tach()
+                bstatus[:, ST_FADE] = 0.0
+        tick_fn(sample, out)
+        prev[:] = sample
+        if id_on:
+            # the probe on top of the (faded-out) balancer output
+            idf.tick(sample, probe)
+            np.add(out, probe, out)
+            ihdr[I.H_PROGRESS] = idf._k
+            if idf._k >= idf.n_ticks:
+                id_on = False
+                ihdr[I.H_DONE] = id_seq
+            elif ihdr[I.H_CANCEL] == id_seq:
+                id_on = False
+                ihdr[I.H_ABORT_WHY] = 3
+                ihdr[I.H_ABORT] = id_seq
         t1 = mono()
-        write(out)
+        write(out, ahead)
         t2 = mono()
         if newp:
             params.ack()

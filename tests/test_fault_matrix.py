@@ -440,15 +440,25 @@ def test_speed_step_relocks_at_the_new_speed(matrix):
 
 
 def _link_hold(matrix, t0, t_end_fault, t_next, why):
-    """A link hold (F_SAFE rows) starting within ~1 s of the fault, correction zero in every
-    held row, status reporting link_degraded, then recovery before the next fault."""
+    """A link hold (F_SAFE rows) starting within ~1 s of the fault; in every held run the
+    correction fades out (fade_s, 50 ms: never above where it was, no step) and is exactly zero
+    from 60 ms in; status reporting link_degraded, then recovery before the next fault."""
     seg = _seg(matrix, 0)
     held = (seg["flags"].astype(int) & F_SAFE) != 0
     w = _win(seg, t0, t_end_fault + 2.1)
     ft = _first_t(seg, held & w)
     assert ft is not None, f"{why}: no link hold"
     assert ft - t0 <= 1.3, (why, ft)          # checked once a second
-    assert np.all(_corr(seg)[held] == 0.0)
+    c = _corr(seg)
+    t = seg["t"]
+    starts = np.flatnonzero(held & ~np.concatenate(([False], held[:-1])))
+    for i0 in starts:
+        run_end = i0 + int(np.argmin(held[i0:])) if not held[i0:].all() else len(held)
+        run = np.arange(i0, run_end)
+        before = np.abs(c[max(0, i0 - 40):i0]).max(axis=0) if i0 > 0 else np.zeros(4)
+        fading = run[t[run] < t[i0] + 0.06]
+        assert np.all(np.abs(c[fading]) <= before * 1.05 + 1e-9), (why, float(t[i0]))
+        assert np.all(c[run[t[run] >= t[i0] + 0.06]] == 0.0), (why, float(t[i0]))
     last = seg["t"][held & w].max()
     seen = [st for mono, st in matrix["poller"].obs if st.get("t") is not None and
             st["safety"]["reason"] == "link_degraded" and t0 <= st["t"] <= last + 0.1
