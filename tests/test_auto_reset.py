@@ -261,3 +261,121 @@ def test_attenuation_reference_when_enabled_before_the_demodulator_settled(monke
     assert ref["runout_um"] == pytest.approx(conv["axes"]["1x"]["attenuation_ref"]["runout_um"],
                                              rel=0.10)
     assert off["axes"]["1x"]["attenuation_db"] is None       # disabled: no attenuation shown
+
+
+# ------------------------------------------------------------------------------------------
+# saturation_fault_s: a finite default
+# ------------------------------------------------------------------------------------------
+
+def test_saturation_fault_default_is_the_documented_finite_one():
+    from pathlib import Path
+    cfg = build_config({})
+    assert cfg.safety.saturation_fault_s == 10.0
+    safety_md = (Path(__file__).resolve().parents[1] / "docs" / "safety.md").read_text()
+    assert "`saturation_fault_s` (10 s by default" in safety_md
+    assert build_config({"safety": {"saturation_fault_s": 0}}).safety.saturation_fault_s == 0.0
+    with pytest.raises(ConfigError, match=r"safety.saturation_fault_s: got -1; expected a number"):
+        build_config({"safety": {"saturation_fault_s": -1}})
+
+
+def _saturate(monkeypatch, safety, t_end):
+    """1x with a 0.1 V clamp against the paper imbalance (it needs ~1 V): saturated at once."""
+    sup, log = _supervisor(monkeypatch, safety,
+                           {"default": {"enabled": False}, "1x": {"enabled": True, "clamp_v": 0.1}},
+                           KICK_AT="", KICK_TICKS=0)
+    try:
+        sup.start()
+        trace = _run_until(sup, t_end)
+    finally:
+        sup.request_stop()
+        sup.shutdown()
+        sup.close()
+    sat = [t for t, st, _ in trace if st["axes"]["1x"]["state"] == "saturated"]
+    faults = [f for f in log.events("axis_fault", "1x") if f["fault"] != "tach_lost"]
+    return trace, sat, faults
+
+
+@pytest.mark.slow
+def test_default_saturation_fault_latches_after_10s_at_the_clamp(monkeypatch):
+    trace, sat, faults = _saturate(monkeypatch, None, 14.0)
+    assert sat, "1x never saturated"
+    print(f"1x saturated from t = {sat[0]:.3f} s; faults {faults}")
+    assert [f["fault"] for f in faults] == ["saturation_timeout"]
+    assert faults[0]["t"] - sat[0] == pytest.approx(10.0, abs=0.15)
+    end = trace[-1][1]["axes"]["1x"]
+    # not in auto_reset.faults: stays latched, correction faded out
+    assert end["fault"] == "saturation_timeout" and end["correction_v"] == 0.0
+
+
+@pytest.mark.slow
+def test_saturation_fault_zero_is_never(monkeypatch):
+    trace, sat, faults = _saturate(monkeypatch, {"saturation_fault_s": 0}, 14.0)
+    assert sat and sat[-1] - sat[0] > 12.0
+    assert faults == []
+    assert trace[-1][1]["axes"]["1x"]["state"] == "saturated"
+    # still correcting, at the clamp (a 1x sinusoid of 0.1 V amplitude, sampled by the polls)
+    late = [abs(st["axes"]["1x"]["correction_v"]) for t, st, _ in trace if t > sat[0] + 2.0]
+    assert max(late) <= 0.1 + 1e-9 and max(late) > 0.09
+
+
+def test_ambctl_status_shows_the_automatic_resets():
+    from daemon.ambctl import render_status
+    ar = {"faults": ["displacement_limit", "error_growth"], "after_s": 1.0, "max_resets": 3,
+          "window_s": 600.0,
+          "axes": {"1x": {"auto_resets": 3, "in_window": 3, "exhausted": True, "pending": None,
+                          "last": None},
+                   "1y": {"auto_resets": 1, "in_window": 1, "exhausted": False,
+                          "pending": "error_growth", "last": None},
+                   "2x": {"auto_resets": 0, "in_window": 0, "exhausted": False, "pending": None,
+                          "last": None},
+                   "2y": {"auto_resets": 0, "in_window": 0, "exhausted": False, "pending": None,
+                          "last": None}}}
+    out = render_status({"state": "running", "axes": {}, "safety": {"auto_reset": ar}})
+    line = out.splitlines()[-1]
+    assert line.startswith("auto reset of displacement_limit, error_growth after 1 s, at most 3 "
+                           "per 600 s:")
+    assert "1x 3 EXHAUSTED" in line and "1y 1 pending error_growth" in line and "2y 0" in line
+    # an older daemon without the block: no line, no error
+    assert "auto reset" not in render_status({"state": "running", "axes": {}, "safety": {}})
+
+
+def test_auto_reset_keys_are_validated_naming_key_value_and_expectation():
+    cases = [({"faults": ["tach_lost"]}, "safety.auto_reset.faults[0]: got 'tach_lost'; "
+                                        "expected one of 'nonfinite_input'"),
+             ({"faults": "displacement_limit"}, "safety.auto_reset.faults: got "
+                                                "'displacement_limit'; expected a list"),
+             ({"after_s": 0.01}, "safety.auto_reset.after_s: got 0.01; expected >= the longest "
+                                 "axes.*.fade_s (0.05 s)"),
+             ({"max_resets": 2.5}, "safety.auto_reset.max_resets: got 2.5; expected an integer"),
+             ({"max_resets": -1}, "safety.auto_reset.max_resets: got -1; expected an integer in "
+                                  "[0, 1000]"),
+             ({"window_s": 0}, "safety.auto_reset.window_s: got 0; expected a number in (0, "),
+             ({"tries": 3}, "safety.auto_reset.tries: unknown key (value 3); expected one of the "
+                            "keys allowed here: faults, after_s, max_resets, window_s")]
+    for raw, msg in cases:
+        with pytest.raises(ConfigError) as ei:
+            build_config({"safety": {"auto_reset": raw}})
+        assert msg in str(ei.value), (raw, str(ei.value))
+    d = build_config({}).safety.auto_reset
+    assert (d.faults, d.after_s, d.max_resets, d.window_s) == (
+        ("displacement_limit", "error_growth"), 1.0, 3, 600.0)
+    off = build_config({"safety": {"auto_reset": {"faults": []}}}).safety.auto_reset
+    assert off.faults == ()
+    # a longer fade needs a longer wait
+    with pytest.raises(ConfigError, match=r"after_s: got 1.0; expected >= the longest axes\.\*\."
+                                          r"fade_s \(2 s\)"):
+        build_config({"axes": {"2y": {"fade_s": 2.0}}})
+
+
+def test_default_state_dir_and_the_identified_table():
+    assert default_state_dir({"STATE_DIRECTORY": "/var/lib/ambd"}) == "/var/lib/ambd"
+    assert default_state_dir({"STATE_DIRECTORY": "/var/lib/ambd:/var/lib/x"}) == "/var/lib/ambd"
+    assert default_state_dir({"XDG_STATE_HOME": "/home/u/.st"}) == "/home/u/.st/ambd"
+    assert default_state_dir({"HOME": "/home/u"}) == "/home/u/.local/state/ambd"
+    cfg = build_config({})
+    assert cfg.telemetry.record_dir == "/tmp"
+    p = cfg.secondary_path_file({"STATE_DIRECTORY": "/var/lib/ambd"})
+    assert p == "/var/lib/ambd/secondary_path.json"
+    assert not cfg.secondary_path_file({"HOME": "/home/u"}).startswith("/tmp")
+    explicit = build_config({"lms": {"secondary_path_file": "/srv/sp.json"}})
+    assert explicit.secondary_path_file({"STATE_DIRECTORY": "/var/lib/ambd"}) == "/srv/sp.json"
