@@ -8,8 +8,9 @@ Threads (all in the supervisor process, never in the hard loop):
   timed actions (``--enable-at``, ``--seconds``);
 * the monitor (every 5 ms): drains the telemetry ring (subscribers, recorder, the runout
   history), watches the loop's heartbeat (a loop that stops ticking is noticed within
-  ``loop.stall_ms``), feeds the systemd watchdog only while the loop ticks, and writes the
-  loop's events to the log — rate-limited, one summary line per second at most;
+  ``loop.stall_ms``), feeds the systemd watchdog only while the loop ticks, writes the
+  loop's events to the log — rate-limited, one summary line per second at most — and resets
+  axes whose latched fault ``safety.auto_reset`` lists, within its bounds;
 * the control server's threads (``daemon/control.py``) calling the ControlAPI methods below.
 
 Changes (set/enable/disable/reset) are serialised by one lock, validated against the configured
