@@ -103,6 +103,112 @@ def test_sim_lockstep_arm_write_and_watchdog():
         assert h["board_tripped"] and not h["board_armed"]
 
 
+def test_sim_lockstep_withheld_command_gets_the_prediction():
+    """A read with no write in between (the command for that period withheld): the plant steps
+    with the look-ahead row for that period, then the hold of the last row past the horizon;
+    ahead=None keeps the version-1 hold of corr."""
+    plant = FakePlant()
+    sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
+    with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0, watchdog_ms=50) as drv:
+        assert drv.read(sample, 0.0)
+        drv.arm()
+        cmd[:] = (0.1, 0.2, 0.3, 0.4)
+        for j in range(S.AHEAD):
+            ahead[j] = (1.0 + j, -1.0 - j, 0.5 * j, 2.0)
+        ahead[1, 3] = math.nan                     # no prediction there: falls back to row 0
+        drv.write(cmd, ahead)
+        assert drv.read(sample, 0.0)
+        np.testing.assert_array_equal(plant.u_log[-1], cmd)          # the answered period
+        for k in range(6):                         # withheld: 6 reads, no write
+            assert drv.read(sample, 0.0)
+            want = ahead[min(k, S.AHEAD - 1)].copy()
+            if k >= 1:
+                want[3] = 2.0
+            np.testing.assert_allclose(plant.u_log[-1], want, rtol=0, atol=2.5e-4)
+        h = drv.health()
+        assert h["lookahead_used"] == 4 and h["lookahead_exhausted"] == 2 and h["late_periods"] == 6
+        drv.write(cmd)                             # ahead=None: the old hold
+        assert drv.read(sample, 0.0)
+        np.testing.assert_array_equal(plant.u_log[-1], cmd)
+        assert drv.read(sample, 0.0)
+        np.testing.assert_array_equal(plant.u_log[-1], cmd)
+        assert drv.health()["lookahead_used"] == 4
+
+
+def test_sim_realtime_late_reader_steps_on_the_predictions():
+    """Real time: the reader oversleeps several periods after a write; the plant did not wait,
+    and the periods it stepped meanwhile got the look-ahead rows, not the held corr."""
+    plant = FakePlant()
+    sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
+    drv = drivers.open_driver("sim", plant=plant, fs=2000.0, realtime=True, watchdog_ms=60)
+    try:
+        assert drv.read(sample, 0.05)
+        drv.arm()
+        cmd[:] = (0.1, 0.1, 0.1, 0.1)
+        for j in range(S.AHEAD):
+            ahead[j] = 1.0 + j
+        assert drv.read(sample, 0.05)
+        n_before = len(plant.u_log)
+        drv.write(cmd, ahead)
+        time.sleep(0.004)                          # ~8 periods late
+        assert drv.read(sample, 0.05)
+        steps = plant.u_log[n_before:]
+        assert len(steps) >= 1 + S.AHEAD, len(steps)
+        np.testing.assert_array_equal(steps[0], cmd)                  # the answered period
+        for k, u in enumerate(steps[1:]):
+            np.testing.assert_array_equal(u, ahead[min(k, S.AHEAD - 1)])
+        h = drv.health()
+        assert h["lookahead_used"] == S.AHEAD and h["lookahead_exhausted"] == len(steps) - 1 - S.AHEAD
+    finally:
+        drv.close()
+
+
+def test_sim_real_plant_one_withheld_command_predicted_vs_held():
+    """The real plant with 0.96 V 200 Hz corrections on bearing 1 (the converged canceller's
+    size at 12,000 rpm; on a balanced rotor, so that only the correction's error moves it):
+    a withheld command kicks sensor 1x when the board holds corr, and not measurably when it
+    applies the command's prediction for that period."""
+    pytest.importorskip("hil_sim.plant")
+
+    def u(m):
+        ph = 2 * math.pi * 200 * m / 2000.0
+        return 0.96 * math.sin(ph), 0.96 * math.cos(ph)
+
+    def run(withhold, predict):
+        sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
+        x = []
+        with drivers.open_driver("sim", lockstep=True, fs=2000.0, rpm=12000.0, seed=3,
+                                 imbalance="none", noise=False, watchdog_ms=50) as drv:
+            drv.read(sample, 0.0)
+            drv.arm()
+            for k in range(300):
+                seq = int(sample[S.SEQ])
+                if seq not in withhold:
+                    cmd[0], cmd[1] = u(seq)
+                    for j in range(S.AHEAD):
+                        ahead[j, 0], ahead[j, 1] = u(seq + 1 + j)
+                    drv.write(cmd, ahead if predict else None)
+                assert drv.read(sample, 0.0)
+                x.append(sample[S.SENSOR])
+            h = drv.health()
+        return np.array(x), h
+
+    ref, _ = run(set(), True)
+    kicks = {}
+    for miss in (1, 2):
+        gone = set(range(200, 200 + miss))
+        held, h_held = run(gone, False)
+        pred, h = run(gone, True)
+        assert h["lookahead_used"] == miss and h_held["lookahead_used"] == 0
+        kicks[miss] = (np.abs(held - ref).max(), np.abs(pred - ref).max())
+        print(f"\n{miss} withheld command(s): sensor 1x kick {kicks[miss][0]:.4f} V with the "
+              f"hold, {kicks[miss][1]:.2e} V with the prediction")
+    for miss, (k_held, k_pred) in kicks.items():
+        assert k_held > 0.1                        # holding a 0.96 V sinusoid is a real step
+        assert k_pred < 1e-3 * k_held              # the prediction removes it
+    assert kicks[2][0] > 1.5 * kicks[1][0]
+
+
 def test_sim_realtime_paces_and_skips_ahead_without_burst():
     """Samples come at their due instants t0 + k/fs: never faster (no burst), and a late reader
     finds the plant moved on (gaps counted), however loaded the machine is."""
@@ -200,6 +306,29 @@ def test_serial_write_sanitises_commands():
         np.testing.assert_array_equal(rec[P.CMD_CORR:P.CMD_CORR + 4], [0.0, 10.0, 0.0, 0.25])
         h = drv.health()
         assert h["cmd_nonfinite"] == 2 and h["cmd_clamped"] == 1 and h["frames_out"] == 2
+        assert np.all(np.isnan(rec[P.CMD_AHEAD:]))         # write(cmd): no prediction at all
+        # the look-ahead: NaN passes as "no prediction" (uncounted), inf too (counted), clamp
+        ahead = S.new_ahead()
+        ahead[0] = (0.5, -12.0, math.inf, math.nan)
+        ahead[3] = (10.0, -10.0, 1e300, -math.inf)
+        keep = ahead.copy()
+        drv.write(np.zeros(4), ahead)
+        np.testing.assert_array_equal(ahead, keep)          # the caller's array is not touched
+        parser.feed(port.read(port.in_waiting))
+        assert parser.next_into(rec) == P.OK and rec[P.CMD_VERSION] == 2
+        got = rec[P.CMD_AHEAD:].reshape(S.AHEAD, S.N_AXES)
+        want = S.new_ahead()
+        want[0] = (0.5, -10.0, math.nan, math.nan)
+        want[3] = (10.0, -10.0, 10.0, math.nan)
+        np.testing.assert_array_equal(got, want)
+        h = drv.health()
+        assert h["cmd_nonfinite"] == 2 + 2 and h["cmd_clamped"] == 1 + 2
+        with pytest.raises(ValueError, match=r"shape \(4,\).*float64\[4, 4\]"):
+            drv.write(np.zeros(4), np.zeros(4))
+        drv.arm()                                           # arm sends no prediction
+        parser.feed(port.read(port.in_waiting))
+        assert parser.next_into(rec) == P.OK and rec[P.CMD_FLAGS] == P.CMD_ARM
+        assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
     finally:
         drv.close()
 
@@ -272,12 +401,17 @@ def test_can_virtual_round_trip_and_bad_frames():
             assert h["bad_crc"] == 1 and h["bad_length"] == 1 and h["bad_value"] == 1
             assert h["duplicates"] == 1 and h["frames_bad"] == 3 and h["seq_gaps"] == 4
             drv.arm()
-            drv.write(np.array([1.0, -1.0, 0.5, -0.5]))
+            ahead = S.new_ahead()
+            ahead[0] = (0.75, -0.75, 0.0, 0.25)
+            drv.write(np.array([1.0, -1.0, 0.5, -0.5]), ahead)
             msgs = [board.recv(0.1) for _ in range(2)]
             assert all(m is not None and m.arbitration_id == 0x100 and m.is_fd for m in msgs)
+            assert all(len(m.data) == P.CAN_COMMAND_DLEN for m in msgs)
             assert P.decode_command_can(msgs[0].data, rec) == P.OK and rec[P.CMD_FLAGS] == P.CMD_ARM
+            assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
             assert P.decode_command_can(msgs[1].data, rec) == P.OK and rec[P.CMD_SEQ] == 6
             np.testing.assert_array_equal(rec[P.CMD_CORR:P.CMD_CORR + 4], [1.0, -1.0, 0.5, -0.5])
+            np.testing.assert_array_equal(rec[P.CMD_AHEAD:], ahead.reshape(-1))
         m = board.recv(0.1)                          # close() sends a DISARM
         assert m is not None and P.decode_command_can(m.data, rec) == P.OK
         assert rec[P.CMD_FLAGS] == P.CMD_DISARM

@@ -461,6 +461,120 @@ def test_watchdog_arm_feed_trip_rearm():
     assert wd.flags() == S.FLAG_WATCHDOG_ARMED and wd.timeout_s == P.WATCHDOG_DEFAULT_S
 
 
+# --- the look-ahead rule (BoardWatchdog.output_for) ------------------------------------------
+def armed_wd(timeout_us=5000):
+    wd = P.BoardWatchdog()
+    wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, timeout_us, now=0.0, seq=0)
+    return wd
+
+
+def true_corr(m):
+    """A 200 Hz sinusoidal correction per axis at 2 kHz, for the period starting at sample m."""
+    return np.array([0.96 * math.sin(2 * math.pi * 200 * m / 2000 + ph) for ph in (0, 1, 2, 3)])
+
+
+def test_lookahead_1_to_4_missed_commands_apply_the_predictions_then_hold_the_last_row():
+    """A stream of commands each predicting the true next 4 corrections; the commands after
+    sample 20 are withheld for `miss` periods: the board applies exactly the true corrections
+    for 1..4 misses (to the 0.5 mV step) and holds the 4th prediction beyond."""
+    for miss in range(1, 9):
+        wd = armed_wd(timeout_us=60000)
+        applied, want = [], []
+        for n in range(1, 40):
+            t = n / 2000.0
+            assert not wd.check(t)
+            if not (20 < n <= 20 + miss):          # the PC's answer to sample n arrives in time
+                ahead = np.array([true_corr(n + 1 + j) for j in range(S.AHEAD)])
+                c = true_corr(n)
+                wd.command(*c, 0, 0, now=t, seq=n, ahead=ahead)
+            applied.append(list(wd.output_for(n)))
+            if 20 < n <= 20 + miss:
+                want.append(true_corr(min(n, 20 + S.AHEAD)) if n - 20 > S.AHEAD else true_corr(n))
+            else:
+                want.append(true_corr(n))
+        applied, want = np.array(applied), np.array(want)
+        err = np.abs(applied - want).max()
+        assert err <= 0.00025 + 1e-9, (miss, err)
+        # and with the version-1 behaviour (no look-ahead) the same misses would hold corr(20)
+        held = np.abs(true_corr(21) - true_corr(20)).max()
+        assert held > 0.2                        # what the look-ahead avoids
+        assert wd.lookahead_used == min(miss, S.AHEAD)
+        assert wd.lookahead_exhausted == max(0, miss - S.AHEAD)
+        assert wd.late_periods == miss
+
+
+def test_lookahead_no_prediction_rows_fall_back_per_axis():
+    wd = armed_wd()
+    corr = (1.0, 2.0, 3.0, 4.0)
+    a = np.array([[1.1, np.nan, 3.1, 4.1],
+                  [np.nan, np.nan, 3.2, 4.2],
+                  [np.nan, np.nan, 3.3, np.nan],
+                  [1.4, np.nan, np.nan, np.nan]])
+    wd.command(*corr, 0, 0, now=0.001, seq=100, ahead=a)
+    assert wd.output_for(100) == [1.0, 2.0, 3.0, 4.0]
+    assert wd.output_for(101) == [1.1, 2.0, 3.1, 4.1]
+    assert wd.output_for(102) == [1.1, 2.0, 3.2, 4.2]       # 1x: row 0 (row 1 is none)
+    assert wd.output_for(103) == [1.1, 2.0, 3.3, 4.2]
+    assert wd.output_for(104) == [1.4, 2.0, 3.3, 4.2]
+    assert wd.output_for(109) == [1.4, 2.0, 3.3, 4.2]       # past the horizon: the last row held
+    assert wd.output_for(99) == [1.0, 2.0, 3.0, 4.0]        # the command is ahead of the board
+    assert wd.lookahead_used == 4 and wd.lookahead_exhausted == 1
+    # all none (a version-1 command, or ahead=None): corr is held, no prediction counted
+    wd.command(*corr, 0, 0, now=0.002, seq=110)
+    for n in (110, 111, 115, 130):
+        assert wd.output_for(n) == [1.0, 2.0, 3.0, 4.0]
+    assert wd.lookahead_used == 4 and wd.late_periods == 1 + 4 + 3
+    # seq wraps at 2**32: the board's count n keeps going
+    wd.command(*corr, 0, 0, now=0.003, seq=2**32 - 1, ahead=a)
+    assert wd.output_for(2**32 + 1) == [1.1, 2.0, 3.2, 4.2]
+    assert wd.output_for(2**33 - 1) == [1.0, 2.0, 3.0, 4.0]
+
+
+def test_lookahead_from_a_decoded_record_equals_the_direct_call():
+    a = S.new_ahead()
+    a[0] = (0.5, -0.5, 0.25, -0.25)
+    a[2, 1] = 1.5
+    b = bytearray(P.COMMAND_FRAME_LEN)
+    P.encode_command_into(b, 9, 1.0, -1.0, 0.0, 0.0, P.CMD_ARM, 0, ahead=a)
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    assert P.decode_command_frame(b, rec) == P.OK
+    w1, w2 = P.BoardWatchdog(), P.BoardWatchdog()
+    w1.command_rec(rec, 0.0)
+    w2.command(1.0, -1.0, 0.0, 0.0, P.CMD_ARM, 0, 0.0, 9, a)
+    for n in range(8, 16):
+        assert w1.output_for(n) == w2.output_for(n)
+    assert w1.output_for(12) == [0.5, 1.5, 0.25, -0.25]
+    # a v1 record: no look-ahead
+    v1 = bytearray(P.COMMAND_V1_FRAME_LEN)
+    P.encode_command_into(v1, 20, 2.0, 0, 0, 0, version=1)
+    assert P.decode_command_frame(v1, rec) == P.OK
+    w1.command_rec(rec, 0.001)
+    assert w1.output_for(23) == [2.0, 0.0, 0.0, 0.0]
+
+
+def test_lookahead_does_not_change_the_watchdog():
+    """Predictions never keep the outputs alive: the trip comes at the timeout as before, the
+    outputs are zero while disarmed/tripped, and a command before ARM is ignored."""
+    a = np.full((S.AHEAD, S.N_AXES), 0.7)
+    wd = P.BoardWatchdog()
+    wd.command(1.0, 1.0, 1.0, 1.0, 0, 0, now=0.0, seq=1, ahead=a)
+    assert wd.output_for(2) == [0.0] * 4 and not wd.armed
+    wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 2000, now=0.0, seq=1)
+    wd.command(1.0, 1.0, 1.0, 1.0, 0, 0, now=0.0005, seq=1, ahead=a)
+    out = []
+    for n in range(1, 12):
+        t = n * 0.0005
+        wd.check(t)
+        out.append(wd.output_for(n)[0])
+    # periods 2..4 on the predictions; the trip at the first check past 0.0005 + 2 ms (n = 6)
+    assert out[:5] == [1.0, 0.7, 0.7, 0.7, 0.7] and out[5:] == [0.0] * 6
+    assert wd.tripped and wd.trips == 1 and wd.trip_time == pytest.approx(0.003)
+    wd.command(1.0, 1.0, 1.0, 1.0, 0, 0, now=0.004, seq=8, ahead=a)   # no auto re-arm
+    assert wd.output_for(9) == [0.0] * 4
+    wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_DISARM, 0, now=0.005, seq=9, ahead=a)
+    assert wd.output_for(10) == [0.0] * 4 and wd.flags() == 0
+
+
 def test_dbc_loads_and_decodes_our_frames():
     cantools = pytest.importorskip("cantools")
     db = cantools.database.load_file(str(DBC))

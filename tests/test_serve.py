@@ -114,6 +114,58 @@ def test_can_virtual_lockstep_in_process_exact_round_trip():
     assert s["commands"]["valid"] >= 302 and s["commands"]["bad"] == 0 and s["watchdog"]["trips"] == 1
 
 
+def test_board_withheld_command_steps_the_plant_on_its_prediction():
+    """The bench Board (what amb-hil serve runs per tick), commands through the real codec:
+    a command withheld for one period -> the plant steps over that period with the look-ahead
+    row for it; two withheld -> rows 0 and 1; a version-1 command -> corr is held."""
+    plant = FakePlant()
+    board = serve.Board(plant, 2000.0, watchdog_ms=5.0)
+    buf = bytearray(P.COMMAND_FRAME_LEN)
+
+    def send(seq, corr, ahead=None, flags=0, version=2):
+        P.encode_command_into(buf, seq, *corr, flags, 0, ahead=ahead, version=version)
+        board.on_status(P.decode_command_frame(buf, board.rec), board.t)
+
+    def ahead_for(seq):
+        a = S.new_ahead()
+        for j in range(S.AHEAD):
+            a[j] = (seq + 1 + j) * 0.01, -(seq + 1 + j) * 0.01, 0.5, 0.0
+        return a
+
+    send(0, (0, 0, 0, 0), flags=P.CMD_ARM)
+    board.tick(board.t)                                   # sample 1
+    applied = []
+    for n in range(1, 12):
+        assert board.n == n
+        if n not in (4, 7, 8):                            # withheld: 4, then 7 and 8
+            send(n, (n * 0.01, -n * 0.01, 0.5, 0.0), ahead_for(n))
+        board.tick(board.t)
+        applied.append(plant.u_log[-1].copy())
+    # the prediction for period n made at n-1 (or n-2) equals the true corr of period n here
+    for n, u in zip(range(1, 12), applied):
+        np.testing.assert_allclose(u, [n * 0.01, -n * 0.01, 0.5, 0.0], rtol=0, atol=2.5e-4)
+    wd = board.wd
+    assert wd.lookahead_used == 3 and wd.lookahead_exhausted == 0 and wd.late_periods == 3
+    assert board.cmds_bad == 0 and board.cmds_in == 1 + 8
+    # a version-1 answer: no predictions, the next (withheld) period holds its corr
+    send(12, (0.375, 0.375, 0.375, 0.375), version=1)
+    board.tick(board.t)
+    board.tick(board.t)
+    np.testing.assert_array_equal(plant.u_log[-1], [0.375] * 4)
+    summ = serve.Bench(board, types_link()).summary()
+    assert summ["lookahead"] == {"used": 3, "exhausted": 0, "late_periods": 4}
+
+
+def types_link():
+    class _Link:
+        kind = "serial"
+        frames_out = tx_dropped = 0
+
+        def describe(self):
+            return "none"
+    return _Link()
+
+
 def wait_ready(proc, link=None, timeout=90.0):
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
