@@ -4,7 +4,8 @@ A seeded, structure-aware random generator (reproducible: the seed is in the rep
 least 100,000 inputs to each target (``quick``: 10,000):
 
 * ``decode_sample_frame`` / ``decode_command_frame`` (serial, fixed size, at an offset) and
-  ``decode_sample_can`` / ``decode_command_can`` (CAN FD data fields) of ``drivers.protocol``;
+  ``decode_sample_can`` / ``decode_command_can`` (CAN FD data fields) of ``drivers.protocol``
+  (command frames: 90 % version 2 with a random look-ahead block, 10 % version 1);
 * ``StreamParser`` (the serial byte stream: good, corrupted, truncated, duplicated frames and
   garbage, arriving in arbitrary pieces through ``feed`` and ``writable``/``commit``);
 * ``daemon.control.parse_request`` (request lines: mutated valid requests, bad types, bad UTF-8,
@@ -192,11 +193,27 @@ def good_sample_frame(rng: random.Random, sync: bool = True, seq: int | None = N
     return buf[:n]
 
 
+def _rand_ahead(rng: random.Random) -> np.ndarray:
+    """A look-ahead block: rows of predictions, some "no prediction", some out of range
+    (which the encoder clamps)."""
+    a = S.new_ahead()
+    for j in range(S.AHEAD):
+        for i in range(S.N_AXES):
+            r = rng.random()
+            a[j, i] = (math.nan if r < 0.25 else rng.uniform(-12.0, 12.0) if r < 0.35
+                       else rng.uniform(-10.0, 10.0))
+    return a
+
+
 def good_command_frame(rng: random.Random, sync: bool = True) -> bytearray:
     buf = bytearray(P.COMMAND_FRAME_LEN)
     c = [rng.uniform(-10.0, 10.0) for _ in range(4)]
-    n = P.encode_command_into(buf, rng.getrandbits(32), *c, flags=rng.getrandbits(2),
-                              wd_us=rng.getrandbits(16), sync=sync)
+    if rng.random() < 0.1:                  # a version-1 frame (no look-ahead), still accepted
+        n = P.encode_command_into(buf, rng.getrandbits(32), *c, flags=rng.getrandbits(2),
+                                  wd_us=rng.getrandbits(16), sync=sync, version=1)
+    else:
+        n = P.encode_command_into(buf, rng.getrandbits(32), *c, flags=rng.getrandbits(2),
+                                  wd_us=rng.getrandbits(16), sync=sync, ahead=_rand_ahead(rng))
     return buf[:n]
 
 
@@ -210,6 +227,15 @@ def _reseal(buf: bytearray, crc_start: int) -> None:
 _SAMPLE_VOLT_OFFS = [14 + 4 * i for i in range(9)]          # sensor x4, control x4, tach
 _SAMPLE_AGE_OFF = 14 + 36
 _COMMAND_VOLT_OFFS = [6 + 4 * i for i in range(4)]
+_COMMAND_AHEAD_OFFS = [26 + 2 * i for i in range(16)]       # version 2 only: int16, 0.5 mV
+_I16 = struct.Struct("<h")
+_INTERESTING_I16 = [-32768, -32767, -20001, -20000, 0, 1, 20000, 20001, 32767]
+
+
+def _rand_i16_bits(rng: random.Random) -> bytes:
+    if rng.random() < 0.5:
+        return _I16.pack(rng.choice(_INTERESTING_I16))
+    return rng.getrandbits(16).to_bytes(2, "little")
 
 
 def _expect_values_ok(buf, base: int, kind: str) -> bool:
@@ -225,6 +251,11 @@ def _expect_values_ok(buf, base: int, kind: str) -> bool:
         v = _F32.unpack_from(buf, base + off)[0]
         if not (-P.COMMAND_VOLT_LIMIT <= v <= P.COMMAND_VOLT_LIMIT):
             return False
+    if buf[base] == 2:                      # version 2: -32768 (no prediction) or |raw| <= 20000
+        for off in _COMMAND_AHEAD_OFFS:
+            r = _I16.unpack_from(buf, base + off)[0]
+            if r != -32768 and not (-20000 <= r <= 20000):
+                return False
     return True
 
 
@@ -238,7 +269,10 @@ def _check_decoded_sample(out: np.ndarray) -> bool:
 
 def _check_decoded_command(rec: np.ndarray) -> bool:
     c = rec[P.CMD_CORR:P.CMD_CORR + 4]
-    return bool(np.all(np.isfinite(c)) and np.all(np.abs(c) <= P.COMMAND_VOLT_LIMIT))
+    a = rec[P.CMD_AHEAD:P.CMD_AHEAD + 16]
+    ok_a = np.all(np.isnan(a) | (np.abs(a) <= P.COMMAND_VOLT_LIMIT))   # NaN = no prediction
+    return bool(np.all(np.isfinite(c)) and np.all(np.abs(c) <= P.COMMAND_VOLT_LIMIT) and ok_a
+                and rec[P.CMD_VERSION] in (1, 2) and (rec[P.CMD_VERSION] == 2 or np.all(np.isnan(a))))
 
 
 MUTATIONS = ("random", "bitflip", "burst", "truncate", "extend", "resealed", "header", "good")
@@ -281,6 +315,10 @@ def _mutate(rng: random.Random, frame: bytearray, crc_start: int, kind: str,
         for off in offs:
             if rng.random() < 0.4:
                 buf[crc_start + off:crc_start + off + 4] = _rand_f32_bits(rng)
+        if kind == "command" and buf[crc_start] == 2:
+            for off in _COMMAND_AHEAD_OFFS:
+                if rng.random() < 0.2:
+                    buf[crc_start + off:crc_start + off + 2] = _rand_i16_bits(rng)
         _reseal(buf, crc_start)
     elif how == "header":                  # good CRC, random version / type byte
         buf[crc_start + rng.randint(0, 1)] = rng.getrandbits(8)
@@ -318,7 +356,10 @@ def _fixed_decoder_target(kind: str, transport: str):
 
     def one(rng: random.Random, res: Result) -> None:
         frame = make(rng, sync=sync)
-        how, buf = _mutate(rng, frame, crc_start, kind, pad_to=0 if sync else can_len)
+        pad_to = can_len
+        if kind == "command" and frame[crc_start] == 1:
+            pad_to = P.CAN_COMMAND_V1_DLEN          # a version-1 command is a 32-byte CAN field
+        how, buf = _mutate(rng, frame, crc_start, kind, pad_to=0 if sync else pad_to)
         offset = pad = 0
         if sync and rng.random() < 0.2:                   # decode at an offset inside a buffer
             pad = rng.randrange(0, 8)
