@@ -457,7 +457,16 @@ def _link_hold(matrix, t0, t_end_fault, t_next, why):
         run = np.arange(i0, run_end)
         before = np.abs(c[max(0, i0 - 40):i0]).max(axis=0) if i0 > 0 else np.zeros(4)
         fading = run[t[run] < t[i0] + 0.06]
-        assert np.all(np.abs(c[fading]) <= before * 1.05 + 1e-9), (why, float(t[i0]))
+        # (10 % margin: the sampled peaks of a 200 Hz sine at 2 kHz reach only cos 18° of it;
+        # 10 mV for the axes whose correction is only noise-sized)
+        assert np.all(np.abs(c[fading]) <= before * 1.1 + 0.01), \
+            (why, float(t[i0]), before.round(4), np.abs(c[fading]).max(axis=0).round(4))
+        # a fade, not a cut: over the first 10 ms a live correction is still more than half there
+        early = run[t[run] < t[i0] + 0.01]
+        live = before > 0.05
+        if len(early) >= 10 and live.any():
+            assert np.all(np.abs(c[early]).max(axis=0)[live] > 0.5 * before[live]), \
+                (why, float(t[i0]), before.round(4), np.abs(c[early]).max(axis=0).round(4))
         assert np.all(c[run[t[run] >= t[i0] + 0.06]] == 0.0), (why, float(t[i0]))
     last = seg["t"][held & w].max()
     seen = [st for mono, st in matrix["poller"].obs if st.get("t") is not None and
