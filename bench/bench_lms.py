@@ -17,8 +17,9 @@ from drivers.sample import AXES
 from lms_core.offline import PaperLMS
 
 
-def _bank_for(algo: int) -> B.Bank:
+def _bank_for(algo: int, lookahead: bool = True) -> B.Bank:
     bank = B.Bank(fs=2000.0, taps=20)
+    bank.set_lookahead(lookahead)
     s = bank.settings.copy()
     s[:, B.SET_ENABLE] = 1.0
     s[:, B.SET_ALGORITHM] = algo
@@ -29,7 +30,7 @@ def _bank_for(algo: int) -> B.Bank:
     return bank
 
 
-def _tick_cost_us(algo: int, n: int) -> tuple[float, float, str]:
+def _tick_cost_us(algo: int, n: int, lookahead: bool = True) -> tuple[float, float, str]:
     """Median and best per-tick cost of ``bank.tick`` called from Python (what the hard loop
     pays).  A first bank runs a toy closed loop (sensor = runout + 0.38·correction of the last
     tick) and its input frames are recorded; a second, identical bank replays them, so it runs
@@ -50,7 +51,7 @@ def _tick_cost_us(algo: int, n: int) -> tuple[float, float, str]:
     for i in range(k.size):
         frames[i, SENSOR:SENSOR + 4] = p[i] + 0.38 * out
         rec.tick(frames[i], out)
-    bank = _bank_for(algo)
+    bank = _bank_for(algo, lookahead)
     bank.warmup()
     tick = bank.tick
     for i in range(warm):
@@ -116,13 +117,18 @@ def run(quick: bool = False) -> str:
                  f"Python loop is subtracted; median and best over chunks of 5,000 ticks, {n} ticks in all, "
                  "at 12,000 rpm, tach locked, all four axes adapting):")
     lines.append("")
-    lines.append("| algorithm | µs/tick (median) | µs/tick (best) | target | axis state |")
-    lines.append("| --- | --- | --- | --- | --- |")
+    lines.append("The tick is timed twice, interleaved: as the kernel alone (look-ahead off) and with the "
+                 "four-period look-ahead the daemon sends with every command over a real link "
+                 "(`Bank.ahead`, protocol v2; on by default).")
+    lines.append("")
+    lines.append("| algorithm | look-ahead | µs/tick (median) | µs/tick (best) | target | axis state |")
+    lines.append("| --- | --- | --- | --- | --- | --- |")
     for algo, label in ((B.ALGO_PAPER, "paper LMS, 20 taps, sine"),
                         (B.ALGO_FXLMS, "filtered-x, 20 taps, sine"),
                         (B.ALGO_SYNC, "sync canceller, 1x")):
-        med, best, st = _tick_cost_us(algo, n)
-        lines.append(f"| {label} | {med:.2f} | {best:.2f} | < 2 | {st} |")
+        for la in (False, True):
+            med, best, st = _tick_cost_us(algo, n, la)
+            lines.append(f"| {label} | {'on' if la else 'off'} | {med:.2f} | {best:.2f} | < 2 | {st} |")
     lines.append("")
     m = 20000 if quick else 100000
     t_pa, t_ours, dw, dy, de = _padasip_comparison(m)
