@@ -215,19 +215,26 @@ def _record(ctl, path, seconds):
     return ctl.call("record", action="start", path=str(path), seconds=seconds)
 
 
+LATCHED = ("nonfinite_input", "nonfinite_state", "error_growth", "weight_limit",
+           "saturation_timeout", "displacement_limit", "sensor_stuck")
+
+
 def _gap_before_fault(rec_path, axis="1x", window_s=0.05):
-    """From the daemon's full-rate record: (board t of the first latched fault on ``axis``,
-    samples missing in the ``window_s`` before it); (None, 0) if no fault."""
+    """From the daemon's full-rate record: (board t of the first fault on ``axis``, samples
+    missing in the ``window_s`` before it, the fault's name, the longest run of consecutive
+    missing samples in that window); (None, 0, None, 0) if no fault."""
     from hil_sim.record import read_record
+    from lms_core.bank import FAULT_NAMES
     cols, _ = read_record(str(rec_path))
     f = np.flatnonzero(cols[f"fault_{axis}"])
     if not len(f):
-        return None, 0
+        return None, 0, None, 0
     i = int(f[0])
     t = cols["t"]
     w = (t >= t[i] - window_s) & (t <= t[i])
     seq = cols["seq"][w]
-    return float(t[i]), int(np.sum(np.diff(seq) - 1)) if len(seq) > 1 else 0
+    d = np.diff(seq) - 1 if len(seq) > 1 else np.zeros(1)
+    return float(t[i]), int(np.sum(d)), FAULT_NAMES[int(cols[f"fault_{axis}"][i])], int(d.max())
 
 
 def _run_once(tmp: Path, transport: str, n: int) -> dict:
@@ -249,10 +256,11 @@ def _run_once(tmp: Path, transport: str, n: int) -> dict:
         summary = d.finish(timeout=60)
         t20, st20 = _first_20db(d.poller.obs, t_on)
         on = [st["loop"]["overruns"] for _, st in d.poller.obs if st["axes"]["1x"]["enabled"]]
-        fault_t, gap_before = _gap_before_fault(tmp / f"run{n}.csv")
+        fault_t, gap_before, fault_name, gap_run = _gap_before_fault(tmp / f"run{n}.csv")
         res = {"transport": transport, "summary": summary, "t20": t20, "st20": st20,
                "missed_after_on": on[-1] - on[0] if on else None, "bench": bench.stop(),
-               "fault_t": fault_t, "gap_before_fault": gap_before, "events": d.events()}
+               "fault_t": fault_t, "gap_before_fault": gap_before, "fault": fault_name,
+               "gap_run_before_fault": gap_run, "events": d.events()}
         s = summary
         print(f"\n{transport} run {n}: 1x {s['axes']['1x']}; 20 dB after {t20} s "
               f"({st20 and st20['axes']['1x']['attenuation_db']} dB); loop ticks {s['loop']['ticks']} "
@@ -314,23 +322,30 @@ def test_lms_converges_through_the_real_bytes(converged):
 
 @pytest.mark.slow
 def test_lms_stays_converged_to_the_end_of_the_run(converged):
-    """The summary at exit: attenuation (runout before / after, from the record) >= 10, no fault."""
+    """No latched fault on 1x in the whole record, and at exit: attenuation (runout before /
+    after, from the record) >= 10.
+
+    Late and skipped samples (the loop's, or on the pty the kernel's delivery work) do not
+    matter any more: every command carries the bank's predictions for the next four periods,
+    which the board applies over a period whose command is late (protocol v2).  Before that, a
+    held command over a missing period kicked the rotor (~50 um per period) and bursts latched
+    displacement_limit here.  What the board cannot bridge is a stall longer than the look-ahead
+    (more than four consecutive periods without a command: counted by the bench as
+    ``lookahead.exhausted``, or a watchdog trip) — only that is an expected failure.
+    """
     r = converged
     ax = r["summary"]["axes"]["1x"]
-    if ax["fault"] is not None and r["gap_before_fault"] > 0:
-        # a late sample (the loop, or on the pty the kernel's delivery work) leaves the board
-        # holding the last command for the missing periods: a sizeable kick at 200 Hz with a
-        # converged ~0.8 V correction, and the displacement guard latches
-        pytest.xfail(f"KNOWN: {r['gap_before_fault']} samples missing in the 50 ms before 1x "
-                     f"latched {ax['fault']} at t={r['fault_t']} s (held command on the board)")
-    if ax["fault"] == "displacement_limit":
-        # the same kick when the missing periods fall just outside that window or show up as
-        # the bench's own late ticks: known and open (docs/safety.md, "Still failing")
-        pytest.xfail(f"KNOWN: 1x latched displacement_limit at t={r['fault_t']} s "
-                     f"({r['gap_before_fault']} samples missing in the 50 ms before it)")
-    if (r["missed_after_on"] or 0) > MAX_MISSED:
-        pytest.xfail(f"KNOWN: the loop missed {r['missed_after_on']} samples after 1x was on "
-                     f"(machine load); 1x ended {ax['state']}")
+    la = r["bench"]["lookahead"]
+    trips = r["bench"]["watchdog"]["trips"]
+    print(f"{r['transport']}: loop missed {r['missed_after_on']} samples after 1x was on; board "
+          f"used the look-ahead in {la['used']} periods, ran past it in {la['exhausted']}, "
+          f"{trips} watchdog trips; first fault {r['fault']} at t={r['fault_t']}")
+    if r["fault"] in LATCHED and (la["exhausted"] > 0 or trips > 0):
+        pytest.xfail(f"KNOWN: a stall longer than the look-ahead ({la['exhausted']} periods past "
+                     f"it, {trips} watchdog trips; longest run of missing samples before the "
+                     f"fault {r['gap_run_before_fault']}): 1x latched {r['fault']} at "
+                     f"t={r['fault_t']} s")
+    assert r["fault"] not in LATCHED, (r["fault"], r["fault_t"], r["gap_before_fault"], la)
     assert ax["fault"] is None and ax["state"] in ("converging", "locked"), ax
     assert ax["attenuation"] == pytest.approx(ax["runout_um_before"] / ax["runout_um"], rel=2e-2)
     assert ax["attenuation"] >= 10.0, ax
