@@ -141,3 +141,51 @@ def test_amb_hil_simulate_harmonics_1_2(capsys):
     for name, ax in out["axes"].items():
         assert ax["lms_fault"] is None, (name, ax)
         assert ax["attenuation"] >= 100.0, (name, ax)
+
+
+def test_shipped_table_follows_the_aliased_bending_mode():
+    """The first bending mode (1150 Hz) appears at fs − 1150 = 850 Hz in the sampled path, a
+    sharp peak the 48-point log grid stepped over (interpolated, 825 Hz read 0.0035 V/V ∠−70°
+    against 0.0197 ∠174° measured).  The shipped table (refined 760–940 Hz every 2.5 Hz) must
+    agree with a fresh identification on the plant there."""
+    from lms_core.identify import REFINE_SETTLE_S, identify_plant
+    from lms_core.path import SecondaryPath
+
+    f = np.array([790.0, 812.0, 826.0, 846.0, 861.0, 884.0])     # off the refinement grid
+    fresh = identify_plant(Plant(fs=FS, rpm=0.0, imbalance="none", seed=11), freq_hz=f, axes=(0,),
+                           settle_s=REFINE_SETTLE_S)
+    table = SecondaryPath.default()
+    for i, fi in enumerate(f):
+        for o in (0, 2):                                   # direct and cross (1x -> 2x)
+            g = fresh.gain[0, i, o, 0]
+            t = table.at(fi)[o, 0]
+            dphi = abs(math.degrees(np.angle(t / g)))
+            assert dphi < 20.0, (fi, o, g, t)
+            assert 0.7 < abs(t) / abs(g) < 1.4, (fi, o, g, t)
+
+
+def test_merge_adds_frequencies_and_keeps_the_rest():
+    from lms_core.identify import merge
+    from lms_core.path import SecondaryPath
+
+    g = np.zeros((2, 3, 4, 4), dtype=complex)
+    g[..., 0, 0] = [[1, 2, 3], [4, 5, 6]]
+    base = SecondaryPath([10.0, 20.0, 30.0], g, fir=np.ones((2, 4, 3)), fs_hz=FS, provenance="b")
+    g2 = np.zeros((2, 2, 4, 4), dtype=complex)
+    g2[..., 0, 0] = [[7, 8], [9, 10]]
+    extra = SecondaryPath([15.0, 30.0], g2)
+    m = merge(base, extra, "m")
+    np.testing.assert_array_equal(m.freq_hz, [10.0, 15.0, 20.0, 30.0])
+    np.testing.assert_array_equal(m.gain[0, :, 0, 0], [1, 7, 2, 8])   # extra wins at 30 Hz
+    np.testing.assert_array_equal(m.gain[1, :, 0, 0], [4, 9, 5, 10])
+    np.testing.assert_array_equal(m.fir, base.fir)
+    assert m.provenance == "m" and m.fs_hz == FS
+
+
+def test_2x_at_25000_rpm_locks():
+    """2× at 833 Hz, on the flank of the aliased bending mode: with the 48-point table the model
+    there was 90-170° off and 1×+2× faulted every axis; with the refined table it locks."""
+    bank, _, _, _ = _run(25000.0, "natural", 3, 2000)
+    st = _states(bank)
+    assert all(f is None for _, f in st), st
+    assert all(s == "locked" for s, _ in st), st
