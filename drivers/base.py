@@ -67,6 +67,9 @@ class Driver:
         self._zero_cmd = np.zeros(S.N_AXES)
         self._ahead = S.new_ahead()          # the sanitised look-ahead of the next write
         self._no_ahead = S.new_ahead()       # all NaN: "no prediction" (arm/disarm/close, ahead=None)
+        self._ahead_raw = np.full(P.N_AHEAD, P.AHEAD_NONE, dtype=np.int16)   # wire values (backends)
+        self._ahead_counts = np.zeros(2, dtype=np.int64)   # look-ahead: [non-finite, clamped]
+        P.warmup()                           # the look-ahead kernels, before the first write
         self._is_open = False
         self._last_seq = -1
         self._lost = True          # accept the next frame's sequence as it is
@@ -224,24 +227,11 @@ class Driver:
             raise ValueError(f"{self.kind} driver: write(ahead) of shape "
                              f"{getattr(ahead, 'shape', type(ahead).__name__)}: expected "
                              f"float64[{S.AHEAD}, {S.N_AXES}] (drivers.sample.new_ahead()) or None")
-        a = self._ahead
-        nan = math.nan
-        for j in range(S.AHEAD):
-            for i in range(S.N_AXES):
-                v = float(ahead[j, i])
-                if v != v:
-                    pass                      # no prediction: passes as NaN
-                elif v == math.inf or v == -math.inf:
-                    v = nan
-                    self._nonfinite += 1
-                elif v > lim:
-                    v = lim
-                    self._clamped += 1
-                elif v < -lim:
-                    v = -lim
-                    self._clamped += 1
-                a[j, i] = v
-        self._send_counted(c, 0, a)
+        if ahead.dtype != np.float64:
+            raise ValueError(f"{self.kind} driver: write(ahead) of dtype {ahead.dtype}: expected "
+                             "float64 (drivers.sample.new_ahead())")
+        P.ahead_clean_into(ahead, self._ahead, self._ahead_counts)
+        self._send_counted(c, 0, self._ahead)
 
     def arm(self) -> None:
         """Arm (or re-arm after a trip) the board watchdog: one command frame, zero correction,
@@ -292,8 +282,8 @@ class Driver:
             "timeouts": self._timeouts,
             "frames_out": self._n_out,
             "tx_errors": self._tx_errors,
-            "cmd_clamped": self._clamped,
-            "cmd_nonfinite": self._nonfinite,
+            "cmd_clamped": self._clamped + int(self._ahead_counts[1]),
+            "cmd_nonfinite": self._nonfinite + int(self._ahead_counts[0]),
             "last_seq": self._last_seq,
             "board_armed": bool(self._last_flags & S.FLAG_WATCHDOG_ARMED),
             "board_tripped": bool(self._last_flags & S.FLAG_WATCHDOG_TRIPPED),

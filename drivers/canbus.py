@@ -110,8 +110,9 @@ class CanDriver(Driver):
 
     def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
         msg = self._msg
+        P.ahead_to_raw_into(ahead, self._ahead_raw)
         P.encode_command_into(msg.data, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us,
-                              sync=False, ahead=ahead)
+                              sync=False, ahead_raw=self._ahead_raw)
         try:
             self._bus.send(msg, timeout=0.001)
             return True

@@ -38,6 +38,9 @@ import binascii
 import math
 import struct
 
+import numpy as np
+from numba import njit
+
 from drivers import sample as S
 
 # --- constants -----------------------------------------------------------------------------
@@ -192,6 +195,7 @@ _SAMPLE_NOSYNC = struct.Struct("<BBIQ4f4fffHHH")
 _COMMAND_NOSYNC = struct.Struct(f"<BBI4fHH{N_AHEAD}hH")
 _COMMAND_V1_NOSYNC = struct.Struct("<BBI4fHHH")
 _NO_AHEAD_RAW = (AHEAD_NONE,) * N_AHEAD
+_I16 = np.dtype("<i2")
 _AHEAD_SCALE = 1.0 / AHEAD_LSB_V      # 2000 steps per volt
 
 
@@ -208,6 +212,71 @@ def ahead_to_raw(v: float) -> int:
     return r
 
 
+@njit(cache=True)
+def _ahead_raw_kernel(src, raw):  # pragma: no cover - jitted
+    """src float64[AHEAD, N_AXES] volts -> raw int16[AHEAD * N_AXES] wire values (row-major)."""
+    nax = src.shape[1]
+    for j in range(src.shape[0]):
+        for i in range(nax):
+            v = src[j, i]
+            k = j * nax + i
+            if v != v or v == np.inf or v == -np.inf:
+                raw[k] = AHEAD_NONE
+            elif v >= COMMAND_VOLT_LIMIT:
+                raw[k] = AHEAD_RAW_LIMIT
+            elif v <= -COMMAND_VOLT_LIMIT:
+                raw[k] = -AHEAD_RAW_LIMIT
+            else:
+                raw[k] = np.int16(np.rint(v * 2000.0))
+
+
+@njit(cache=True)
+def _ahead_clean_kernel(src, lim, dst, counts):  # pragma: no cover - jitted
+    """Sanitise src float64[AHEAD, N_AXES] into dst: NaN stays NaN (no prediction), +-inf ->
+    NaN (counts[0] += 1 each), beyond +-lim clamped (counts[1] += 1 each)."""
+    for j in range(src.shape[0]):
+        for i in range(src.shape[1]):
+            v = src[j, i]
+            if v != v:
+                pass
+            elif v == np.inf or v == -np.inf:
+                v = np.nan
+                counts[0] += 1
+            elif v > lim:
+                v = lim
+                counts[1] += 1
+            elif v < -lim:
+                v = -lim
+                counts[1] += 1
+            dst[j, i] = v
+
+
+def ahead_to_raw_into(ahead, raw) -> None:
+    """Convert a look-ahead ``float64[AHEAD, N_AXES]`` (volts, NaN = no prediction) into its
+    16 int16 wire values in ``raw`` (``np.empty(N_AHEAD, np.int16)``), as :func:`ahead_to_raw`
+    does per value.  RT-safe (one jitted call, no allocation); the caller keeps both arrays
+    (no checks here: :meth:`drivers.base.Driver.write` has validated the shape)."""
+    _ahead_raw_kernel(ahead, raw)
+
+
+def ahead_clean_into(ahead, dst, counts) -> None:
+    """Copy ``ahead`` (float64[AHEAD, N_AXES]) into ``dst`` sanitised for sending: NaN kept
+    (no prediction), +-inf -> NaN (``counts[0]`` += 1 each), beyond +-10 V clamped (``counts[1]``
+    += 1 each).  ``counts`` is an int64[2].  RT-safe (one jitted call, no allocation)."""
+    _ahead_clean_kernel(ahead, COMMAND_VOLT_LIMIT, dst, counts)
+
+
+def warmup() -> None:
+    """Compile (or load from the numba cache) the look-ahead kernels.  Not RT-safe; the
+    drivers call it at construction so that the first write in the loop does not compile."""
+    a = S.new_ahead()
+    a[0, 0] = 1.0
+    a[0, 1] = 11.0
+    a[0, 2] = math.inf
+    ahead_to_raw_into(a, np.empty(N_AHEAD, np.int16))
+    ahead_clean_into(a, S.new_ahead(), np.zeros(2, np.int64))
+
+
 def _ahead_raws(ahead):
     if ahead is None:
         return _NO_AHEAD_RAW
@@ -220,13 +289,16 @@ def _ahead_raws(ahead):
 
 def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: float,
                         flags: int = 0, wd_us: int = 0, offset: int = 0, *,
-                        sync: bool = True, ahead=None, version: int = COMMAND_VERSION) -> int:
+                        sync: bool = True, ahead=None, version: int = COMMAND_VERSION,
+                        ahead_raw=None) -> int:
     """Pack a command frame (echoed ``seq``, four correction volts, flags, watchdog µs, and in
     version 2 the look-ahead block).
 
     ``ahead``: the predictions, ``float64[AHEAD, N_AXES]`` volts (or a flat sequence of 16,
     row-major), NaN = no prediction; None = no prediction at all.  Each value goes through
-    :func:`ahead_to_raw` (non-finite -> -32768, clamped to +-10 V).  The caller passes
+    :func:`ahead_to_raw` (non-finite -> -32768, clamped to +-10 V).  ``ahead_raw`` instead: the
+    16 wire values already converted (``int16[16]`` from :func:`ahead_to_raw_into`; the drivers'
+    hot path), copied as they are.  The caller passes
     corrections already checked (the drivers clamp and zero non-finite values; see
     :meth:`drivers.base.Driver.write`).  ``version=1`` writes the old 30-byte frame without
     look-ahead (for tests and old boards; ``ahead`` must then be None).  Returns bytes written
@@ -253,17 +325,22 @@ def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: floa
         return COMMAND_V1_FRAME_LEN - 2
     if version != COMMAND_VERSION:
         raise ValueError(f"encode_command_into(version={version!r}): expected 1 or 2")
-    raws = _ahead_raws(ahead)
+    a0 = offset + (_AHEAD_OFF if sync else _AHEAD_OFF - 2)
+    if ahead_raw is not None:
+        if len(ahead_raw) != N_AHEAD or getattr(ahead_raw, "dtype", None) != _I16:
+            raise ValueError(f"encode_command_into(ahead_raw={ahead_raw!r}): expected "
+                             f"int16[{N_AHEAD}] wire values")
+        buf[a0:a0 + 2 * N_AHEAD] = memoryview(ahead_raw).cast("B")
+    else:
+        _AHEAD_STRUCT.pack_into(buf, a0, *_ahead_raws(ahead))
     if sync:
         _CMD_HEAD.pack_into(buf, offset, SYNC_U16, COMMAND_VERSION, TYPE_COMMAND, seq,
                             c0, c1, c2, c3, flags, wd_us)
-        _AHEAD_STRUCT.pack_into(buf, offset + _AHEAD_OFF, *raws)
         crc = crc16_fast(buf, offset + 2, offset + COMMAND_FRAME_LEN - 2)
         _CRC_STRUCT.pack_into(buf, offset + COMMAND_FRAME_LEN - 2, crc)
         return COMMAND_FRAME_LEN
     _CMD_HEAD_NOSYNC.pack_into(buf, offset, COMMAND_VERSION, TYPE_COMMAND, seq,
                                c0, c1, c2, c3, flags, wd_us)
-    _AHEAD_STRUCT.pack_into(buf, offset + _AHEAD_OFF - 2, *raws)
     crc = crc16_fast(buf, offset, offset + COMMAND_FRAME_LEN - 4)
     _CRC_STRUCT.pack_into(buf, offset + COMMAND_FRAME_LEN - 4, crc)
     return COMMAND_FRAME_LEN - 2

@@ -448,15 +448,16 @@ def test_serial_hot_path_keeps_no_allocations(tmp_path):
     import tty
     master, slave = os.openpty()
     tty.setraw(slave)
-    sample, cmd = S.new_sample(), S.new_command()
+    sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
+    ahead[:2] = 0.25                                # half the rows predicted, half "none"
     seq = [1]
 
     def ticks(n=40):
         os.write(master, b"".join(frame(seq[0] + i) for i in range(n)))
         seq[0] += n
-        for _ in range(n):
+        for i in range(n):
             assert drv.read(sample, 0.1)
-            drv.write(cmd)
+            drv.write(cmd, ahead if i % 2 else None)   # with and without the look-ahead
         os.read(master, 65536)
 
     try:
@@ -475,10 +476,13 @@ def test_serial_hot_path_keeps_no_allocations(tmp_path):
             ours = [tracemalloc.Filter(True, "*/drivers/*")]
             diff = after.filter_traces(ours).compare_to(before.filter_traces(ours), "lineno")
             growth = sum(d.size_diff for d in diff)
-            print(f"\n80 ticks: memory held by drivers/ code grew by {growth} B")
-            # a replaced int counter can show up as one 32 B object; anything kept per tick
-            # would be >= 80 objects (>= 1280 B)
-            assert growth <= 64, [str(d) for d in diff if d.size_diff][:5]
+            kept = sum(d.count_diff for d in diff)
+            print(f"\n80 ticks: memory held by drivers/ code grew by {growth} B in {kept} objects")
+            # a replaced int counter can show up as one 32 B object, and the numba dispatcher
+            # of the look-ahead kernels keeps one or two small objects of its own now and then
+            # (bounded: none more after 10,000 further calls); anything kept per tick would be
+            # >= 80 objects (>= 1280 B)
+            assert kept <= 4 and growth <= 256, [str(d) for d in diff if d.size_diff][:5]
     finally:
         os.close(master)
         os.close(slave)

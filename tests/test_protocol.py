@@ -150,6 +150,29 @@ def test_command_round_trip_serial_and_can(seq, c, flags, wd, ahead):
         assert (raw == -32768) == (not math.isfinite(v))
 
 
+@settings(max_examples=200, deadline=None)
+@given(vals=st.lists(ahead_v, min_size=16, max_size=16))
+def test_ahead_kernels_equal_the_naive_per_value_versions(vals):
+    """The jitted hot-path kernels (drivers' write/_send) against the plain per-value rules."""
+    a = np.array(vals, dtype=np.float64).reshape(S.AHEAD, S.N_AXES)
+    raw = np.zeros(16, np.int16)
+    P.ahead_to_raw_into(a, raw)
+    assert raw.tolist() == [P.ahead_to_raw(v) for v in vals]
+    dst, counts = S.new_ahead(), np.zeros(2, np.int64)
+    P.ahead_clean_into(a, dst, counts)
+    want = [math.nan if not math.isfinite(v) else min(max(v, -10.0), 10.0) for v in vals]
+    np.testing.assert_array_equal(dst.reshape(-1), want)
+    assert counts[0] == sum(1 for v in vals if math.isinf(v))
+    assert counts[1] == sum(1 for v in vals if math.isfinite(v) and abs(v) > 10.0)
+    # the raw fast path of the encoder writes the same frame as the generic one
+    b1, b2 = bytearray(P.COMMAND_FRAME_LEN), bytearray(P.COMMAND_FRAME_LEN)
+    P.encode_command_into(b1, 3, 0.5, 0, 0, 0, ahead=a)
+    P.encode_command_into(b2, 3, 0.5, 0, 0, 0, ahead_raw=raw)
+    assert b1 == b2
+    with pytest.raises(ValueError, match="int16"):
+        P.encode_command_into(b2, 3, 0.5, 0, 0, 0, ahead_raw=raw.astype(np.int32))
+
+
 def test_ahead_quantisation_is_half_a_millivolt():
     b = bytearray(P.COMMAND_FRAME_LEN)
     rec = np.zeros(P.COMMAND_REC_LEN)
