@@ -18,7 +18,9 @@ flags) when no write comes for ``watchdog_ms`` of plant time.  The look-ahead of
 (``write(cmd, ahead)``) is applied as the board does: over a period whose command has not come
 (a late reader in real time, or a read with no write in lockstep) the plant gets the predicted
 correction for that period (``BoardWatchdog.output_for``); ``health()`` counts those periods
-(``lookahead_used``) and the ones past the look-ahead horizon (``lookahead_exhausted``).
+(``lookahead_used``) and the ones past the look-ahead horizon (``lookahead_exhausted``).  There is
+no wire: corrections and predictions reach the plant unquantised (the wire rounds predictions to
+0.5 mV and corrections to float32).
 
 Config: ``fs``, ``rpm``, ``rpm_ramp``, ``rpm_end``, ``imbalance``, ``seed``, ``noise``,
 ``pid_enabled`` (as ``hil_sim.plant.Plant``), ``params`` (a loaded parameter set or None for
