@@ -273,8 +273,10 @@ def warmup() -> None:
     a[0, 0] = 1.0
     a[0, 1] = 11.0
     a[0, 2] = math.inf
-    ahead_to_raw_into(a, np.empty(N_AHEAD, np.int16))
-    ahead_clean_into(a, S.new_ahead(), np.zeros(2, np.int64))
+    strided = np.full((S.AHEAD, 2 * S.N_AXES), np.nan)[:, ::2]   # a non-contiguous view too
+    for src in (a, strided):
+        ahead_to_raw_into(src, np.empty(N_AHEAD, np.int16))
+        ahead_clean_into(src, S.new_ahead(), np.zeros(2, np.int64))
 
 
 def _ahead_raws(ahead):
