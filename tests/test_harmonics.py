@@ -189,3 +189,47 @@ def test_2x_at_25000_rpm_locks():
     st = _states(bank)
     assert all(f is None for _, f in st), st
     assert all(s == "locked" for s, _ in st), st
+
+
+def test_2x_error_decays_at_the_per_harmonic_rate():
+    """The rule itself, measured: one axis (1x) on, 1×+2×, a 2× disturbance on 1x only, so the
+    2× error decays by ``(1 − μ_2)`` per sample with ``μ_2 = μ·|Ĝ(2Ω)|/|Ĝ(Ω)|`` (0.0015 at
+    11,873 rpm, μ = 0.01), not by ``(1 − μ)`` as with one μ for every harmonic (6.6× faster)."""
+    from lms_core.path import SecondaryPath
+
+    rpm, mu = 11873.0, 0.01
+    plant = Plant(fs=FS, rpm=rpm, imbalance="natural", seed=5)
+    bank = B.Bank(fs=FS)
+    s = bank.settings.copy()
+    s[:, B.SET_HARMONICS] = 3.0
+    s[:, B.SET_MU] = mu
+    bank.apply(s)
+    smp = S.new_sample()
+    out = S.new_command()
+    u = S.new_command()
+    n_on, ticks, w = SETTLE + BEFORE, 2400, 100
+    e = np.zeros(ticks)
+    ang = np.zeros(ticks)
+    for n in range(n_on + ticks):
+        if n == n_on:
+            s = bank.settings.copy()
+            s[0, B.SET_ENABLE] = 1.0
+            bank.apply(s)
+        u[:] = out
+        u[0] += 0.1 * math.cos(2.0 * plant.angle)
+        plant.step(u, smp)
+        bank.tick(smp, out)
+        if n >= n_on:
+            e[n - n_on] = smp[S.SENSOR]
+            ang[n - n_on] = plant.angle
+    amp = np.array([sync_amplitude(e[i:i + w], ang[i:i + w], 2)[0] for i in range(0, ticks - w, w)])
+    t = np.arange(amp.size) * w + w / 2
+    use = (t > 150) & (amp > 1.2e-3)          # after the fade-in; 4x the window's noise (0.3 mV)
+    # (with one μ for all harmonics the 2x error is gone within ~3 windows: too few to fit)
+    assert use.sum() >= 5, f"2x error fell below 1.2 mV within {use.sum()} windows: faster than μ_2: {amp}"
+    rate = -np.polyfit(t[use], np.log(amp[use]), 1)[0]
+    sp = SecondaryPath.default()
+    f1 = rpm / 60.0
+    want = mu * abs(sp.at(2 * f1)[0, 0]) / abs(sp.at(f1)[0, 0])
+    assert 0.6 * want < rate < 1.4 * want, (rate, want, amp)
+    assert bank.fault_name(0) is None
