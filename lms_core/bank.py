@@ -126,6 +126,10 @@ PATH_GAIN = 0
 PATH_FIR = 1
 
 MAX_HARMONICS = 8
+#: sync: a harmonic above this fraction of fs is not adapted (its weight decays at the rate μ):
+#: sampled, k·f and fs − k·f are the same sequence (two harmonics can alias onto one frequency
+#: and fight), and the identified table ends at 0.49·fs (docs/lms.md, "Harmonics")
+HARMONIC_MAX_FRAC = 0.49
 
 #: look-ahead depth: each tick the bank predicts its output for the next AHEAD periods
 #: (``Bank.ahead``); the daemon sends them with the command so that the board has the right
@@ -231,6 +235,9 @@ _DFIM = 27
 _ASLOW = 28
 _LOCK_S = 29
 _EN_PREV = 30
+#: relative speed change below which the cached path gain and filtered-x two-tap filter are reused
+GAIN_REUSE_REL = 1e-3
+
 _LATCH = 31
 _CLAMPFRAC = 32
 _YHOLD = 33
@@ -616,7 +623,11 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
 
     # model gain at the (lowest) cancelled harmonic, for status and fx/sync
     fk1 = k1 * f1
-    if m[A + _GC_F] != fk1 or m[A + _GC_MODE] != mode or m[A + _GC_VER] != m[G + G_PATHVER]:
+    # re-read the table only when the speed moved by more than GAIN_REUSE_REL (the path gain
+    # changes by far less than its own uncertainty over 0.1 % of frequency; the tach estimate
+    # jitters every tick, so an exact-equality cache would re-read it every tick)
+    if abs(m[A + _GC_F] - fk1) > GAIN_REUSE_REL * fk1 or m[A + _GC_MODE] != mode \
+            or m[A + _GC_VER] != m[G + G_PATHVER]:
         g_re, g_im = gain_at(m, P, mode, a, a, fk1)
         m[A + _GC_F] = fk1
         m[A + _GC_MODE] = mode
@@ -669,7 +680,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
                     xf += fir_tap(m, P, mode, a, j) * m[ro + rpos + j]
             else:
                 wt = omega * k1 * dt
-                if abs(wt - m[A + _FX_WT]) > 1e-6 * wt or m[A + _FX_GR] != g_re or m[A + _FX_GI] != g_im:
+                if abs(wt - m[A + _FX_WT]) > GAIN_REUSE_REL * wt or m[A + _FX_GR] != g_re or m[A + _FX_GI] != g_im:
                     # speed or model gain moved: re-derive the two-tap filter (else reuse it)
                     q = K.quarter_period_delay(wt, RH_N - 1)
                     ca, cb = K.two_tap_from_gain(g_re, g_im, wt, q)
@@ -726,6 +737,20 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
                     gr, gi = g_re, g_im
                 else:
                     gr, gi = gain_at(m, P, mode, a, a, fk)
+                # per-harmonic step: no harmonic's correction gain μ_k·|H_k| exceeds the lowest
+                # harmonic's μ·|H_k1| (with H = 1/Ĝ: μ_k = μ·|Ĝ(kΩ)|/|Ĝ(k1Ω)| where the path is
+                # weaker).  The notch's out-of-band loop gain grows with μ|H|; a 1/Ĝ step at 2×
+                # (|Ĝ| 6.6× below 1×'s at 12,000 rpm) drove the bearings' in-phase mode near
+                # 110 Hz unstable (docs/lms.md, "Harmonics")
+                muk = mu
+                if k != k1:
+                    hkr, hki = K.phase_correction(gr, gi, normalise)
+                    h1r_, h1i_ = K.phase_correction(g_re, g_im, normalise)
+                    nk = _hyp(hkr, hki)
+                    n1 = _hyp(h1r_, h1i_)
+                    if nk > n1:
+                        muk = mu * n1 / nk
+                above = fk > HARMONIC_MAX_FRAC / dt
                 if mimo:
                     # ΔW = -μ [H E]_a with H = Ĝ⁻¹ (normalise) or Ĝᴴ over the plane's 2×2 matrix
                     g12r, g12i = gain_at(m, P, mode, a, pa, fk)
@@ -748,11 +773,15 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
                         # row a of Ĝᴴ: conj(G_aa), conj(G_pa)
                         h1r, h1i = gr, -gi
                         h2r, h2i = g21r, -g21i
-                    wr, wi = K.sync_update(wr, wi, e, c, sn, h1r, h1i, mu, keep)
-                    wr, wi = K.sync_update(wr, wi, ep, c, sn, h2r, h2i, mu, 1.0)
+                    wr, wi = K.sync_update(wr, wi, e, c, sn, h1r, h1i, muk, keep)
+                    wr, wi = K.sync_update(wr, wi, ep, c, sn, h2r, h2i, muk, 1.0)
                 else:
                     hr, hi = K.phase_correction(gr, gi, normalise)
-                    wr, wi = K.sync_update(wr, wi, e, c, sn, hr, hi, mu, keep)
+                    wr, wi = K.sync_update(wr, wi, e, c, sn, hr, hi, muk, keep)
+                if above:
+                    # above HARMONIC_MAX_FRAC·fs: not adapted, the weight decays (no aliased output)
+                    wr = m[so + 2 * (k - 1)] * (1.0 - mu)
+                    wi = m[so + 2 * (k - 1) + 1] * (1.0 - mu)
                 m[so + 2 * (k - 1)] = wr
                 m[so + 2 * (k - 1) + 1] = wi
             amp += _hyp(wr, wi)

@@ -53,7 +53,7 @@ def _converge(bank, plant, ticks):
 
 CASES = [
     ("sync", B.ALGO_SYNC, B.REF_SINE, None, 1.0),
-    ("sync-1x3x", B.ALGO_SYNC, B.REF_SINE, None, 5.0),
+    ("sync-1x2x3x", B.ALGO_SYNC, B.REF_SINE, None, 7.0),
     ("fxlms-sine", B.ALGO_FXLMS, B.REF_SINE, None, 1.0),
     ("paper-sine", B.ALGO_PAPER, B.REF_SINE, None, 1.0),
     ("paper-sine-1x2x", B.ALGO_PAPER, B.REF_SINE, None, 3.0),
