@@ -272,6 +272,7 @@ G_TICKS = TACH_LEN + 1
 G_PATHVER = TACH_LEN + 2       # incremented by load_path (invalidates the gain caches)
 G_HOLD = TACH_LEN + 3          # 1 while the daemon holds the link (fade out, weights frozen)
 G_LOOKAHEAD = TACH_LEN + 4     # 1: compute Bank.ahead every tick (the default); 0: rows stay NaN
+G_ROT = TACH_LEN + 5           # cos(ω·dt) while the tach is locked (look-ahead on), else NaN
 G_COS = TACH_LEN + 8          # cos(kθ), k = 1..MAX_HARMONICS, this tick
 G_SIN = G_COS + MAX_HARMONICS  # sin(kθ)
 G_RCOS = G_SIN + MAX_HARMONICS     # cos(k·ω·dt): the rotation of harmonic k over one period
@@ -914,6 +915,7 @@ def _bank_tick(m, sample, out):
             p = a
         out[a] = _axis_main(m, a, O_S + a * N_SETTINGS, O_A + a * axl, O_S + p * N_SETTINGS,
                             O_A + p * axl, P, G, taps, tstate, omega, pulse, dt)
+    m[G + G_ROT] = r1 if (tach_ok and m[G + G_LOOKAHEAD] != 0.0) else math.nan
     m[G + G_TICKS] += 1.0
 
 
@@ -1002,6 +1004,11 @@ class Bank:
         #: now); NaN for axes the bank does not have.  Refreshed by every ``tick``; the daemon
         #: sends it with the command (``Driver.write(out, ahead)``).  Read-only by convention.
         self.ahead = self._g[G_AHEAD:G_AHEAD + AHEAD * N_AXES].reshape(AHEAD, N_AXES)
+        #: float64[1] view: cos(ω·dt), the 1× tone's rotation over one period, while the tach is
+        #: locked (NaN otherwise or with the look-ahead off).  Sent with the command (``rot``)
+        #: so the board can continue the correction past the look-ahead and fade it out along
+        #: that continuation on a watchdog trip (docs/protocol.md).  Read-only by convention.
+        self.rot = self._g[G_ROT:G_ROT + 1]
         self.set_lookahead(True)
         # bound fast path: one C-level partial call into the jitted tick (3 arguments)
         self.tick = functools.partial(_bank_tick, self._mem)
@@ -1040,6 +1047,7 @@ class Bank:
         ``sim`` driver never has a late command, so the daemon switches it off there."""
         self._g[G_LOOKAHEAD] = 1.0 if on else 0.0
         self.ahead[:] = math.nan
+        self.rot[0] = math.nan
         if on:
             self.ahead[:, :self.n_axes] = 0.0
 

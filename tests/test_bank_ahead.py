@@ -241,3 +241,24 @@ def test_late_commands_do_not_kick_the_rotor_when_the_board_uses_the_predictions
     for miss in ([4000], [4000, 4001], [4000, 4001, 4002, 4003]):
         dev = _late_periods(miss, use_ahead=True)
         assert dev < 5e-3, (miss, dev)
+
+
+def test_rot_is_the_one_period_rotation_of_the_1x_tone_while_the_tach_is_locked():
+    """``bank.rot`` = cos(2π f_rot / fs) from the tach (what the board needs to continue the
+    correction past the look-ahead); NaN before the tach locks and with the look-ahead off."""
+    plant = Plant(rpm=11873.0, imbalance="paper", seed=9)
+    bank = _bank(B.ALGO_SYNC)
+    smp = S.new_sample()
+    out = S.new_command()
+    plant.step(out, smp)
+    bank.tick(smp, out)
+    assert math.isnan(bank.rot[0])              # no edge yet
+    _converge(bank, plant, 400)
+    want = math.cos(2 * math.pi * 11873.0 / 60.0 / 2000.0)
+    assert bank.rot[0] == pytest.approx(want, abs=2e-4)
+    # and it is the rotation the predictions follow: a[j+1] + a[j-1] = 2·rot·a[j] (1× only)
+    a = bank.ahead[:, 0]
+    np.testing.assert_allclose(a[2] + a[0], 2 * bank.rot[0] * a[1], atol=1e-9)
+    bank.set_lookahead(False)
+    _converge(bank, plant, 10)
+    assert math.isnan(bank.rot[0])
