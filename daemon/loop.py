@@ -345,11 +345,15 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
         fl = sample[S.FLAGS]
         if fl == fl:
             if int(fl) & tripped_bit:
-                drv.arm()                   # the board watchdog tripped: re-arm it
+                # the board watchdog tripped (its outputs fade to zero): re-arm it, and fade
+                # the correction back in from zero rather than stepping it back on
+                drv.arm()
+                bstatus[:, ST_FADE] = 0.0
             elif not int(fl) & armed_bit and tick >= rearm_at:
                 # the board is not armed at all (it restarted: a power cycle, a crashed
                 # bench) and discards every correction: arm it (at most every 5 ms)
                 drv.arm()
+                bstatus[:, ST_FADE] = 0.0
                 rearm_at = tick + rearm_ticks
         bseq = sample[S.SEQ]
         missing = 0
