@@ -577,11 +577,13 @@ def test_garbage_flood_cannot_outlast_the_timeout():
         ok = drv.read(sample, 0.02)
         dt = time.monotonic() - t0
         stop.set()
+        port.reset_input_buffer()          # a flood thread stuck on the full 4 kB queue sees stop
         th.join(2)
         assert not ok and dt < 0.2, dt
         assert drv.health()["bytes_skipped"] > 1000
     finally:
         stop.set()
+        port.reset_input_buffer()          # else close()'s DISARM can block on the full queue
         drv.close()
 
 
