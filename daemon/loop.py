@@ -5,7 +5,7 @@ shares no interpreter (no GIL) with the supervisor's threads.
 Per tick (driver-clocked, the default): wait for the driver's next sample (``read(...,
 latest=True)``: after an overrun only the newest buffered sample is kept — skip ahead, never
 burst) → take a newly published parameter block if there is one (seqlock, never waits) →
-``bank.tick(sample, out)`` → ``driver.write(out, bank.ahead)`` (the correction and its
+``bank.step()`` (= ``bank.tick(bank.sample, bank.out)``; the driver reads into ``bank.sample``) → ``driver.write(out, bank.ahead)`` (the correction and its
 predictions for the next four periods, which the board applies over a period whose command is
 late: docs/protocol.md) → acknowledge the parameter block → one
 telemetry record into the shared ring and the three timing histograms (one jitted call).
@@ -234,15 +234,15 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
     hs = status.hist_stats
     ring_data = ring.data
     ring_hdr = ring.hdr
-    sample = S.new_sample()
+    sample = bank.sample      # the driver reads straight into the bank's own buffer ...
     prev = S.new_sample()
-    out = S.new_command()
+    held = S.new_sample()
+    out = bank.out            # ... and bank.step() writes its output here (one argument: cheaper)
     zero = S.new_command()
-    scratch = S.new_command()
     max_catchup = max(1, int(cfg.fs * 0.01))    # replay at most 10 ms of held input
     bstatus = bank.status
     btach = bank.tach_status
-    tick_fn = bank.tick
+    step = bank.step
     read = drv.read
     write = drv.write
     try_load = params.try_load
@@ -413,12 +413,15 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
             # hold the last one (ZOH of the input) so the rotor angle stays in step —
             # internal state only, nothing is written for them.  A long gap re-acquires.
             if missing <= max_catchup:
+                held[:] = sample
+                sample[:] = prev
                 for _ in range(missing):
-                    tick_fn(prev, scratch)
+                    step()
+                sample[:] = held
             else:
                 bank.reset_tach()
                 bstatus[:, ST_FADE] = 0.0
-        tick_fn(sample, out)
+        step()
         prev[:] = sample
         if id_on:
             # the probe on top of the (faded-out) balancer output

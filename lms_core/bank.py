@@ -73,7 +73,7 @@ import math
 import numpy as np
 from numba import njit
 
-from drivers.sample import CONTROL, N_AXES, SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_sample
+from drivers.sample import CONTROL, N_AXES, SAMPLE_LEN, SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_sample
 from lms_core import kernels as K
 from lms_core.path import MAX_FIR, SecondaryPath, fir_tap, flat_len, gain_at
 from lms_core.tach import (C_DT, N_TACH_STATUS, TACH_ACQUIRING, TACH_IMPLAUSIBLE, TACH_LEN, TACH_LOCKED,
@@ -289,6 +289,7 @@ _M_OAX = 3
 _M_OG = 4
 _M_OPATH = 5
 _M_PLEN = 6
+_M_OIO = 7            # the in-block sample buffer and output (Bank.sample, Bank.out, Bank.step)
 _M_HDR = 8
 
 
@@ -920,6 +921,15 @@ def _bank_tick(m, sample, out):
 
 
 @njit(cache=True)
+def _bank_step(m):
+    """:func:`_bank_tick` on the block's own sample buffer and output (RT-safe).  One array
+    argument instead of three: each array argument costs the numba dispatcher ~0.15 µs per call,
+    about a sixth of a whole four-axis tick."""
+    o = int(m[_M_OIO])
+    _bank_tick(m, m[o:o + SAMPLE_LEN], m[o + SAMPLE_LEN:o + SAMPLE_LEN + N_AXES])
+
+
+@njit(cache=True)
 def _bank_apply(m, new):
     """Copy a settings block in and validate each row once (RT-safe)."""
     n = int(m[_M_N])
@@ -975,9 +985,11 @@ class Bank:
         o_g = o_ax + n * axl
         o_path = o_g + G_LEN
         plen = flat_len(MAX_PATH_FREQS, MAX_FIR)
+        o_io = o_path + plen
         #: the one flat float64 block the jitted tick works on (views below alias it)
-        self._mem = np.zeros(o_path + plen, dtype=np.float64)
+        self._mem = np.zeros(o_io + SAMPLE_LEN + N_AXES, dtype=np.float64)
         m = self._mem
+        m[_M_OIO] = o_io
         m[_M_N] = n
         m[_M_AXLEN] = axl
         m[_M_OSET] = o_set
@@ -988,7 +1000,12 @@ class Bank:
         self.settings = m[o_set:o_ax].reshape(n, N_SETTINGS)
         self._ax = m[o_ax:o_g].reshape(n, axl)
         self._g = m[o_g:o_path]
-        self._path_region = m[o_path:]
+        self._path_region = m[o_path:o_io]
+        #: float64[SAMPLE_LEN] view: the sample buffer :meth:`step` reads (a driver can read
+        #: straight into it) and float64[4] view: the output :meth:`step` writes
+        self.sample = m[o_io:o_io + SAMPLE_LEN]
+        self.sample[:] = new_sample()
+        self.out = m[o_io + SAMPLE_LEN:o_io + SAMPLE_LEN + N_AXES]
         self._g[:TACH_LEN] = new_tach_state(fs, rpm_min=rpm_min, rpm_max=rpm_max, **tach_config)
         self._g[G_TAPS] = self.taps
         self.load_path(path)
@@ -1010,12 +1027,20 @@ class Bank:
         #: that continuation on a watchdog trip (docs/protocol.md).  Read-only by convention.
         self.rot = self._g[G_ROT:G_ROT + 1]
         self.set_lookahead(True)
-        # bound fast path: one C-level partial call into the jitted tick (3 arguments)
+        # bound fast paths: one C-level partial call into the jitted tick (3 arguments), and
+        # the in-block form the hard loop uses (1 argument: ~0.3 µs less dispatch per tick)
         self.tick = functools.partial(_bank_tick, self._mem)
+        self.step = functools.partial(_bank_step, self._mem)
 
     def tick(self, sample, out):  # noqa: F811 - replaced per instance by a partial (same contract)
         """RT-safe: process one sample (``drivers.sample`` layout) and write ``out[:n_axes]`` volts."""
         _bank_tick(self._mem, sample, out)
+
+    def step(self):  # noqa: F811 - replaced per instance by a partial (same contract)
+        """RT-safe: ``tick(self.sample, self.out)`` — the same tick on the bank's own sample
+        buffer and output, with one array argument less to dispatch twice (the hard loop's form:
+        the driver reads into ``bank.sample``)."""
+        _bank_step(self._mem)
 
     def apply(self, new_settings) -> None:
         """RT-safe (no allocation for a float64 array of the right shape): copy a settings block in.
@@ -1128,6 +1153,8 @@ class Bank:
                 sample[SENSOR:SENSOR + 4] = 0.01 * math.sin(2 * math.pi * n / rev)
                 sample[CONTROL:CONTROL + 4] = 0.02 * math.cos(2 * math.pi * n / rev)
                 self.tick(sample, out)
+        self.sample[:] = sample
+        self.step()
         sample[SENSOR] = math.nan
         self.tick(sample, out)
         s[:, SET_MU] = -1.0
@@ -1137,6 +1164,8 @@ class Bank:
         self.reset(0)
         self.reset_tach()
         self._ax[:] = 0.0
+        self.sample[:] = new_sample()
+        self.out[:] = 0.0
         self.set_hold(False)
         self.set_lookahead(self.lookahead)
         self.apply(saved)

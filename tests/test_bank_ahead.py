@@ -262,3 +262,27 @@ def test_rot_is_the_one_period_rotation_of_the_1x_tone_while_the_tach_is_locked(
     bank.set_lookahead(False)
     _converge(bank, plant, 10)
     assert math.isnan(bank.rot[0])
+
+
+def test_step_on_the_in_block_buffers_equals_tick():
+    """``bank.step()`` (the hard loop's one-argument form) is ``tick(bank.sample, bank.out)``."""
+    plant_a = Plant(rpm=12000.0, imbalance="paper", seed=11)
+    plant_b = Plant(rpm=12000.0, imbalance="paper", seed=11)
+    a = _bank(B.ALGO_SYNC)
+    b = _bank(B.ALGO_SYNC)
+    for bank in (a, b):
+        s = bank.settings.copy()
+        s[:, B.SET_ENABLE] = 1.0
+        bank.apply(s)
+    smp = S.new_sample()
+    out = S.new_command()
+    u = S.new_command()
+    for _ in range(1500):
+        plant_a.step(out, smp)
+        a.tick(smp, out)
+        plant_b.step(u, b.sample)
+        b.step()
+        u[:] = b.out
+        np.testing.assert_array_equal(out, b.out)
+        np.testing.assert_array_equal(a.ahead, b.ahead)
+    assert np.abs(out).max() > 0.1
