@@ -30,11 +30,12 @@ def _bank_for(algo: int, lookahead: bool = True) -> B.Bank:
     return bank
 
 
-def _tick_cost_us(algo: int, n: int, lookahead: bool = True) -> tuple[float, float, str]:
-    """Median and best per-tick cost of ``bank.tick`` called from Python (what the hard loop
-    pays).  A first bank runs a toy closed loop (sensor = runout + 0.38·correction of the last
-    tick) and its input frames are recorded; a second, identical bank replays them, so it runs
-    exactly the converged closed-loop path while only the call is timed (minus the bare loop)."""
+def _tick_cost_us(algo: int, n: int, lookahead: bool = True):
+    """Median and best per-tick cost of ``bank.tick(sample, out)`` and of ``bank.step()`` (the
+    hard loop's call on the bank's own buffers) called from Python, on alternate chunks.  A
+    first bank runs a toy closed loop (sensor = runout + 0.38·correction of the last tick) and
+    its input frames are recorded; a second, identical bank replays them, so it runs exactly
+    the converged closed-loop path while only the call is timed (minus the bare loop)."""
     fs = 2000.0
     f = 12000.0 / 60.0
     warm = 4000
@@ -59,17 +60,35 @@ def _tick_cost_us(algo: int, n: int, lookahead: bool = True) -> tuple[float, flo
     rows = [frames[warm + i] for i in range(n)]
     chunk = 5000
     reps = []
+    reps_step = []
+    step = bank.step
+    buf = bank.sample
+    copy = np.copyto
     for c in range(0, n - chunk + 1, chunk):
         part = rows[c:c + chunk]
-        t0 = time.perf_counter()
-        for r in part:
-            tick(r, out)
-        t1 = time.perf_counter()
-        for r in part:
-            pass
-        t2 = time.perf_counter()
-        reps.append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
-    return float(np.median(reps)), float(np.min(reps)), bank.state_name(0)
+        if (c // chunk) % 2 == 0:
+            t0 = time.perf_counter()
+            for r in part:
+                tick(r, out)
+            t1 = time.perf_counter()
+            for r in part:
+                pass
+            t2 = time.perf_counter()
+            reps.append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
+        else:
+            # the hard loop's call: the driver has read the sample into bank.sample; the copy
+            # that stands in for the driver here is timed alone and subtracted
+            t0 = time.perf_counter()
+            for r in part:
+                copy(buf, r)
+                step()
+            t1 = time.perf_counter()
+            for r in part:
+                copy(buf, r)
+            t2 = time.perf_counter()
+            reps_step.append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
+    return (float(np.median(reps)), float(np.min(reps)), float(np.median(reps_step)),
+            float(np.min(reps_step)), bank.state_name(0))
 
 
 def _padasip_comparison(n: int, taps: int = 20, mu: float = 0.01):
@@ -117,18 +136,23 @@ def run(quick: bool = False) -> str:
                  f"Python loop is subtracted; median and best over chunks of 5,000 ticks, {n} ticks in all, "
                  "at 12,000 rpm, tach locked, all four axes adapting):")
     lines.append("")
-    lines.append("The tick is timed twice, interleaved: as the kernel alone (look-ahead off) and with the "
+    lines.append("`step()` is the call the hard loop makes (the driver reads into `bank.sample`; one array "
+                 "argument for the numba dispatcher instead of three, ~0.3 µs less); `tick(sample, out)` "
+                 "is the general form, timed on alternate chunks of the same run. ")
+    lines.append("Each is timed twice: as the kernel alone (look-ahead off) and with the "
                  "four-period look-ahead the daemon sends with every command over a real link "
                  "(`Bank.ahead`, protocol v2; on by default).")
     lines.append("")
-    lines.append("| algorithm | look-ahead | µs/tick (median) | µs/tick (best) | target | axis state |")
-    lines.append("| --- | --- | --- | --- | --- | --- |")
+    lines.append("| algorithm | look-ahead | `step()` µs (median) | `step()` µs (best) | "
+                 "`tick(sample, out)` µs (median) | target | axis state |")
+    lines.append("| --- | --- | --- | --- | --- | --- | --- |")
     for algo, label in ((B.ALGO_PAPER, "paper LMS, 20 taps, sine"),
                         (B.ALGO_FXLMS, "filtered-x, 20 taps, sine"),
                         (B.ALGO_SYNC, "sync canceller, 1x")):
         for la in (False, True):
-            med, best, st = _tick_cost_us(algo, n, la)
-            lines.append(f"| {label} | {'on' if la else 'off'} | {med:.2f} | {best:.2f} | < 2 | {st} |")
+            med, best, smed, sbest, st = _tick_cost_us(algo, n, la)
+            lines.append(f"| {label} | {'on' if la else 'off'} | {smed:.2f} | {sbest:.2f} | {med:.2f} "
+                         f"| < 2 | {st} |")
     lines.append("")
     m = 20000 if quick else 100000
     t_pa, t_ours, dw, dy, de = _padasip_comparison(m)
