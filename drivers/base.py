@@ -10,10 +10,11 @@ command sanitising; a backend (``sim``, ``serial``, ``can``) fills only the priv
                                     "only what is already buffered, do not wait or produce");
                                     count damaged frames with ``self._bad(code)``; return False
                                     on timeout
-    _send(seq, cmd, flags, wd_us, ahead)
+    _send(seq, cmd, flags, wd_us, ahead, rot)
                                     send one command frame (``cmd``: float64[4], already clean;
                                     ``ahead``: float64[AHEAD, 4] look-ahead volts, already
-                                    clean, NaN = no prediction)
+                                    clean, NaN = no prediction; ``rot``: a float, NaN or in
+                                    [-1, 1], already clean)
     _close()                        release the transport
 
 A driver never imports ``lms_core`` or ``daemon``.
@@ -69,6 +70,7 @@ class Driver:
         self._no_ahead = S.new_ahead()       # all NaN: "no prediction" (arm/disarm/close, ahead=None)
         self._ahead_raw = np.full(P.N_AHEAD, P.AHEAD_NONE, dtype=np.int16)   # wire values (backends)
         self._ahead_counts = np.zeros(2, dtype=np.int64)   # look-ahead: [non-finite, clamped]
+        self._rot_bad = 0                    # write(rot): finite but outside [-1, 1], sent as NaN
         P.warmup()                           # the look-ahead kernels, before the first write
         self._is_open = False
         self._last_seq = -1
@@ -102,7 +104,7 @@ class Driver:
         if self._is_open:
             try:
                 self._send(self._echo_seq(), self._zero_cmd, P.CMD_DISARM, self._wd_us,
-                           self._no_ahead)
+                           self._no_ahead, math.nan)
             except Exception:
                 pass
             self._is_open = False
@@ -190,12 +192,19 @@ class Driver:
         self._last_seq = seq
         return True
 
-    def write(self, cmd: np.ndarray, ahead: np.ndarray | None = None) -> None:
+    def write(self, cmd: np.ndarray, ahead: np.ndarray | None = None, rot=None) -> None:
         """Send the four correction volts ``cmd`` (float64[4]), echoing the last sample's sequence,
         with the look-ahead ``ahead``: float64[AHEAD, 4] (``drivers.sample.new_ahead()``), row j
         the predicted correction for the period starting at sample seq + 1 + j, NaN = no
         prediction for that axis and row; None = no prediction at all (the board holds ``cmd``
-        over late periods, as with protocol version 1).
+        over late periods, as with protocol version 1), and ``rot`` = cos(2 pi f_rot / fs),
+        the rotation of the 1x tone over one period, with which the board continues the
+        correction past the look-ahead and fades it out on a watchdog trip: a float, or a
+        1-element float64 array (``rot[0]`` is read: pass a view such as ``bank.rot``, nothing
+        is allocated); None or NaN = unknown (the board holds past the look-ahead).  A
+        non-finite ``rot`` (+-inf) is sent as NaN (counted ``cmd_nonfinite``), a finite one
+        outside [-1, 1] as NaN (counted ``cmd_rot_invalid``); a ``rot`` that is neither a
+        number nor a 1-element array raises ValueError naming it.
 
         Bad values never go out: a non-finite correction is sent as 0 V (counted
         ``cmd_nonfinite``), one beyond +-10 V is clamped (counted ``cmd_clamped``).  In the
@@ -206,6 +215,7 @@ class Driver:
         """
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: write() on a closed driver")
+        r = self._clean_rot(rot)
         c = self._cmd
         lim = P.COMMAND_VOLT_LIMIT
         for i in range(S.N_AXES):
@@ -221,7 +231,7 @@ class Driver:
                 self._clamped += 1
             c[i] = v
         if ahead is None:
-            self._send_counted(c, 0, self._no_ahead)
+            self._send_counted(c, 0, self._no_ahead, r)
             return
         if getattr(ahead, "shape", None) != (S.AHEAD, S.N_AXES):
             raise ValueError(f"{self.kind} driver: write(ahead) of shape "
@@ -231,7 +241,33 @@ class Driver:
             raise ValueError(f"{self.kind} driver: write(ahead) of dtype {ahead.dtype}: expected "
                              "float64 (drivers.sample.new_ahead())")
         P.ahead_clean_into(ahead, self._ahead, self._ahead_counts)
-        self._send_counted(c, 0, self._ahead)
+        self._send_counted(c, 0, self._ahead, r)
+
+    def _clean_rot(self, rot) -> float:
+        """``write``'s rot as a float: NaN (unknown) or in [-1, 1].  RT-safe."""
+        if rot is None:
+            return math.nan
+        if isinstance(rot, np.ndarray):
+            if rot.size != 1:
+                raise ValueError(f"{self.kind} driver: write(rot) of shape {rot.shape}: expected "
+                                 "a float or a 1-element float64 array (e.g. bank.rot)")
+            v = float(rot.flat[0]) if rot.ndim != 1 else float(rot[0])
+        else:
+            try:
+                v = float(rot)
+            except (TypeError, ValueError):
+                raise ValueError(f"{self.kind} driver: write(rot={rot!r}): expected "
+                                 "cos(2 pi f_rot / fs) as a float, a 1-element float64 array, "
+                                 "or None") from None
+        if v != v:
+            return v
+        if v == math.inf or v == -math.inf:
+            self._nonfinite += 1
+            return math.nan
+        if not (-P.ROT_LIMIT <= v <= P.ROT_LIMIT):
+            self._rot_bad += 1
+            return math.nan
+        return v
 
     def arm(self) -> None:
         """Arm (or re-arm after a trip) the board watchdog: one command frame, zero correction,
@@ -239,19 +275,19 @@ class Driver:
         and drop to zero again if no valid command arrives within the timeout.  RT-safe."""
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: arm() on a closed driver")
-        self._send_counted(self._zero_cmd, P.CMD_ARM, self._no_ahead)
+        self._send_counted(self._zero_cmd, P.CMD_ARM, self._no_ahead, math.nan)
 
     def disarm(self) -> None:
         """Disarm the board watchdog: outputs to zero now.  RT-safe."""
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: disarm() on a closed driver")
-        self._send_counted(self._zero_cmd, P.CMD_DISARM, self._no_ahead)
+        self._send_counted(self._zero_cmd, P.CMD_DISARM, self._no_ahead, math.nan)
 
     def _echo_seq(self) -> int:
         return self._last_seq if self._last_seq >= 0 else 0
 
-    def _send_counted(self, cmd, flags: int, ahead) -> None:
-        if self._send(self._echo_seq(), cmd, flags, self._wd_us, ahead):
+    def _send_counted(self, cmd, flags: int, ahead, rot: float) -> None:
+        if self._send(self._echo_seq(), cmd, flags, self._wd_us, ahead, rot):
             self._n_out += 1
         else:
             self._tx_errors += 1
@@ -268,7 +304,7 @@ class Driver:
         ``bad_type``, ``bad_crc``, ``bad_value``, ``bad_length``), ``seq_gaps`` (missing sequence
         numbers), ``duplicates``, ``out_of_order``, ``seq_restarts``, ``stale_skipped``,
         ``timeouts``, ``frames_out``, ``tx_errors``, ``cmd_clamped``, ``cmd_nonfinite``,
-        ``last_seq``, ``board_armed``, ``board_tripped``, plus backend extras."""
+        ``cmd_rot_invalid``, ``last_seq``, ``board_armed``, ``board_tripped``, plus backend extras."""
         b = self._bad_counts
         h = {
             "kind": self.kind,
@@ -284,6 +320,7 @@ class Driver:
             "tx_errors": self._tx_errors,
             "cmd_clamped": self._clamped + int(self._ahead_counts[1]),
             "cmd_nonfinite": self._nonfinite + int(self._ahead_counts[0]),
+            "cmd_rot_invalid": self._rot_bad,
             "last_seq": self._last_seq,
             "board_armed": bool(self._last_flags & S.FLAG_WATCHDOG_ARMED),
             "board_tripped": bool(self._last_flags & S.FLAG_WATCHDOG_TRIPPED),
@@ -303,7 +340,8 @@ class Driver:
     def _recv_into(self, stage: np.ndarray, deadline: float) -> bool:
         raise NotImplementedError
 
-    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
+    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray,
+              rot: float) -> bool:
         raise NotImplementedError
 
     def _close(self) -> None:

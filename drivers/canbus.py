@@ -108,11 +108,12 @@ class CanDriver(Driver):
                 return True
             self._bad(st)
 
-    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
+    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray,
+              rot: float) -> bool:
         msg = self._msg
         P.ahead_to_raw_into(ahead, self._ahead_raw)
         P.encode_command_into(msg.data, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us,
-                              sync=False, ahead_raw=self._ahead_raw)
+                              sync=False, ahead_raw=self._ahead_raw, rot=rot)
         try:
             self._bus.send(msg, timeout=0.001)
             return True

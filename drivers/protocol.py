@@ -9,20 +9,23 @@ Frames (all little-endian, fixed size)::
     sample  board -> PC, one per tick   62 bytes  sync A5 5A | ver | 'S' | seq u32 | t_ns u64 |
                                                   sensor f32 x4 | control f32 x4 | tach f32 |
                                                   edge_age f32 | edges u16 | flags u16 | crc u16
-    command PC -> board, one per sample 62 bytes  sync A5 5A | ver 2 | 'C' | seq u32 |
+    command PC -> board, one per sample 66 bytes  sync A5 5A | ver 2 | 'C' | seq u32 |
                                                   correction f32 x4 | flags u16 | wd_us u16 |
-                                                  ahead i16 x (4 rows x 4 axes) | crc u16
+                                                  ahead i16 x (4 rows x 4 axes) | rot f32 | crc u16
 
 Command frames are version 2 (the look-ahead block: predicted corrections for the next
 :data:`drivers.sample.AHEAD` periods, int16 at 0.5 mV per LSB, -32768 = no prediction, which
-the board applies when the next command is late; see :meth:`BoardWatchdog.output_for`).
-Decoders also accept version-1 command frames (30 bytes, no look-ahead: all "no prediction");
+the board applies when the next command is late; see :meth:`BoardWatchdog.output_for`), and
+``rot`` = cos(2 pi f_rot / fs), the rotation of the 1x tone over one period (NaN = unknown),
+with which the board continues the correction past the look-ahead and fades it out on a trip.
+Decoders also accept version-1 command frames (30 bytes, no look-ahead: all "no prediction",
+rot NaN);
 encoders send version 2 unless asked otherwise.  Sample frames are version 1.
 
 The CRC is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor; check
 value 0x29B1 over ``b"123456789"``) over every byte after the sync word up to the CRC.  On CAN
 (FD) the frame is sent without its sync word and zero-padded to the next CAN FD length
-(sample: 60 -> 64 bytes, command v2: 60 -> 64 bytes, command v1: 28 -> 32 bytes).
+(sample: 60 -> 64 bytes, command v2: 64 bytes as it is, command v1: 28 -> 32 bytes).
 
 Real-time notes: the ``*_into`` / ``encode_*`` functions and :class:`StreamParser` work on
 preallocated ``bytearray``/``memoryview`` buffers with ``struct.Struct.pack_into`` /
@@ -54,17 +57,19 @@ TYPE_SAMPLE = 0x53              # 'S'
 TYPE_COMMAND = 0x43             # 'C'
 
 SAMPLE_STRUCT = struct.Struct("<HBBIQ4f4fffHHH")
-COMMAND_STRUCT = struct.Struct(f"<HBBI4fHH{S.AHEAD * S.N_AXES}hH")   # version 2
+COMMAND_STRUCT = struct.Struct(f"<HBBI4fHH{S.AHEAD * S.N_AXES}hfH")  # version 2
 COMMAND_V1_STRUCT = struct.Struct("<HBBI4fHHH")                      # version 1
 SAMPLE_FRAME_LEN = SAMPLE_STRUCT.size           # 62
-COMMAND_FRAME_LEN = COMMAND_STRUCT.size         # 62 (version 2)
+COMMAND_FRAME_LEN = COMMAND_STRUCT.size         # 66 (version 2)
 COMMAND_V1_FRAME_LEN = COMMAND_V1_STRUCT.size   # 30 (version 1)
 _CRC_STRUCT = struct.Struct("<H")
 _CMD_HEAD = struct.Struct("<HBBI4fHH")          # serial command up to the look-ahead block
 _CMD_HEAD_NOSYNC = struct.Struct("<BBI4fHH")
 N_AHEAD = S.AHEAD * S.N_AXES                    # 16 look-ahead values
 _AHEAD_STRUCT = struct.Struct(f"<{N_AHEAD}h")
-_AHEAD_OFF = _CMD_HEAD.size                     # 24: look-ahead block offset in the serial frame
+_AHEAD_OFF = _CMD_HEAD.size                     # 28: look-ahead block offset in the serial frame
+_F32_STRUCT = struct.Struct("<f")
+_ROT_OFF = _AHEAD_OFF + 2 * N_AHEAD             # 60: rot (f32) offset in the serial frame
 
 # command flags (u16)
 CMD_ARM = 0x0001                # arm / re-arm the board watchdog (clears TRIPPED)
@@ -78,7 +83,9 @@ COMMAND_VOLT_LIMIT = 10.0       # |correction| <= 10 V (board rejects frames bey
 AHEAD_LSB_V = 0.0005            # look-ahead: 0.5 mV per int16 step (range +-16.3835 V on the wire)
 AHEAD_NONE = -32768             # look-ahead raw value "no prediction" (the board holds)
 AHEAD_RAW_LIMIT = 20000         # |raw| <= 20000 (= the +-10 V corr rule); beyond: frame rejected
+ROT_LIMIT = 1.0                 # |rot| <= 1 (a cosine) or NaN (unknown); beyond: frame rejected
 WATCHDOG_DEFAULT_S = 0.005      # board default when a command carries wd_us == 0
+TRIP_FADE_DEFAULT_S = 0.020     # a watchdog trip fades the outputs to zero over this long
 WATCHDOG_MAX_US = 0xFFFF
 
 # CAN
@@ -86,7 +93,7 @@ CAN_ID_BASE_DEFAULT = 0x100
 CAN_ID_COMMAND_OFFSET = 0       # PC -> board, the higher priority of the two
 CAN_ID_SAMPLE_OFFSET = 1        # board -> PC
 CAN_SAMPLE_DLEN = 64            # CAN FD data length (DLC 15)
-CAN_COMMAND_DLEN = 64           # CAN FD data length (DLC 15), command version 2
+CAN_COMMAND_DLEN = 64           # CAN FD data length (DLC 15), command version 2 (no padding)
 CAN_COMMAND_V1_DLEN = 32        # CAN FD data length (DLC 13) of a version-1 command (still decoded)
 
 # decode status codes (0 = a good frame); the drivers count each kind
@@ -110,7 +117,8 @@ CMD_FLAGS = 5
 CMD_WD_US = 6
 CMD_VERSION = 7                 # the frame's version (1: no look-ahead, 2)
 CMD_AHEAD = 8                   # 8..23: look-ahead volts, row-major [row j][axis], NaN = no prediction
-COMMAND_REC_LEN = CMD_AHEAD + N_AHEAD   # 24
+CMD_ROT = CMD_AHEAD + N_AHEAD   # 24: cos(2 pi f_rot / fs), NaN = unknown (and in version 1)
+COMMAND_REC_LEN = CMD_ROT + 1   # 25
 
 
 # --- CRC-16/CCITT-FALSE --------------------------------------------------------------------
@@ -192,7 +200,7 @@ def encode_sample_into(buf, sample, offset: int = 0, *, sync: bool = True) -> in
 
 
 _SAMPLE_NOSYNC = struct.Struct("<BBIQ4f4fffHHH")
-_COMMAND_NOSYNC = struct.Struct(f"<BBI4fHH{N_AHEAD}hH")
+_COMMAND_NOSYNC = struct.Struct(f"<BBI4fHH{N_AHEAD}hfH")
 _COMMAND_V1_NOSYNC = struct.Struct("<BBI4fHHH")
 _NO_AHEAD_RAW = (AHEAD_NONE,) * N_AHEAD
 _I16 = np.dtype("<i2")
@@ -292,7 +300,7 @@ def _ahead_raws(ahead):
 def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: float,
                         flags: int = 0, wd_us: int = 0, offset: int = 0, *,
                         sync: bool = True, ahead=None, version: int = COMMAND_VERSION,
-                        ahead_raw=None) -> int:
+                        ahead_raw=None, rot: float = math.nan) -> int:
     """Pack a command frame (echoed ``seq``, four correction volts, flags, watchdog µs, and in
     version 2 the look-ahead block).
 
@@ -300,11 +308,13 @@ def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: floa
     row-major), NaN = no prediction; None = no prediction at all.  Each value goes through
     :func:`ahead_to_raw` (non-finite -> -32768, clamped to +-10 V).  ``ahead_raw`` instead: the
     16 wire values already converted (``int16[16]`` from :func:`ahead_to_raw_into`; the drivers'
-    hot path), copied as they are.  The caller passes
+    hot path), copied as they are.  ``rot``: cos(2 pi f_rot / fs), NaN = unknown, written as
+    float32 as it is (the caller sanitises: a finite value outside [-1, 1] makes a frame the
+    board rejects).  The caller passes
     corrections already checked (the drivers clamp and zero non-finite values; see
     :meth:`drivers.base.Driver.write`).  ``version=1`` writes the old 30-byte frame without
-    look-ahead (for tests and old boards; ``ahead`` must then be None).  Returns bytes written
-    (62, or 60 without sync; version 1: 30 / 28).  RT-safe (no buffer allocation; a small
+    look-ahead (for tests and old boards; ``ahead`` must then be None; ``rot`` is not sent).
+    Returns bytes written (66, or 64 without sync; version 1: 30 / 28).  RT-safe (no buffer allocation; a small
     transient tuple of the 16 raw values).
     """
     seq &= 0xFFFFFFFF
@@ -335,6 +345,7 @@ def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: floa
         buf[a0:a0 + 2 * N_AHEAD] = memoryview(ahead_raw).cast("B")
     else:
         _AHEAD_STRUCT.pack_into(buf, a0, *_ahead_raws(ahead))
+    _F32_STRUCT.pack_into(buf, a0 + 2 * N_AHEAD, _f32(rot))
     if sync:
         _CMD_HEAD.pack_into(buf, offset, SYNC_U16, COMMAND_VERSION, TYPE_COMMAND, seq,
                             c0, c1, c2, c3, flags, wd_us)
@@ -390,10 +401,13 @@ _C = COMMAND_VOLT_LIMIT
 _NAN = math.nan
 
 
-def _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out) -> int:
+def _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out,
+                   rot: float = _NAN) -> int:
     """Range-check and store one command; ``raws`` = the 16 look-ahead int16 values or None
-    (version 1).  Nothing is written unless the whole frame is good."""
+    (version 1); ``rot`` NaN or in [-1, 1].  Nothing is written unless the whole frame is good."""
     if not (-_C <= c0 <= _C and -_C <= c1 <= _C and -_C <= c2 <= _C and -_C <= c3 <= _C):
+        return BAD_VALUE
+    if rot == rot and not (-ROT_LIMIT <= rot <= ROT_LIMIT):
         return BAD_VALUE
     if raws is not None:
         for r in raws:
@@ -415,6 +429,7 @@ def _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out) -> int
         for r in raws:
             out[i] = _NAN if r == AHEAD_NONE else r * AHEAD_LSB_V
             i += 1
+    out[CMD_ROT] = rot
     return OK
 
 
@@ -422,7 +437,8 @@ def _decode_command_at(buf, p: int, out) -> int:
     """Version-2 serial command frame at ``p`` (CRC checked)."""
     (_, _, _, seq, c0, c1, c2, c3, flags, wd_us) = _CMD_HEAD.unpack_from(buf, p)
     raws = _AHEAD_STRUCT.unpack_from(buf, p + _AHEAD_OFF)
-    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, COMMAND_VERSION, raws, out)
+    rot = _F32_STRUCT.unpack_from(buf, p + _ROT_OFF)[0]
+    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, COMMAND_VERSION, raws, out, rot)
 
 
 def _decode_command_v1_at(buf, p: int, out) -> int:
@@ -444,8 +460,8 @@ def decode_sample_frame(buf, out, offset: int = 0) -> int:
 
 def decode_command_frame(buf, out, offset: int = 0) -> int:
     """Check and decode one complete serial command frame at ``buf[offset:]`` into ``out``
-    (float64[COMMAND_REC_LEN]): version 2 (62 bytes, with look-ahead) or version 1 (30 bytes,
-    look-ahead stored as NaN = no prediction).  The version byte fixes the length; fewer bytes
+    (float64[COMMAND_REC_LEN]): version 2 (66 bytes, with look-ahead and rot) or version 1 (30
+    bytes, look-ahead and rot stored as NaN = no prediction / unknown).  The version byte fixes the length; fewer bytes
     than that is BAD_LENGTH.  ``out`` is written only on :data:`OK`.  RT-safe."""
     avail = len(buf) - offset
     if avail < COMMAND_V1_FRAME_LEN:
@@ -494,7 +510,7 @@ def decode_sample_can(data, out) -> int:
 
 def decode_command_can(data, out) -> int:
     """Check and decode the data field of a CAN FD command frame: version 2 in 64 bytes, or
-    version 1 in 32 bytes (look-ahead stored as NaN); any other length, or a version whose
+    version 1 in 32 bytes (look-ahead and rot stored as NaN); any other length, or a version whose
     length does not match, is BAD_LENGTH.  RT-safe."""
     n = len(data)
     if n != CAN_COMMAND_DLEN and n != CAN_COMMAND_V1_DLEN:
@@ -517,7 +533,8 @@ def decode_command_can(data, out) -> int:
     if v == COMMAND_VERSION:
         (_, _, seq, c0, c1, c2, c3, flags, wd_us) = _CMD_HEAD_NOSYNC.unpack_from(data, 0)
         raws = _AHEAD_STRUCT.unpack_from(data, _AHEAD_OFF - 2)
-        return _store_command(seq, c0, c1, c2, c3, flags, wd_us, v, raws, out)
+        rot = _F32_STRUCT.unpack_from(data, _ROT_OFF - 2)[0]
+        return _store_command(seq, c0, c1, c2, c3, flags, wd_us, v, raws, out, rot)
     (_, _, seq, c0, c1, c2, c3, flags, wd_us, _) = _COMMAND_V1_NOSYNC.unpack_from(data, 0)
     return _store_command(seq, c0, c1, c2, c3, flags, wd_us, v, None, out)
 
@@ -691,64 +708,102 @@ _NAX = S.N_AXES
 
 
 class BoardWatchdog:
-    """The board's end of the arm/watchdog contract and of the look-ahead rule (docs/protocol.md,
-    "The board watchdog" and "Look-ahead").
+    """The board's end of the arm/watchdog contract, the look-ahead rule and the continuation
+    past it (docs/protocol.md, "The board watchdog" and "Look-ahead").
 
-    Outputs are zero unless armed.  A valid command with ``CMD_ARM`` arms (or re-arms, clearing
-    TRIPPED) with the timeout it carries (``wd_us``, 0 = 5 ms default); ``CMD_DISARM`` disarms.
-    While armed, every valid command feeds the watchdog; when none arrives for longer than the
-    timeout, :meth:`check` trips it: outputs zero, ARMED cleared, TRIPPED set, until an explicit
-    re-arm.  Times are in seconds on the board's clock.
+    Outputs are zero unless armed (or fading out after a trip, below).  A valid command with
+    ``CMD_ARM`` arms (or re-arms, clearing TRIPPED) with the timeout it carries (``wd_us``,
+    0 = 5 ms default); ``CMD_DISARM`` disarms and zeroes the outputs at once.  While armed,
+    every valid command feeds the watchdog; when none arrives for longer than the timeout,
+    :meth:`check` trips it: ARMED cleared and TRIPPED set at once, until an explicit re-arm.
+    Times are in seconds on the board's clock.
 
-    Look-ahead: the newest valid command answers sample ``s`` and carries ``corr`` plus
-    ``ahead[j]`` (the predicted correction for the period starting at sample ``s + 1 + j``).
-    :meth:`output_for` ``(n)`` is the correction to apply over the period that starts at
-    sample ``n`` (the newest sample sent): ``corr`` when ``n == s`` (or ``s`` is ahead of ``n``
-    or unknown); ``ahead[n - s - 1]`` when ``0 < n - s <= AHEAD``, per axis falling back to the
-    newest available earlier value (an earlier row, else ``corr``) where a row is "no
-    prediction" (NaN); past the horizon the last row is held (with the same fallback).
-    ``lookahead_used`` counts armed periods where at least one axis took a predicted value,
-    ``lookahead_exhausted`` armed periods past the horizon, ``late_periods`` every armed period
-    with ``n != s`` (the command for that period had not arrived).
+    Look-ahead: the newest valid command answers sample ``s`` and carries ``corr``,
+    ``ahead[j]`` (the predicted correction for the period starting at sample ``s + 1 + j``) and
+    ``rot`` = cos(2 pi f_rot / fs) (NaN = unknown).  :meth:`output_for` ``(n)`` is the
+    correction to apply over the period that starts at sample ``n`` (the newest sample sent),
+    with ``d = n - s``: ``corr`` when ``d == 0`` (or ``s`` is ahead of ``n`` or unknown);
+    ``ahead[d - 1]`` when ``1 <= d <= AHEAD``, per axis falling back to the newest available
+    earlier value (an earlier row, else ``corr``) where a row is "no prediction" (NaN); past
+    the horizon (``d > AHEAD``) the 1x sinusoid is continued per axis with
+    ``v(d) = 2 rot v(d-1) - v(d-2)`` from ``v(3)``, ``v(4)`` (the values for d = 3, 4 by the
+    rule above), each value clamped to +-10 V; with ``rot`` NaN the last value ``v(4)`` is
+    held (the version-1 behaviour).
+
+    Trip fade: on a trip the outputs do not drop to zero at once; they follow the same
+    continuation multiplied by a linear ramp over ``fade_n = round(fade_s * fs)`` periods
+    (period k = 1, 2, ... of the fade gets ``(fade_n - k) / fade_n``, so period ``fade_n`` and
+    everything after it is exactly zero).  ``fade_s = 0``: zero at once (the old behaviour).
+    A command without ARM does not bring the outputs back; an ARM ends the fade (outputs =
+    its corr); a DISARM zeroes at once.  The continuation and the ramp advance in periods of
+    the board's sample clock: call :meth:`output_for` once per period (``n`` + 1 each call;
+    a jump of ``n`` is stepped through, at most :data:`EXTRAP_MAX_STEPS` steps per call).
+
+    Counters: ``lookahead_used`` (armed periods where at least one axis took a predicted
+    value, within the horizon), ``lookahead_exhausted`` (armed periods past the horizon),
+    ``extrapolated`` (those of them continued with a known ``rot``), ``late_periods`` (every
+    armed period with ``n != s``), ``trips``, ``trip_fades`` (trips that started a fade).
 
     ``out`` (a list of 4) is the correction being applied: set to ``corr`` by a command, to the
-    chosen value by :meth:`output_for`, to zero by a trip or disarm.  RT-safe (no allocation).
+    chosen value by :meth:`output_for`, to zero by a disarm (and by a trip with ``fade_s = 0``).
+    Not RT-safe to construct; every method RT-safe (no allocation).
     """
 
-    def __init__(self, default_timeout_s: float = WATCHDOG_DEFAULT_S):
+    EXTRAP_MAX_STEPS = 1 << 16     # a longer jump of n in one call restarts the continuation
+
+    def __init__(self, default_timeout_s: float = WATCHDOG_DEFAULT_S,
+                 fade_s: float = TRIP_FADE_DEFAULT_S, fs: float = 2000.0):
         if not (default_timeout_s > 0.0 and math.isfinite(default_timeout_s)):
             raise ValueError(f"watchdog default timeout {default_timeout_s!r} s: expected > 0")
+        if not (fade_s >= 0.0 and math.isfinite(fade_s)):
+            raise ValueError(f"watchdog trip fade {fade_s!r} s: expected >= 0 (0 = cut at once)")
+        if not (fs > 0.0 and math.isfinite(fs)):
+            raise ValueError(f"watchdog sample rate fs={fs!r} Hz: expected > 0")
         self.default_timeout_s = default_timeout_s
         self.timeout_s = default_timeout_s
+        self.fade_s = float(fade_s)
+        self.fs = float(fs)
+        self.fade_n = int(round(self.fade_s * self.fs))   # fade length in periods (0: cut)
         self.armed = False
         self.tripped = False
         self.last_feed = 0.0
         self.trips = 0
+        self.trip_fades = 0
         self.trip_time = math.nan
         self.out = [0.0, 0.0, 0.0, 0.0]       # the correction volts actually applied
         self.corr = [0.0, 0.0, 0.0, 0.0]      # the newest valid command's corr
         self.ahead = [math.nan] * N_AHEAD     # ... and its look-ahead (row-major), NaN = none
+        self.rot = math.nan                   # ... and its rot, NaN = unknown
         self.cmd_seq = -1                     # ... and the sample it answers (-1: unknown)
+        self._x0 = [0.0, 0.0, 0.0, 0.0]       # continuation: v(d-1) ...
+        self._x1 = [0.0, 0.0, 0.0, 0.0]       # ... and v(d), per axis
+        self._xd = 0                          # d of _x1 (0: not started for this command)
+        self._fade_k = 0                      # periods of the fade done
+        self.fading = False
         self.lookahead_used = 0
         self.lookahead_exhausted = 0
+        self.extrapolated = 0
         self.late_periods = 0
 
     def command(self, c0: float, c1: float, c2: float, c3: float, flags: int, wd_us: int,
-                now: float, seq: int = -1, ahead=None) -> None:
+                now: float, seq: int = -1, ahead=None, rot=math.nan) -> None:
         """Apply one valid command frame received at ``now`` (board seconds).
 
         ``seq``: the sample it answers (-1 = unknown: its corr applies whatever the period);
         ``ahead``: its 16 look-ahead volts (a flat row-major sequence, e.g. the decoded record's
         ``rec[CMD_AHEAD:]``, or float64[AHEAD, N_AXES]), NaN = no prediction, None = none at
-        all (a version-1 command).  RT-safe."""
+        all (a version-1 command); ``rot``: cos(2 pi f_rot / fs), NaN = unknown (a value that
+        is not finite or outside [-1, 1] is taken as unknown).  RT-safe."""
         if flags & CMD_DISARM:
             self.armed = False
             self.tripped = False
+            self.fading = False
             self._zero()
             return
         if flags & CMD_ARM:
             self.armed = True
             self.tripped = False
+            self.fading = False
             self.timeout_s = wd_us * 1e-6 if wd_us else self.default_timeout_s
         if not self.armed:
             return
@@ -760,6 +815,9 @@ class BoardWatchdog:
         c[2] = o[2] = c2
         c[3] = o[3] = c3
         self.cmd_seq = int(seq) & 0xFFFFFFFF if seq >= 0 else -1
+        r = float(rot)
+        self.rot = r if -ROT_LIMIT <= r <= ROT_LIMIT else math.nan
+        self._xd = 0
         a = self.ahead
         if ahead is None:
             for i in range(N_AHEAD):
@@ -775,18 +833,30 @@ class BoardWatchdog:
     def command_rec(self, rec, now: float) -> None:
         """:meth:`command` from a decoded command record (float64[COMMAND_REC_LEN]).  RT-safe."""
         self.command(rec[CMD_CORR], rec[CMD_CORR + 1], rec[CMD_CORR + 2], rec[CMD_CORR + 3],
-                     int(rec[CMD_FLAGS]), int(rec[CMD_WD_US]), now, int(rec[CMD_SEQ]), None)
+                     int(rec[CMD_FLAGS]), int(rec[CMD_WD_US]), now, int(rec[CMD_SEQ]), None,
+                     rec[CMD_ROT])
         if self.armed:
             a = self.ahead
             for i in range(N_AHEAD):
                 a[i] = rec[CMD_AHEAD + i]
 
+    def _row_value(self, k: int, d: int) -> tuple:
+        """Axis k's value for 1 <= d <= AHEAD: row d-1, else the newest earlier row, else corr;
+        and whether it was a prediction."""
+        a = self.ahead
+        for j in range(d - 1, -1, -1):
+            r = a[j * _NAX + k]
+            if r == r:
+                return r, True
+        return self.corr[k], False
+
     def output_for(self, n: int) -> list:
         """The correction to apply over the period that starts at sample ``n`` (the newest
-        sample the board sent), written into and returned as :attr:`out` (zero unless armed).
-        Call once per period, after :meth:`check`.  RT-safe."""
+        sample the board sent), written into and returned as :attr:`out` (zero unless armed or
+        fading).  Call once per period, after :meth:`check`.  RT-safe."""
         o = self.out
-        if not self.armed:
+        armed = self.armed
+        if not armed and not self.fading:
             o[0] = o[1] = o[2] = o[3] = 0.0
             return o
         c = self.corr
@@ -794,35 +864,76 @@ class BoardWatchdog:
         d = (int(n) - s) & 0xFFFFFFFF if s >= 0 else 0
         if d == 0 or d >= 0x80000000:       # answered (or the command is ahead / unknown)
             o[0], o[1], o[2], o[3] = c[0], c[1], c[2], c[3]
-            return o
-        self.late_periods += 1
-        past = d > _AHEAD
-        if past:
-            self.lookahead_exhausted += 1
-            d = _AHEAD
-        a = self.ahead
-        used = False
-        for k in range(_NAX):
-            v = c[k]
-            for j in range(d - 1, -1, -1):   # row d-1, else the newest earlier row, else corr
-                r = a[j * _NAX + k]
-                if r == r:
-                    v = r
-                    used = True
-                    break
-            o[k] = v
-        if used and not past:
-            self.lookahead_used += 1
+        elif d <= _AHEAD:
+            used = False
+            for k in range(_NAX):
+                v, p = self._row_value(k, d)
+                o[k] = v
+                used = used or p
+            if armed:
+                self.late_periods += 1
+                if used:
+                    self.lookahead_used += 1
+        else:                                # past the horizon: continue the 1x sinusoid
+            x0, x1 = self._x0, self._x1
+            if self._xd == 0 or d < self._xd or d - self._xd > self.EXTRAP_MAX_STEPS:
+                for k in range(_NAX):
+                    x0[k] = self._row_value(k, _AHEAD - 1)[0]
+                    x1[k] = self._row_value(k, _AHEAD)[0]
+                self._xd = _AHEAD
+                if d - self._xd > self.EXTRAP_MAX_STEPS:
+                    self._xd = d             # a jump no board makes: restart the phase here
+            rot = self.rot
+            if rot == rot:
+                c2 = 2.0 * rot
+                lim = COMMAND_VOLT_LIMIT
+                while self._xd < d:
+                    for k in range(_NAX):
+                        v = c2 * x1[k] - x0[k]
+                        if v > lim:
+                            v = lim
+                        elif v < -lim:
+                            v = -lim
+                        x0[k] = x1[k]
+                        x1[k] = v
+                    self._xd += 1
+            else:
+                self._xd = d                 # rot unknown: hold v(4)
+            o[0], o[1], o[2], o[3] = x1[0], x1[1], x1[2], x1[3]
+            if armed:
+                self.late_periods += 1
+                self.lookahead_exhausted += 1
+                if rot == rot:
+                    self.extrapolated += 1
+        if not armed:                        # fading after a trip
+            self._fade_k += 1
+            m = self.fade_n - self._fade_k
+            if m <= 0:
+                self.fading = False
+                o[0] = o[1] = o[2] = o[3] = 0.0
+            else:
+                g = m / self.fade_n
+                o[0] *= g
+                o[1] *= g
+                o[2] *= g
+                o[3] *= g
         return o
 
     def check(self, now: float) -> bool:
-        """Trip if armed and starved past the timeout; True when it tripped on this call.  RT-safe."""
+        """Trip if armed and starved past the timeout; True when it tripped on this call.  The
+        flags change at once; the outputs fade out over the next ``fade_n`` periods of
+        :meth:`output_for` (or are zeroed now when ``fade_n`` is 0).  RT-safe."""
         if self.armed and now - self.last_feed > self.timeout_s:
             self.armed = False
             self.tripped = True
             self.trips += 1
             self.trip_time = now
-            self._zero()
+            if self.fade_n > 0:
+                self.fading = True
+                self._fade_k = 0
+                self.trip_fades += 1
+            else:
+                self._zero()
             return True
         return False
 

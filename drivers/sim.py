@@ -13,12 +13,14 @@ Two clocks:
   loop runs.  ARM/DISARM frames act at once and do not advance the plant.
 
 The board's watchdog is emulated exactly as on the wire (``drivers.protocol.BoardWatchdog``) on
-the plant's clock: outputs are zero until :meth:`arm`, and drop to zero (TRIPPED in the sample
-flags) when no write comes for ``watchdog_ms`` of plant time.  The look-ahead of each write
+the plant's clock: outputs are zero until :meth:`arm`, and fade to zero over ``trip_fade_ms``
+(TRIPPED in the sample flags at once) when no write comes for ``watchdog_ms`` of plant time.  The look-ahead of each write
 (``write(cmd, ahead)``) is applied as the board does: over a period whose command has not come
 (a late reader in real time, or a read with no write in lockstep) the plant gets the predicted
 correction for that period (``BoardWatchdog.output_for``); ``health()`` counts those periods
-(``lookahead_used``) and the ones past the look-ahead horizon (``lookahead_exhausted``).  There is
+(``lookahead_used``) and the ones past the look-ahead horizon (``lookahead_exhausted``; of
+those, ``extrapolated`` continued the 1x sinusoid with the write's ``rot``), and the trips that
+faded out (``trip_fades``).  There is
 no wire: corrections and predictions reach the plant unquantised (the wire rounds predictions to
 0.5 mV and corrections to float32).
 
@@ -26,7 +28,8 @@ Config: ``fs``, ``rpm``, ``rpm_ramp``, ``rpm_end``, ``imbalance``, ``seed``, ``n
 ``pid_enabled`` (as ``hil_sim.plant.Plant``), ``params`` (a loaded parameter set or None for
 ``hil_sim/params.yaml``), ``realtime`` (bool) or ``lockstep`` (bool, its opposite),
 ``spin_us`` (real time: busy-wait this long before each due instant, default 0),
-``watchdog_ms``, and ``plant`` (an already built object with ``step(u, sample)``; for tests).
+``watchdog_ms``, ``trip_fade_ms`` (the board's fade-out at a watchdog trip, default 20 ms, 0 =
+cut at once), and ``plant`` (an already built object with ``step(u, sample)``; for tests).
 """
 
 from __future__ import annotations
@@ -53,7 +56,8 @@ class SimDriver(Driver):
                  rpm_end: float | None = None, imbalance="paper", seed: int = 0,
                  noise: bool = True, pid_enabled=(True, True, True, True), params=None,
                  realtime: bool | None = None, lockstep: bool | None = None,
-                 spin_us: float = 0.0, watchdog_ms: float = 5.0, plant=None):
+                 spin_us: float = 0.0, watchdog_ms: float = 5.0,
+                 trip_fade_ms: float = P.TRIP_FADE_DEFAULT_S * 1e3, plant=None):
         super().__init__(watchdog_ms=watchdog_ms)
         try:
             fs = float(fs)
@@ -66,6 +70,14 @@ class SimDriver(Driver):
                                     "each other: give one of them")
         if realtime is None:
             realtime = not lockstep if lockstep is not None else True
+        try:
+            fade = float(trip_fade_ms)
+        except (TypeError, ValueError):
+            raise DriverConfigError(f"trip_fade_ms={trip_fade_ms!r}: expected milliseconds") from None
+        if not (0.0 <= fade <= 1000.0):
+            raise DriverConfigError(f"trip_fade_ms={trip_fade_ms!r}: expected 0 .. 1000 ms "
+                                    "(0 = cut to zero at a watchdog trip)")
+        self.trip_fade_ms = fade
         if not (0.0 <= float(spin_us) <= 1e4):
             raise DriverConfigError(f"spin_us={spin_us!r}: expected 0 .. 10000 µs")
         self.fs = fs
@@ -76,7 +88,7 @@ class SimDriver(Driver):
                                   pid_enabled=tuple(pid_enabled))
         self._params = params
         self.plant = plant
-        self._wd = P.BoardWatchdog(self._wd_us * 1e-6)
+        self._wd = P.BoardWatchdog(self._wd_us * 1e-6, fade * 1e-3, fs)
         self._u = np.zeros(S.N_AXES)
         self._pending = S.new_sample()
         self._has_pending = False
@@ -92,7 +104,7 @@ class SimDriver(Driver):
             if hasattr(self.plant, "warmup"):
                 self.plant.warmup()            # compile before the first read
         self._k = 0
-        self._wd = P.BoardWatchdog(self._wd.default_timeout_s)
+        self._wd = P.BoardWatchdog(self._wd.default_timeout_s, self._wd.fade_s, self.fs)
         self._step(self._pending)           # the first sample, at t_1, with zero output
         self._has_pending = True
         self._t0 = time.monotonic()
@@ -155,9 +167,10 @@ class SimDriver(Driver):
         self._step(stage)
         return True
 
-    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray) -> bool:
+    def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray,
+              rot: float) -> bool:
         self._wd.command(float(cmd[0]), float(cmd[1]), float(cmd[2]), float(cmd[3]),
-                         flags, wd_us, self._k / self.fs, seq, ahead)
+                         flags, wd_us, self._k / self.fs, seq, ahead, rot)
         if not self.realtime and not (flags & (P.CMD_ARM | P.CMD_DISARM)) and not self._has_pending:
             self._step(self._pending)
             self._has_pending = True
@@ -169,4 +182,6 @@ class SimDriver(Driver):
                 "watchdog_trips": self._wd.trips,
                 "lookahead_used": self._wd.lookahead_used,
                 "lookahead_exhausted": self._wd.lookahead_exhausted,
+                "extrapolated": self._wd.extrapolated,
+                "trip_fades": self._wd.trip_fades,
                 "late_periods": self._wd.late_periods}

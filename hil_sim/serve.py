@@ -8,8 +8,8 @@
 
 The bench streams sample frames at ``--fs`` (real time: absolute deadlines on the monotonic
 clock; a late tick is skipped, never burst) and applies each valid command frame through the
-board watchdog (``drivers.protocol.BoardWatchdog``: outputs zero until ARM, zero again when
-commands stop for the armed timeout).  Wire format: docs/protocol.md.  ``--lockstep`` advances
+board watchdog (``drivers.protocol.BoardWatchdog``: outputs zero until ARM, faded to zero
+over ``--trip-fade-ms`` when commands stop for the armed timeout).  Wire format: docs/protocol.md.  ``--lockstep`` advances
 the plant only on a command answering the current sample (deterministic, as fast as the PC
 answers).  ``--inject`` schedules faults (hil_sim/inject.py).  SIGTERM/SIGINT stop it cleanly
 (the link is removed); ``--json`` prints a summary object at exit.
@@ -52,10 +52,11 @@ class ServeError(RuntimeError):
 class Board:
     """The board's logic, independent of the transport.  ``tick`` makes the next sample."""
 
-    def __init__(self, plant, fs: float, watchdog_ms: float = 5.0, injector=None):
+    def __init__(self, plant, fs: float, watchdog_ms: float = 5.0, injector=None,
+                 trip_fade_ms: float = P.TRIP_FADE_DEFAULT_S * 1e3):
         self.plant = plant
         self.fs = fs
-        self.wd = P.BoardWatchdog(watchdog_ms * 1e-3)
+        self.wd = P.BoardWatchdog(watchdog_ms * 1e-3, trip_fade_ms * 1e-3, fs)
         self.injector = injector
         self.sample = S.new_sample()
         self.u = np.zeros(S.N_AXES)
@@ -430,10 +431,11 @@ class Bench:
             "commands": {"valid": b.cmds_in, "bad": b.cmds_bad, "stale": b.cmds_stale,
                          "unarmed": b.cmds_unarmed, "arms": b.arms},
             "watchdog": {"armed": wd.armed, "tripped": wd.tripped, "trips": wd.trips,
+                         "trip_fades": wd.trip_fades, "fade_ms": round(wd.fade_s * 1e3, 3),
                          "timeout_ms": round(wd.timeout_s * 1e3, 3),
                          "trip_delay_ms": [round(d * 1e3, 3) for d in b.trip_delays if d == d]},
             "lookahead": {"used": wd.lookahead_used, "exhausted": wd.lookahead_exhausted,
-                          "late_periods": wd.late_periods},
+                          "extrapolated": wd.extrapolated, "late_periods": wd.late_periods},
             "command_latency": b.latency_percentiles(),
             "injected": dict(b.injector.counts) if b.injector else {},
         }
@@ -475,6 +477,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                         "yet) or the watchdog starves and the plant moves on (default 0.1)")
     p.add_argument("--watchdog-ms", type=float, default=5.0,
                    help="board watchdog timeout used when an ARM carries 0 (default 5 ms)")
+    p.add_argument("--trip-fade-ms", type=float, default=P.TRIP_FADE_DEFAULT_S * 1e3,
+                   help="at a watchdog trip, fade the outputs to zero over this long along the "
+                        "continued correction (default 20 ms; 0 = cut to zero at once)")
     p.add_argument("--inject", action="append", default=[], metavar="SPEC",
                    help="fault KIND@START[+DUR][:K=V,...] (repeatable; see hil_sim/inject.py)")
     p.add_argument("--rt-priority", type=int, default=0,
@@ -519,6 +524,9 @@ def run_serve(args: argparse.Namespace, *, plant=None, bus=None, ready=None, ben
         return _fail(f"--fs {args.fs!r}: expected 1 .. 1e6 Hz")
     if not (math.isfinite(args.watchdog_ms) and 0.001 <= args.watchdog_ms <= 65.535):
         return _fail(f"--watchdog-ms {args.watchdog_ms!r}: expected 0.001 .. 65.535 ms")
+    if not (math.isfinite(args.trip_fade_ms) and 0.0 <= args.trip_fade_ms <= 1000.0):
+        return _fail(f"--trip-fade-ms {args.trip_fade_ms!r}: expected 0 .. 1000 ms "
+                     "(0 = cut to zero at a trip)")
     if args.seconds is not None and not (args.seconds > 0 and math.isfinite(args.seconds)):
         return _fail(f"--seconds {args.seconds!r}: expected a duration > 0 s")
     if not (args.lockstep_timeout > 0 and math.isfinite(args.lockstep_timeout)):
@@ -573,7 +581,8 @@ def run_serve(args: argparse.Namespace, *, plant=None, bus=None, ready=None, ben
             print(f"amb-hil serve: warning: SCHED_FIFO {args.rt_priority} not permitted ({e}); "
                   "running with normal scheduling", file=sys.stderr)
 
-    board = Board(plant, args.fs, args.watchdog_ms, injector if injector else None)
+    board = Board(plant, args.fs, args.watchdog_ms, injector if injector else None,
+                  args.trip_fade_ms)
     bench = Bench(board, link, lockstep=args.lockstep, seconds=args.seconds,
                   lockstep_timeout=args.lockstep_timeout)
     if bench_out is not None:

@@ -82,15 +82,24 @@ def test_sim_lockstep_arm_write_and_watchdog():
         assert drv.read(sample, 0.0) and sample[S.SEQ] == 3
         np.testing.assert_array_equal(plant.u_log[-1], cmd)
         assert int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_ARMED and int(sample[S.FLAGS]) & S.FLAG_PID_OFF_1X
-        # stop writing: reads advance with the held correction until 5 ms of plant time pass
+        # stop writing: reads advance with the held correction until 5 ms of plant time pass,
+        # then the trip (flags at once) fades it out over 20 ms = 40 periods (rot unknown: held)
         trip_at = None
-        for _ in range(20):
+        fade = []
+        for _ in range(70):
             drv.read(sample, 0.0)
-            if int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED and trip_at is None:
-                trip_at = sample[S.T]
-                assert np.all(plant.u_log[-1] == 0.0)
+            if int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED:
+                if trip_at is None:
+                    trip_at = sample[S.T]
+                fade.append(plant.u_log[-1].copy())
+            assert not (int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED
+                        and int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_ARMED)
         assert trip_at is not None
         assert 0.005 < trip_at - 3 / 2000.0 <= 0.005 + 2 / 2000.0
+        g = np.array([f[0] / cmd[0] for f in fade])
+        np.testing.assert_allclose(g[:40], (40 - np.arange(1, 41)) / 40, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.array(fade) / cmd, np.outer(g, np.ones(4)), atol=1e-12)
+        assert np.all(np.array(fade[39:]) == 0.0) and drv.health()["trip_fades"] == 1
         drv.write(cmd)                              # no auto re-arm
         drv.read(sample, 0.0)
         assert np.all(plant.u_log[-1] == 0.0)
@@ -306,7 +315,7 @@ def test_serial_write_sanitises_commands():
         np.testing.assert_array_equal(rec[P.CMD_CORR:P.CMD_CORR + 4], [0.0, 10.0, 0.0, 0.25])
         h = drv.health()
         assert h["cmd_nonfinite"] == 2 and h["cmd_clamped"] == 1 and h["frames_out"] == 2
-        assert np.all(np.isnan(rec[P.CMD_AHEAD:]))         # write(cmd): no prediction at all
+        assert np.all(np.isnan(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD]))         # write(cmd): no prediction at all
         # the look-ahead: NaN passes as "no prediction" (uncounted), inf too (counted), clamp
         ahead = S.new_ahead()
         ahead[0] = (0.5, -12.0, math.inf, math.nan)
@@ -316,7 +325,7 @@ def test_serial_write_sanitises_commands():
         np.testing.assert_array_equal(ahead, keep)          # the caller's array is not touched
         parser.feed(port.read(port.in_waiting))
         assert parser.next_into(rec) == P.OK and rec[P.CMD_VERSION] == 2
-        got = rec[P.CMD_AHEAD:].reshape(S.AHEAD, S.N_AXES)
+        got = rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD].reshape(S.AHEAD, S.N_AXES)
         want = S.new_ahead()
         want[0] = (0.5, -10.0, math.nan, math.nan)
         want[3] = (10.0, -10.0, 10.0, math.nan)
@@ -328,7 +337,7 @@ def test_serial_write_sanitises_commands():
         drv.arm()                                           # arm sends no prediction
         parser.feed(port.read(port.in_waiting))
         assert parser.next_into(rec) == P.OK and rec[P.CMD_FLAGS] == P.CMD_ARM
-        assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
+        assert np.all(np.isnan(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD]))
     finally:
         drv.close()
 
@@ -408,10 +417,10 @@ def test_can_virtual_round_trip_and_bad_frames():
             assert all(m is not None and m.arbitration_id == 0x100 and m.is_fd for m in msgs)
             assert all(len(m.data) == P.CAN_COMMAND_DLEN for m in msgs)
             assert P.decode_command_can(msgs[0].data, rec) == P.OK and rec[P.CMD_FLAGS] == P.CMD_ARM
-            assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
+            assert np.all(np.isnan(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD]))
             assert P.decode_command_can(msgs[1].data, rec) == P.OK and rec[P.CMD_SEQ] == 6
             np.testing.assert_array_equal(rec[P.CMD_CORR:P.CMD_CORR + 4], [1.0, -1.0, 0.5, -0.5])
-            np.testing.assert_array_equal(rec[P.CMD_AHEAD:], ahead.reshape(-1))
+            np.testing.assert_array_equal(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD], ahead.reshape(-1))
         m = board.recv(0.1)                          # close() sends a DISARM
         assert m is not None and P.decode_command_can(m.data, rec) == P.OK
         assert rec[P.CMD_FLAGS] == P.CMD_DISARM

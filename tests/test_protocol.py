@@ -19,6 +19,8 @@ DBC = Path(__file__).resolve().parents[1] / "drivers" / "ambalance.dbc"
 
 volts = st.floats(-P.SAMPLE_VOLT_LIMIT, P.SAMPLE_VOLT_LIMIT, allow_nan=False, width=32)
 corr = st.floats(-P.COMMAND_VOLT_LIMIT, P.COMMAND_VOLT_LIMIT, allow_nan=False, width=32)
+rots = st.one_of(st.just(math.nan), st.floats(-1.0, 1.0, width=32))
+ROT_200HZ = math.cos(2 * math.pi * 200 / 2000)     # 12,000 rpm at 2 kHz
 
 
 def make_sample(seq=1, t=0.5, sensors=(0.1, -0.2, 0.3, -0.4), control=(1.0, -1.0, 0.5, -0.5),
@@ -51,11 +53,11 @@ def test_crc_check_value_table_and_fast_agree():
 
 
 def test_layout_sizes_match_the_doc():
-    assert P.SAMPLE_FRAME_LEN == 62 and P.COMMAND_FRAME_LEN == 62 and P.COMMAND_V1_FRAME_LEN == 30
-    assert P.SAMPLE_FRAME_LEN - 2 <= P.CAN_SAMPLE_DLEN and P.COMMAND_FRAME_LEN - 2 <= P.CAN_COMMAND_DLEN
+    assert P.SAMPLE_FRAME_LEN == 62 and P.COMMAND_FRAME_LEN == 66 and P.COMMAND_V1_FRAME_LEN == 30
+    assert P.SAMPLE_FRAME_LEN - 2 <= P.CAN_SAMPLE_DLEN and P.COMMAND_FRAME_LEN - 2 == P.CAN_COMMAND_DLEN
     assert P.CAN_COMMAND_DLEN == 64 and P.CAN_COMMAND_V1_DLEN == 32
     assert S.AHEAD == 4 and S.new_ahead().shape == (4, 4) and np.all(np.isnan(S.new_ahead()))
-    assert P.COMMAND_REC_LEN == P.CMD_AHEAD + 16
+    assert P.CMD_ROT == P.CMD_AHEAD + 16 and P.COMMAND_REC_LEN == P.CMD_ROT + 1
 
 
 def test_worked_example_in_docs_is_what_the_encoder_produces():
@@ -69,19 +71,21 @@ def test_worked_example_in_docs_is_what_the_encoder_produces():
     a[0] = (0.4, -0.3, 0.0, 0.0)
     a[1] = (0.25, -0.35, 0.0, 0.0)
     c = bytearray(P.COMMAND_FRAME_LEN)
-    P.encode_command_into(c, 7, 0.5, -0.25, 0.0, 0.0, P.CMD_ARM, 5000, ahead=a)
+    P.encode_command_into(c, 7, 0.5, -0.25, 0.0, 0.0, P.CMD_ARM, 5000, ahead=a, rot=ROT_200HZ)
     assert c.hex(" ") in doc
+    assert struct.pack("<f", ROT_200HZ).hex(" ") == "bd 1b 4f 3f" and "`bd 1b 4f 3f`" in doc
     v1 = bytearray(P.COMMAND_V1_FRAME_LEN)
     P.encode_command_into(v1, 7, 0.5, -0.25, 0.0, 0.0, P.CMD_ARM, 5000, version=1)
     assert v1.hex(" ") in doc
     assert f"CRC 0x{P.crc16_ccitt(frame(s)[2:60]):04X}" in doc
-    assert f"CRC 0x{P.crc16_ccitt(c[2:60]):04X}" in doc and f"CRC 0x{P.crc16_ccitt(v1[2:28]):04X}" in doc
+    assert f"CRC 0x{P.crc16_ccitt(c[2:64]):04X}" in doc and f"CRC 0x{P.crc16_ccitt(v1[2:28]):04X}" in doc
     # the raw values the doc spells out
     assert [P.ahead_to_raw(v) for v in (0.4, -0.3, 0.25, -0.35)] == [800, -600, 500, -700]
     rec = np.zeros(P.COMMAND_REC_LEN)
     assert P.decode_command_frame(c, rec) == P.OK
     np.testing.assert_allclose(rec[P.CMD_AHEAD:P.CMD_AHEAD + 8], [0.4, -0.3, 0, 0, 0.25, -0.35, 0, 0])
-    assert np.all(np.isnan(rec[P.CMD_AHEAD + 8:]))
+    assert np.all(np.isnan(rec[P.CMD_AHEAD + 8:P.CMD_ROT]))
+    assert rec[P.CMD_ROT] == pytest.approx(ROT_200HZ, abs=1e-7)
 
 
 @settings(max_examples=200, deadline=None)
@@ -124,21 +128,22 @@ def expected_ahead(v: float) -> float:
 @settings(max_examples=200, deadline=None)
 @given(seq=st.integers(0, 2**32 - 1), c=st.lists(corr, min_size=4, max_size=4),
        flags=st.integers(0, 0xFFFF), wd=st.integers(0, 0xFFFF),
-       ahead=st.one_of(st.none(), st.lists(ahead_v, min_size=16, max_size=16)))
-def test_command_round_trip_serial_and_can(seq, c, flags, wd, ahead):
+       ahead=st.one_of(st.none(), st.lists(ahead_v, min_size=16, max_size=16)), rot=rots)
+def test_command_round_trip_serial_and_can(seq, c, flags, wd, ahead, rot):
     a = None if ahead is None else np.array(ahead).reshape(S.AHEAD, S.N_AXES)
     b = bytearray(P.COMMAND_FRAME_LEN)
-    assert P.encode_command_into(b, seq, *c, flags, wd, ahead=a) == 62
+    assert P.encode_command_into(b, seq, *c, flags, wd, ahead=a, rot=rot) == 66
     rec = np.zeros(P.COMMAND_REC_LEN)
     assert P.decode_command_frame(b, rec) == P.OK
     cb = bytearray(P.CAN_COMMAND_DLEN)
-    assert P.encode_command_into(cb, seq, *c, flags, wd, sync=False, ahead=a) == 60
+    assert P.encode_command_into(cb, seq, *c, flags, wd, sync=False, ahead=a, rot=rot) == 64
     rec2 = np.zeros(P.COMMAND_REC_LEN)
     assert P.decode_command_can(cb, rec2) == P.OK
     want = np.full(16, np.nan) if ahead is None else np.array([expected_ahead(v) for v in ahead])
     for r in (rec, rec2):
         assert r[P.CMD_SEQ] == seq and r[P.CMD_FLAGS] == flags and r[P.CMD_WD_US] == wd
         assert r[P.CMD_VERSION] == 2
+        assert (math.isnan(rot) and math.isnan(r[P.CMD_ROT])) or r[P.CMD_ROT] == rot   # f32: exact
         np.testing.assert_array_equal(r[P.CMD_CORR:P.CMD_CORR + 4], c)
         got = r[P.CMD_AHEAD:P.CMD_AHEAD + 16]
         np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
@@ -180,7 +185,7 @@ def test_ahead_quantisation_is_half_a_millivolt():
     vals = rng.uniform(-10, 10, size=(S.AHEAD, S.N_AXES))
     P.encode_command_into(b, 1, 0, 0, 0, 0, ahead=vals)
     assert P.decode_command_frame(b, rec) == P.OK
-    err = np.abs(rec[P.CMD_AHEAD:].reshape(4, 4) - vals)
+    err = np.abs(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD].reshape(4, 4) - vals)
     assert err.max() <= 0.00025 + 1e-12 and err.max() > 1e-5   # rounded to the LSB, not exact
 
 
@@ -201,12 +206,12 @@ def test_v1_command_frames_still_decoded_as_no_prediction():
     assert P.decode_command_frame(b, rec) == P.OK
     assert rec[P.CMD_SEQ] == 42 and rec[P.CMD_VERSION] == 1 and rec[P.CMD_WD_US] == 2000
     np.testing.assert_array_equal(rec[P.CMD_CORR:P.CMD_CORR + 4], [0.5, -0.25, 1.0, -1.0])
-    assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
+    assert np.all(np.isnan(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD])) and math.isnan(rec[P.CMD_ROT])
     cb = bytearray(P.CAN_COMMAND_V1_DLEN)
     assert P.encode_command_into(cb, 43, 0.5, 0, 0, 0, version=1, sync=False) == 28
     rec[:] = -7.0
     assert P.decode_command_can(cb, rec) == P.OK and rec[P.CMD_SEQ] == 43 and rec[P.CMD_VERSION] == 1
-    assert np.all(np.isnan(rec[P.CMD_AHEAD:]))
+    assert np.all(np.isnan(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD]))
     # a v1 frame in a 64-byte CAN field, or a v2 frame in a 32-byte one: the length is wrong
     assert P.decode_command_can(bytes(cb) + bytes(32), rec) == P.BAD_LENGTH
     c2 = bytearray(P.CAN_COMMAND_DLEN)
@@ -295,7 +300,7 @@ def test_ahead_raw_beyond_ten_volts_rejects_the_frame(raw, ok):
         P.encode_command_into(b, 5, 0.25, 0, 0, 0, sync=sync)
         base = 2 if sync else 0
         struct.pack_into("<h", b, base + 26 + 2 * 9, raw)               # row 2, axis 1y
-        struct.pack_into("<H", b, base + 58, P.crc16_ccitt(bytes(b[base:base + 58])))
+        struct.pack_into("<H", b, base + 62, P.crc16_ccitt(bytes(b[base:base + 62])))
         st_ = P.decode_command_frame(b, rec) if sync else P.decode_command_can(b, rec)
         if ok:
             assert st_ == P.OK
@@ -320,10 +325,11 @@ def test_every_single_bit_flip_of_a_v2_command_is_detected():
     a[1, :2] = (0.25, -0.35)
     rec = np.zeros(P.COMMAND_REC_LEN)
     good = bytearray(P.COMMAND_FRAME_LEN)
-    P.encode_command_into(good, 77, 0.5, -0.25, 0.125, 9.0, P.CMD_ARM, 5000, ahead=a)
+    P.encode_command_into(good, 77, 0.5, -0.25, 0.125, 9.0, P.CMD_ARM, 5000, ahead=a, rot=ROT_200HZ)
     assert P.decode_command_frame(good, rec) == P.OK
     can = bytearray(P.CAN_COMMAND_DLEN)
-    P.encode_command_into(can, 77, 0.5, -0.25, 0.125, 9.0, P.CMD_ARM, 5000, ahead=a, sync=False)
+    P.encode_command_into(can, 77, 0.5, -0.25, 0.125, 9.0, P.CMD_ARM, 5000, ahead=a, sync=False,
+                          rot=ROT_200HZ)
     assert P.decode_command_can(can, rec) == P.OK
     for i in range(len(good) * 8):
         b = bytearray(good)
@@ -333,7 +339,7 @@ def test_every_single_bit_flip_of_a_v2_command_is_detected():
         p.feed(bytes(b))
         while (st_ := p.next_into(rec)) != P.NEED_MORE:
             assert st_ != P.OK, f"stream: serial bit {i} flip not detected"
-    for i in range(60 * 8):               # the CRC-covered bytes and the CRC (not the padding)
+    for i in range(64 * 8):               # the CRC-covered bytes and the CRC (no padding in v2)
         b = bytearray(can)
         b[i // 8] ^= 1 << (i % 8)
         assert P.decode_command_can(b, rec) != P.OK, f"CAN bit {i} flip not detected"
@@ -407,30 +413,30 @@ def test_stream_fuzz_random_bytes_never_crash_and_recover(junk, cut, chunk):
         assert s_ == 100 and cut == 62 or junk.find(P.SYNC) >= 0
 
 
-def _v2_frame(seq, c, ahead, sync=True):
+def _v2_frame(seq, c, ahead, sync=True, rot=math.nan):
     b = bytearray(P.COMMAND_FRAME_LEN if sync else P.CAN_COMMAND_DLEN)
-    P.encode_command_into(b, seq, *c, ahead=np.array(ahead).reshape(4, 4), sync=sync)
+    P.encode_command_into(b, seq, *c, ahead=np.array(ahead).reshape(4, 4), sync=sync, rot=rot)
     return b
 
 
 @settings(max_examples=300, deadline=None)
 @given(seq=st.integers(0, 2**32 - 1), c=st.lists(corr, min_size=4, max_size=4),
        ahead=st.lists(ahead_v, min_size=16, max_size=16), sync=st.booleans(),
-       edits=st.lists(st.tuples(st.integers(0, 63), st.integers(0, 255)), max_size=6),
-       reseal=st.booleans(), cut=st.one_of(st.none(), st.integers(0, 64)))
-def test_fuzz_decoders_with_mutated_v2_commands(seq, c, ahead, sync, edits, reseal, cut):
+       edits=st.lists(st.tuples(st.integers(0, 65), st.integers(0, 255)), max_size=6),
+       reseal=st.booleans(), cut=st.one_of(st.none(), st.integers(0, 66)), rot=rots)
+def test_fuzz_decoders_with_mutated_v2_commands(seq, c, ahead, sync, edits, reseal, cut, rot):
     """v2 frames with random byte edits (optionally re-sealed with a good CRC) and cuts: the
     decoders return OK or a BAD_* code, never raise, and an OK record holds only in-range values
     and a rejected frame leaves the record untouched; the next good frame in a stream after it
     always comes out."""
-    b = _v2_frame(seq, c, ahead, sync)
+    b = _v2_frame(seq, c, ahead, sync, rot)
     n = len(b)
     for pos, val in edits:
         if pos < n:
             b[pos] = val
     base = 2 if sync else 0
     if reseal:
-        struct.pack_into("<H", b, base + 58, P.crc16_ccitt(bytes(b[base:base + 58])))
+        struct.pack_into("<H", b, base + 62, P.crc16_ccitt(bytes(b[base:base + 62])))
     if cut is not None:
         b = b[:cut]
     rec = np.full(P.COMMAND_REC_LEN, -7.0)
@@ -438,9 +444,10 @@ def test_fuzz_decoders_with_mutated_v2_commands(seq, c, ahead, sync, edits, rese
     assert st_ in (P.OK,) + P.BAD_CODES
     if st_ == P.OK:
         cr = rec[P.CMD_CORR:P.CMD_CORR + 4]
-        ah = rec[P.CMD_AHEAD:]
+        ah = rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD]
         assert np.all(np.isfinite(cr)) and np.all(np.abs(cr) <= 10.0)
         assert np.all(np.isnan(ah) | (np.abs(ah) <= 10.0))
+        assert math.isnan(rec[P.CMD_ROT]) or abs(rec[P.CMD_ROT]) <= 1.0
         assert rec[P.CMD_VERSION] in (1, 2)
     else:
         assert np.all(rec == -7.0)
@@ -469,7 +476,7 @@ def test_fuzz_fixed_decoders_never_crash(data):
 
 
 def test_watchdog_arm_feed_trip_rearm():
-    wd = P.BoardWatchdog()
+    wd = P.BoardWatchdog(fade_s=0.0)                     # the immediate cut (no trip fade)
     wd.command(1.0, 2.0, 3.0, 4.0, 0, 0, now=0.0)
     assert wd.out == [0.0] * 4 and not wd.armed          # not armed: outputs stay zero
     wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 2000, now=0.0)
@@ -577,9 +584,10 @@ def test_lookahead_from_a_decoded_record_equals_the_direct_call():
 
 def test_lookahead_does_not_change_the_watchdog():
     """Predictions never keep the outputs alive: the trip comes at the timeout as before, the
-    outputs are zero while disarmed/tripped, and a command before ARM is ignored."""
+    outputs are zero while disarmed/tripped (here without the trip fade), and a command before
+    ARM is ignored."""
     a = np.full((S.AHEAD, S.N_AXES), 0.7)
-    wd = P.BoardWatchdog()
+    wd = P.BoardWatchdog(fade_s=0.0)
     wd.command(1.0, 1.0, 1.0, 1.0, 0, 0, now=0.0, seq=1, ahead=a)
     assert wd.output_for(2) == [0.0] * 4 and not wd.armed
     wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 2000, now=0.0, seq=1)
@@ -621,7 +629,8 @@ def test_dbc_loads_and_decodes_our_frames():
     a = S.new_ahead()
     a[0] = (0.5, -0.25, 1.0, -9.5)
     a[2, 3] = 3.0005
-    P.encode_command_into(cdata, 99, 0.5, -0.25, 1.0, -9.5, P.CMD_ARM, 5000, sync=False, ahead=a)
+    P.encode_command_into(cdata, 99, 0.5, -0.25, 1.0, -9.5, P.CMD_ARM, 5000, sync=False, ahead=a,
+                          rot=ROT_200HZ)
     d = cmsg.decode(bytes(cdata))
     assert d["seq"] == 99 and d["flags"] == P.CMD_ARM and d["wd_timeout_us"] == 5000
     assert d["version"] == P.COMMAND_VERSION == 2
@@ -632,15 +641,18 @@ def test_dbc_loads_and_decodes_our_frames():
         for i, ax in enumerate(S.AXES):
             if math.isnan(a[j, i]):
                 assert str(d[f"ahead{j + 1}_{ax}"]) == "no_prediction"    # raw -32768
-    assert d["crc"] == struct.unpack_from("<H", cdata, 58)[0]
+    assert d["rot"] == pytest.approx(ROT_200HZ, abs=1e-7)
+    assert d["crc"] == struct.unpack_from("<H", cdata, 62)[0]
     # and the other way: cantools encodes, we decode
-    enc = cmsg.encode({**d, "corr_1x": 1.25, "ahead2_1y": -0.75, "ahead4_2x": "no_prediction"})
+    enc = cmsg.encode({**d, "corr_1x": 1.25, "ahead2_1y": -0.75, "ahead4_2x": "no_prediction",
+                       "rot": 0.5})
     rec = np.zeros(P.COMMAND_REC_LEN)
     enc = bytearray(enc)
     assert len(enc) == P.CAN_COMMAND_DLEN
-    struct.pack_into("<H", enc, 58, P.crc16_fast(enc, 0, 58))
+    struct.pack_into("<H", enc, 62, P.crc16_fast(enc, 0, 62))
     assert P.decode_command_can(enc, rec) == P.OK and rec[P.CMD_CORR] == 1.25
-    got = rec[P.CMD_AHEAD:].reshape(S.AHEAD, S.N_AXES)
+    assert rec[P.CMD_ROT] == 0.5
+    got = rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD].reshape(S.AHEAD, S.N_AXES)
     want = a.copy()
     want[1, 1] = -0.75
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)     # NaN where NaN

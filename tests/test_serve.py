@@ -68,6 +68,8 @@ def test_bad_arguments_exit_2_with_one_line_naming_it():
                        (["--transport", "can"], "--can-interface"),
                        (["--transport", "serial", "--link", "/tmp/x", "--inject", "melt@1"], "melt"),
                        (["--transport", "serial", "--link", "/tmp/x", "--fs", "-1"], "--fs"),
+                       (["--transport", "serial", "--link", "/tmp/x", "--trip-fade-ms", "-1"],
+                        "--trip-fade-ms"),
                        (["--transport", "ether"], "--transport")):
         r = subprocess.run([sys.executable, "-m", "hil_sim.serve", *argv], cwd=ROOT,
                            capture_output=True, text=True, timeout=60)
@@ -101,10 +103,13 @@ def test_can_virtual_lockstep_in_process_exact_round_trip():
             assert seqs == list(range(first + 1, first + 301))
             h = drv.health()
             assert h["frames_bad"] == 0 and h["seq_gaps"] == 0
-            # stop answering: the bench starves (0.05 s), trips the watchdog, zero output
+            # stop answering: the bench starves (0.05 s) and trips the watchdog; the output
+            # starts its 20 ms (40-period) fade along the held corr (no look-ahead, rot unknown)
             assert drv.read(sample, 1.0)
             assert int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED
-            assert np.all(plant.u_log[-1] == 0.0)
+            np.testing.assert_allclose(plant.u_log[-1], cmd * 39 / 40, rtol=0, atol=1e-6)
+            assert drv.read(sample, 1.0)
+            np.testing.assert_allclose(plant.u_log[-1], cmd * 38 / 40, rtol=0, atol=1e-6)
     finally:
         bench.stop()
         th.join(5)
@@ -153,7 +158,7 @@ def test_board_withheld_command_steps_the_plant_on_its_prediction():
     board.tick(board.t)
     np.testing.assert_array_equal(plant.u_log[-1], [0.375] * 4)
     summ = serve.Bench(board, types_link()).summary()
-    assert summ["lookahead"] == {"used": 3, "exhausted": 0, "late_periods": 4}
+    assert summ["lookahead"] == {"used": 3, "exhausted": 0, "extrapolated": 0, "late_periods": 4}
 
 
 def types_link():
