@@ -218,6 +218,60 @@ def test_sim_real_plant_one_withheld_command_predicted_vs_held():
     assert kicks[2][0] > 1.5 * kicks[1][0]
 
 
+def test_sim_real_plant_pc_silent_for_good_fade_vs_cut():
+    """The real plant, 0.96 V 200 Hz corrections on bearing 1 of a balanced rotor (as above; by
+    linearity the deviation from the run where the PC keeps sending is what the sensor shows
+    when a converged canceller's PC goes silent on an imbalanced rotor): the PC stops for good
+    at sample 200.  The old board (4 predictions, hold ahead[3] until the 5 ms trip, then cut
+    to 0 V) against this one (4 predictions, the 1x continuation with rot, faded out over
+    20 ms at the trip): the largest sensor deviation with the fade stays under the 0.8 V guard
+    and is well below the cut's."""
+    pytest.importorskip("hil_sim.plant")
+    fs, f = 2000.0, 200.0
+    rot = np.array([math.cos(2 * math.pi * f / fs)])
+
+    def u(m):
+        ph = 2 * math.pi * f * m / fs
+        return 0.96 * math.sin(ph), 0.96 * math.cos(ph)
+
+    def run(silent_from, fade_ms, with_rot):
+        sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
+        x = []
+        with drivers.open_driver("sim", lockstep=True, fs=fs, rpm=12000.0, seed=3,
+                                 imbalance="none", noise=False, watchdog_ms=5.0,
+                                 trip_fade_ms=fade_ms) as drv:
+            drv.read(sample, 0.0)
+            drv.arm()
+            for k in range(600):
+                seq = int(sample[S.SEQ])
+                if seq < silent_from:
+                    cmd[0], cmd[1] = u(seq)
+                    for j in range(S.AHEAD):
+                        ahead[j, 0], ahead[j, 1] = u(seq + 1 + j)
+                    drv.write(cmd, ahead, rot if with_rot else None)
+                assert drv.read(sample, 0.0)
+                x.append(sample[S.SENSOR:S.SENSOR + 4].copy())
+            h = drv.health()
+        return np.array(x), h
+
+    ref, _ = run(10**9, 20.0, True)             # the PC never stops
+    runout = np.abs(ref[300:, :2]).max()        # what the correction holds off (its response)
+    cut, h_cut = run(200, 0.0, False)
+    fade, h_fade = run(200, 20.0, True)
+    dev_cut = np.abs(cut - ref)[:, :2].max()
+    dev_fade = np.abs(fade - ref)[:, :2].max()
+    print(f"\nPC silent for good: sensor deviation {dev_cut:.3f} V with hold + cut, {dev_fade:.3f} V "
+          f"with the rot continuation + 20 ms fade (the correction's own response: {runout:.3f} V; "
+          f"ratio {dev_cut / dev_fade:.2f})")
+    assert h_cut["watchdog_trips"] == 1 and h_cut["trip_fades"] == 0 and h_cut["extrapolated"] == 0
+    assert h_fade["watchdog_trips"] == 1 and h_fade["trip_fades"] == 1 and h_fade["extrapolated"] > 0
+    assert h_cut["lookahead_exhausted"] == h_fade["lookahead_exhausted"] > 0
+    # both end with the correction gone: the deviation settles to the correction's response
+    assert np.abs(np.abs(fade - ref)[-100:, :2].max() - runout) < 0.25 * runout
+    assert dev_fade < 0.8                       # under the displacement guard
+    assert dev_cut >= 2.0 * dev_fade            # the cut's kick, the fade's none
+
+
 def test_sim_realtime_paces_and_skips_ahead_without_burst():
     """Samples come at their due instants t0 + k/fs: never faster (no burst), and a late reader
     finds the plant moved on (gaps counted), however loaded the machine is."""
@@ -338,6 +392,63 @@ def test_serial_write_sanitises_commands():
         parser.feed(port.read(port.in_waiting))
         assert parser.next_into(rec) == P.OK and rec[P.CMD_FLAGS] == P.CMD_ARM
         assert np.all(np.isnan(rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD]))
+        assert math.isnan(rec[P.CMD_ROT])                   # ... and rot unknown
+    finally:
+        drv.close()
+
+
+def test_write_rot_float_array_none_and_bad_values():
+    """write(cmd, ahead, rot): a float or a 1-element array (read in place) goes out as f32;
+    None/NaN as NaN (uncounted); +-inf as NaN (cmd_nonfinite); beyond [-1, 1] as NaN
+    (cmd_rot_invalid); a wrong type or shape is a ValueError naming it; arm/disarm send NaN."""
+    import serial
+    port = serial.serial_for_url("loop://", timeout=0, do_not_open=True)
+    drv = drivers.open_driver("serial", url="loop://", port=port)
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    parser = P.StreamParser("command")
+    c = math.cos(2 * math.pi * 200 / 2000)
+    bank_rot = np.array([c])
+
+    def sent():
+        parser.feed(port.read(port.in_waiting))
+        assert parser.next_into(rec) == P.OK
+        return rec[P.CMD_ROT]
+
+    try:
+        ahead = S.new_ahead()
+        drv.write(np.zeros(4), ahead, bank_rot)
+        assert sent() == pytest.approx(c, abs=1e-7)
+        bank_rot[0] = -0.25                         # the view is read at each write
+        drv.write(np.zeros(4), ahead, bank_rot)
+        assert sent() == -0.25
+        drv.write(np.zeros(4), None, 1.0)           # rot without a look-ahead, as a float
+        assert sent() == 1.0
+        drv.write(np.zeros(4), None, np.float64(-1.0))
+        assert sent() == -1.0
+        for r in (None, math.nan, np.array([math.nan])):
+            drv.write(np.zeros(4), ahead, r)
+            assert math.isnan(sent())
+        drv.write(np.zeros(4))                      # write(cmd) still works: rot unknown
+        assert math.isnan(sent())
+        h = drv.health()
+        assert h["cmd_nonfinite"] == 0 and h["cmd_rot_invalid"] == 0
+        for r in (math.inf, -math.inf, np.array([math.inf])):
+            drv.write(np.zeros(4), ahead, r)
+            assert math.isnan(sent())
+        for r in (1.0000001, -2.0, np.array([7.0])):
+            drv.write(np.zeros(4), ahead, r)
+            assert math.isnan(sent())
+        h = drv.health()
+        assert h["cmd_nonfinite"] == 3 and h["cmd_rot_invalid"] == 3
+        with pytest.raises(ValueError, match=r"rot.*shape \(2,\)"):
+            drv.write(np.zeros(4), ahead, np.zeros(2))
+        with pytest.raises(ValueError, match="rot='fast'"):
+            drv.write(np.zeros(4), ahead, "fast")
+        assert port.in_waiting == 0                 # nothing went out for the bad calls
+        drv.arm()
+        assert math.isnan(sent()) and rec[P.CMD_FLAGS] == P.CMD_ARM
+        drv.disarm()
+        assert math.isnan(sent()) and rec[P.CMD_FLAGS] == P.CMD_DISARM
     finally:
         drv.close()
 
@@ -459,6 +570,7 @@ def test_serial_hot_path_keeps_no_allocations(tmp_path):
     tty.setraw(slave)
     sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
     ahead[:2] = 0.25                                # half the rows predicted, half "none"
+    rot = np.array([math.cos(2 * math.pi * 200 / 2000)])   # as the daemon's bank.rot view
     seq = [1]
 
     def ticks(n=40):
@@ -466,7 +578,10 @@ def test_serial_hot_path_keeps_no_allocations(tmp_path):
         seq[0] += n
         for i in range(n):
             assert drv.read(sample, 0.1)
-            drv.write(cmd, ahead if i % 2 else None)   # with and without the look-ahead
+            if i % 2:                               # with and without the look-ahead and rot
+                drv.write(cmd, ahead, rot)
+            else:
+                drv.write(cmd, None)
         os.read(master, 65536)
 
     try:

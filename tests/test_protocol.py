@@ -656,3 +656,168 @@ def test_dbc_loads_and_decodes_our_frames():
     want = a.copy()
     want[1, 1] = -0.75
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)     # NaN where NaN
+
+
+# --- rot: the continuation past the look-ahead and the trip fade --------------------------------
+@pytest.mark.parametrize("rot,ok", [(math.nan, True), (1.0, True), (-1.0, True), (0.0, True),
+                                    (ROT_200HZ, True), (1.0000001, False), (-1.5, False),
+                                    (math.inf, False), (-math.inf, False), (3e38, False)])
+def test_rot_outside_minus_one_to_one_rejects_the_frame(rot, ok):
+    """rot is a cosine: NaN (unknown) or in [-1, 1]; anything else (finite beyond, +-inf) makes
+    the frame BAD_VALUE, on serial and CAN, and leaves the record untouched."""
+    for sync in (True, False):
+        b = bytearray(P.COMMAND_FRAME_LEN if sync else P.CAN_COMMAND_DLEN)
+        P.encode_command_into(b, 5, 0.25, 0, 0, 0, sync=sync, rot=rot)
+        rec = np.full(P.COMMAND_REC_LEN, -7.0)
+        st_ = P.decode_command_frame(b, rec) if sync else P.decode_command_can(b, rec)
+        if ok:
+            assert st_ == P.OK
+            r = rec[P.CMD_ROT]
+            assert (math.isnan(rot) and math.isnan(r)) or r == pytest.approx(rot, abs=1e-7)
+        else:
+            assert st_ == P.BAD_VALUE and np.all(rec == -7.0), (rot, sync, st_)
+        p = P.StreamParser("command")             # the stream parser applies the same rule
+        if sync:
+            p.feed(bytes(b))
+            assert p.next_into(rec) == (P.OK if ok else P.BAD_VALUE)
+
+
+def sinus(m, amp=(0.96, 0.96, 0.5, 0.5), ph=(0.0, 1.5707963, 0.3, 1.9), f=200.0, fs=2000.0):
+    """The 1x correction per axis for the period starting at sample m (a closed form)."""
+    return np.array([a * math.cos(2 * math.pi * f * m / fs + p) for a, p in zip(amp, ph)])
+
+
+def fed_wd(s, rot, fade_s=0.02, timeout_us=60000, fs=2000.0, now=None):
+    """An armed board whose newest command answers sample s with the true corr and the true
+    predictions (passed as floats, so no wire rounding) and the given rot."""
+    wd = P.BoardWatchdog(fade_s=fade_s, fs=fs)
+    wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, timeout_us, now=0.0, seq=0)
+    ahead = np.array([sinus(s + 1 + j) for j in range(S.AHEAD)])
+    wd.command(*sinus(s), 0, 0, now=s / fs if now is None else now, seq=s, ahead=ahead, rot=rot)
+    return wd
+
+
+def test_past_the_horizon_the_board_continues_the_sinusoid_with_rot():
+    """6 (and 40) late periods with rot = cos(2 pi 200/2000): the board applies exactly the
+    sinusoid the canceller would have sent (cos/sin closed form), not a held ahead[3]."""
+    s = 20
+    wd = fed_wd(s, ROT_200HZ)
+    got = np.array([list(wd.output_for(n)) for n in range(s, s + 41)])
+    want = np.array([sinus(n) for n in range(s, s + 41)])
+    err = np.abs(got - want).max()
+    print(f"\ncontinuation with rot over 40 late periods: max error {err:.2e} V "
+          f"(holding ahead[3] would be off by {np.abs(want[5:] - want[4]).max():.3f} V)")
+    assert err < 1e-9
+    assert np.abs(want[5:7] - want[4]).max() > 0.3             # what the hold was
+    assert wd.lookahead_used == 4 and wd.lookahead_exhausted == 36 and wd.extrapolated == 36
+    assert wd.late_periods == 40
+    # the same through the wire: quantised look-ahead (0.5 mV) and float32 rot
+    b = bytearray(P.COMMAND_FRAME_LEN)
+    ahead = np.array([sinus(s + 1 + j) for j in range(S.AHEAD)])
+    P.encode_command_into(b, s, *sinus(s), ahead=ahead, rot=ROT_200HZ)
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    assert P.decode_command_frame(b, rec) == P.OK
+    w2 = P.BoardWatchdog()
+    w2.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 60000, now=0.0, seq=0)
+    w2.command_rec(rec, s / 2000.0)
+    got2 = np.array([list(w2.output_for(n)) for n in range(s, s + 11)])
+    err2 = np.abs(got2 - want[:11]).max()
+    print(f"... through the wire (0.5 mV rows, f32 rot), 10 late periods: max error {err2:.2e} V")
+    assert err2 < 3e-3
+
+
+def test_past_the_horizon_with_rot_unknown_the_board_holds_the_last_value():
+    s = 20
+    wd = fed_wd(s, math.nan)
+    got = np.array([list(wd.output_for(n)) for n in range(s + 1, s + 11)])
+    np.testing.assert_array_equal(got[:4], [sinus(s + d) for d in range(1, 5)])
+    np.testing.assert_array_equal(got[4:], np.tile(sinus(s + 4), (6, 1)))
+    assert wd.extrapolated == 0 and wd.lookahead_exhausted == 6
+    # a command out of [-1, 1] handed to the board directly is taken as unknown too
+    w2 = fed_wd(s, 1.5)
+    assert math.isnan(w2.rot)
+
+
+def test_continuation_is_clamped_to_ten_volts():
+    """rot = 1 continues a slope linearly; the board clamps each value to +-10 V."""
+    wd = P.BoardWatchdog()
+    wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 60000, now=0.0, seq=0)
+    a = np.array([[1.0, -1.0, 0, 0], [2.0, -2.0, 0, 0], [3.0, -3.0, 0, 0], [4.0, -4.0, 0, 0]])
+    wd.command(0.0, 0.0, 0.0, 0.0, 0, 0, now=0.0, seq=0, ahead=a, rot=1.0)
+    got = [list(wd.output_for(n)[:2]) for n in range(1, 15)]
+    assert [g[0] for g in got] == [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 10, 10, 10, 10]
+    assert [g[1] for g in got] == [-1, -2, -3, -4, -5, -6, -7, -8, -9, -10, -10, -10, -10, -10]
+
+
+def test_trip_fades_to_zero_along_the_continuation_then_stays_zero():
+    """Timeout 5 ms, fade 20 ms at 2 kHz: the flags change at the trip, the outputs follow the
+    continued sinusoid times (N - k)/N for k = 1..N (N = 40), then exactly zero; a command
+    without ARM changes nothing."""
+    s, fs = 20, 2000.0
+    t_cmd = s / fs + 1e-4
+    wd = fed_wd(s, ROT_200HZ, fade_s=0.02, timeout_us=5000, fs=fs, now=t_cmd)
+    assert wd.fade_n == 40
+    out, flags, trip_n = [], [], None
+    for n in range(s + 1, s + 80):
+        if wd.check(n / fs):
+            trip_n = n
+        if n == s + 30:                         # a late command without ARM: ignored
+            wd.command(5.0, 5.0, 5.0, 5.0, 0, 0, now=n / fs, seq=n, ahead=np.zeros((4, 4)), rot=0.0)
+        out.append(list(wd.output_for(n)))
+        flags.append(wd.flags())
+    out = np.array(out)
+    assert trip_n == s + 11                     # the first check more than 5 ms after t_cmd
+    i = trip_n - (s + 1)
+    assert all(f == S.FLAG_WATCHDOG_ARMED for f in flags[:i])
+    assert all(f == S.FLAG_WATCHDOG_TRIPPED for f in flags[i:])       # at once, and it stays
+    gain = np.ones(len(out))
+    k = np.arange(1, 41)
+    gain[i:i + 40] = (40 - k) / 40
+    gain[i + 40:] = 0.0
+    want = np.array([sinus(n) for n in range(s + 1, s + 80)]) * gain[:, None]
+    err = np.abs(out - want).max()
+    print(f"\ntrip fade: {wd.fade_n} periods along the continuation, max error {err:.2e} V; "
+          f"first faded period {np.abs(out[i]).max():.3f} V, last non-zero {np.abs(out[i + 38]).max():.4f} V")
+    assert err < 1e-9
+    assert np.all(out[i + 39:] == 0.0)          # period N of the fade and after: exactly zero
+    assert np.abs(out[i + 38]).max() > 0.0
+    assert wd.trips == 1 and wd.trip_fades == 1 and not wd.fading
+    assert wd.output_for(s + 200) == [0.0] * 4
+
+
+def test_arm_ends_the_fade_and_disarm_zeroes_at_once():
+    s, fs = 20, 2000.0
+    for how in ("arm", "disarm"):
+        wd = fed_wd(s, ROT_200HZ, timeout_us=1000, now=s / fs + 1e-4)
+        n = s + 1
+        while not wd.check(n / fs):
+            wd.output_for(n)
+            n += 1
+        for _ in range(5):                      # 5 periods into the fade
+            wd.output_for(n)
+            n += 1
+        assert wd.fading and np.abs(wd.out).max() > 0.1 and wd.tripped
+        if how == "arm":                        # Driver.arm(): zero corr, no look-ahead
+            wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 5000, now=n / fs, seq=n)
+            assert wd.out == [0.0] * 4 and wd.armed and not wd.tripped and not wd.fading
+            assert wd.output_for(n) == [0.0] * 4 and wd.output_for(n + 1) == [0.0] * 4
+            wd.command(0.3, 0.2, 0.1, 0.0, 0, 0, now=(n + 1) / fs, seq=n + 1)
+            assert wd.output_for(n + 1) == [0.3, 0.2, 0.1, 0.0]   # armed again: corr applies
+        else:
+            wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_DISARM, 0, now=n / fs, seq=n)
+            assert wd.out == [0.0] * 4 and not wd.fading and wd.flags() == 0
+            assert wd.output_for(n) == [0.0] * 4
+
+
+def test_fade_zero_is_the_old_immediate_cut_and_bad_arguments_are_errors():
+    wd = fed_wd(20, ROT_200HZ, fade_s=0.0, timeout_us=1000, now=0.0101)
+    n = 21
+    while not wd.check(n / 2000.0):
+        wd.output_for(n)
+        n += 1
+    assert wd.out == [0.0] * 4 and wd.output_for(n) == [0.0] * 4 and wd.trip_fades == 0
+    for kw, word in ((dict(fade_s=-0.01), "fade"), (dict(fade_s=math.nan), "fade"),
+                     (dict(fs=0.0), "fs"), (dict(fs=math.inf), "fs")):
+        with pytest.raises(ValueError, match=word):
+            P.BoardWatchdog(**kw)
+    assert P.BoardWatchdog(fade_s=0.02, fs=10000.0).fade_n == 200
