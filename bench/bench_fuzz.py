@@ -5,7 +5,7 @@ least 100,000 inputs to each target (``quick``: 10,000):
 
 * ``decode_sample_frame`` / ``decode_command_frame`` (serial, fixed size, at an offset) and
   ``decode_sample_can`` / ``decode_command_can`` (CAN FD data fields) of ``drivers.protocol``
-  (command frames: 90 % version 2 with a random look-ahead block, 10 % version 1);
+  (command frames: 90 % version 2 with a random look-ahead block and rot, 10 % version 1);
 * ``StreamParser`` (the serial byte stream: good, corrupted, truncated, duplicated frames and
   garbage, arriving in arbitrary pieces through ``feed`` and ``writable``/``commit``);
 * ``daemon.control.parse_request`` (request lines: mutated valid requests, bad types, bad UTF-8,
@@ -213,8 +213,15 @@ def good_command_frame(rng: random.Random, sync: bool = True) -> bytearray:
                                   wd_us=rng.getrandbits(16), sync=sync, version=1)
     else:
         n = P.encode_command_into(buf, rng.getrandbits(32), *c, flags=rng.getrandbits(2),
-                                  wd_us=rng.getrandbits(16), sync=sync, ahead=_rand_ahead(rng))
+                                  wd_us=rng.getrandbits(16), sync=sync, ahead=_rand_ahead(rng),
+                                  rot=_rand_rot(rng))
     return buf[:n]
+
+
+def _rand_rot(rng: random.Random) -> float:
+    """A valid rot: NaN (tach not locked), a cosine, or exactly +-1."""
+    r = rng.random()
+    return math.nan if r < 0.3 else rng.choice([1.0, -1.0]) if r < 0.4 else rng.uniform(-1.0, 1.0)
 
 
 def _reseal(buf: bytearray, crc_start: int) -> None:
@@ -228,6 +235,8 @@ _SAMPLE_VOLT_OFFS = [14 + 4 * i for i in range(9)]          # sensor x4, control
 _SAMPLE_AGE_OFF = 14 + 36
 _COMMAND_VOLT_OFFS = [6 + 4 * i for i in range(4)]
 _COMMAND_AHEAD_OFFS = [26 + 2 * i for i in range(16)]       # version 2 only: int16, 0.5 mV
+_COMMAND_ROT_OFF = 58                                       # version 2 only: f32, NaN or |rot| <= 1
+_INTERESTING_ROT = [1.0, -1.0, 1.0000001, -1.0000001, 0.0, 2.0, math.nan, math.inf, -math.inf]
 _I16 = struct.Struct("<h")
 _INTERESTING_I16 = [-32768, -32767, -20001, -20000, 0, 1, 20000, 20001, 32767]
 
@@ -256,6 +265,9 @@ def _expect_values_ok(buf, base: int, kind: str) -> bool:
             r = _I16.unpack_from(buf, base + off)[0]
             if r != -32768 and not (-20000 <= r <= 20000):
                 return False
+        rot = _F32.unpack_from(buf, base + _COMMAND_ROT_OFF)[0]
+        if not (math.isnan(rot) or -1.0 <= rot <= 1.0):
+            return False
     return True
 
 
@@ -270,9 +282,12 @@ def _check_decoded_sample(out: np.ndarray) -> bool:
 def _check_decoded_command(rec: np.ndarray) -> bool:
     c = rec[P.CMD_CORR:P.CMD_CORR + 4]
     a = rec[P.CMD_AHEAD:P.CMD_AHEAD + 16]
+    rot = rec[P.CMD_ROT]
     ok_a = np.all(np.isnan(a) | (np.abs(a) <= P.COMMAND_VOLT_LIMIT))   # NaN = no prediction
+    ok_r = bool(np.isnan(rot) or -1.0 <= rot <= 1.0)                   # NaN = unknown
     return bool(np.all(np.isfinite(c)) and np.all(np.abs(c) <= P.COMMAND_VOLT_LIMIT) and ok_a
-                and rec[P.CMD_VERSION] in (1, 2) and (rec[P.CMD_VERSION] == 2 or np.all(np.isnan(a))))
+                and ok_r and rec[P.CMD_VERSION] in (1, 2)
+                and (rec[P.CMD_VERSION] == 2 or (np.all(np.isnan(a)) and np.isnan(rot))))
 
 
 MUTATIONS = ("random", "bitflip", "burst", "truncate", "extend", "resealed", "header", "good")
@@ -319,6 +334,10 @@ def _mutate(rng: random.Random, frame: bytearray, crc_start: int, kind: str,
             for off in _COMMAND_AHEAD_OFFS:
                 if rng.random() < 0.2:
                     buf[crc_start + off:crc_start + off + 2] = _rand_i16_bits(rng)
+            if rng.random() < 0.4:
+                o = crc_start + _COMMAND_ROT_OFF
+                buf[o:o + 4] = (_F32.pack(rng.choice(_INTERESTING_ROT)) if rng.random() < 0.5
+                                else _rand_f32_bits(rng))
         _reseal(buf, crc_start)
     elif how == "header":                  # good CRC, random version / type byte
         buf[crc_start + rng.randint(0, 1)] = rng.getrandbits(8)
