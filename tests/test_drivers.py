@@ -59,6 +59,9 @@ def test_registry_and_config_errors_name_the_value():
         drivers.make_driver("can", channel="x")
     with pytest.raises(DriverConfigError, match="fs=-5"):
         drivers.make_driver("sim", fs=-5, plant=FakePlant())
+    for bad in (-1.0, math.nan, "slow"):
+        with pytest.raises(DriverConfigError, match="trip_fade_ms="):
+            drivers.make_driver("sim", trip_fade_ms=bad, plant=FakePlant())
     with pytest.raises(TypeError):
         drivers.make_driver("sim", bogus=1)
     d = drivers.make_driver("sim", plant=FakePlant(), lockstep=True)
