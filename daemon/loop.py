@@ -5,9 +5,10 @@ shares no interpreter (no GIL) with the supervisor's threads.
 Per tick (driver-clocked, the default): wait for the driver's next sample (``read(...,
 latest=True)``: after an overrun only the newest buffered sample is kept — skip ahead, never
 burst) → take a newly published parameter block if there is one (seqlock, never waits) →
-``bank.step()`` (= ``bank.tick(bank.sample, bank.out)``; the driver reads into ``bank.sample``) → ``driver.write(out, bank.ahead)`` (the correction and its
+``bank.step()`` (= ``bank.tick(bank.sample, bank.out)``; the driver reads into ``bank.sample``) → ``driver.write(out, bank.ahead, bank.rot)`` (the correction, its
 predictions for the next four periods, which the board applies over a period whose command is
-late: docs/protocol.md) → acknowledge the parameter block → one
+late, and the 1× rotation per period, with which it continues past them and fades the
+correction out on a watchdog trip: docs/protocol.md) → acknowledge the parameter block → one
 telemetry record into the shared ring and the three timing histograms (one jitted call).
 Timer-clocked: the same after an absolute deadline (sleep, then spin the last ``spin_us``); a
 deadline already more than a period past is skipped (counted), never caught up in a burst.
@@ -269,7 +270,8 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
     safe = False             # no samples
     hold_until = 0           # link degraded: hold (fade out, weights frozen) until this tick
     hold_on = False          # the bank's hold flag as last set
-    ahead = bank.ahead       # the bank's predictions, sent with every command (protocol v2)
+    ahead = bank.ahead       # the bank's predictions, sent with every command (protocol v2) ...
+    rot = bank.rot           # ... with cos(ω·dt): the board continues past them and fades on a trip
     gaps_window = 0
     bad_prev = 0
     in_prev = 0
@@ -436,7 +438,7 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
                 ihdr[I.H_ABORT_WHY] = 3
                 ihdr[I.H_ABORT] = id_seq
         t1 = mono()
-        write(out, ahead)
+        write(out, ahead, rot)
         t2 = mono()
         if newp:
             params.ack()
