@@ -35,6 +35,15 @@ def _bank(algo, ref=B.REF_SINE, mu=None, axes=4, harmonics=1.0):
     return b
 
 
+def _enabled(algo):
+    """A bank with every axis enabled at once (for runs that start from rest)."""
+    bank = _bank(algo)
+    s = bank.settings.copy()
+    s[:, B.SET_ENABLE] = 1.0
+    bank.apply(s)
+    return bank
+
+
 def _converge(bank, plant, ticks):
     """0.5 s of the plant alone (lift-off transient), then enable and run ``ticks``."""
     smp = S.new_sample()
@@ -203,10 +212,7 @@ def _late_periods(miss, use_ahead, ticks=5000):
     undisturbed run over the 100 ms after the first miss, V."""
     def one(miss_set):
         plant = Plant(rpm=12000.0, imbalance="paper", seed=1)
-        bank = _bank(B.ALGO_SYNC)
-        s = bank.settings.copy()
-        s[:, B.SET_ENABLE] = 1.0
-        bank.apply(s)
+        bank = _enabled(B.ALGO_SYNC)
         smp = S.new_sample()
         u = S.new_command()
         out = S.new_command()
@@ -268,12 +274,8 @@ def test_step_on_the_in_block_buffers_equals_tick():
     """``bank.step()`` (the hard loop's one-argument form) is ``tick(bank.sample, bank.out)``."""
     plant_a = Plant(rpm=12000.0, imbalance="paper", seed=11)
     plant_b = Plant(rpm=12000.0, imbalance="paper", seed=11)
-    a = _bank(B.ALGO_SYNC)
-    b = _bank(B.ALGO_SYNC)
-    for bank in (a, b):
-        s = bank.settings.copy()
-        s[:, B.SET_ENABLE] = 1.0
-        bank.apply(s)
+    a = _enabled(B.ALGO_SYNC)
+    b = _enabled(B.ALGO_SYNC)
     smp = S.new_sample()
     out = S.new_command()
     u = S.new_command()
