@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 AXES = ("1x", "1y", "2x", "2y")
 LATCHED = {"nonfinite_input", "nonfinite_state", "error_growth", "weight_limit",
-           "saturation_timeout", "displacement_limit"}
+           "saturation_timeout", "displacement_limit", "sensor_stuck"}
 #: the cycle of faults, one per interval (durations kept short: each is a single event)
 CYCLE = ["tach_dropout@{t}+0.3", "corrupt@{t}+0.5:rate=0.05", "sensor_spike@{t}+0.01:axis=1x,volts=3",
          "delay@{t}+0.1:ms=40", "drop@{t}+0.5:rate=0.2", "tach_jitter@{t}+2:us=20",
