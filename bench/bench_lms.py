@@ -131,8 +131,8 @@ def _convergence(quick: bool) -> list[tuple[str, str, str, str, str]]:
 def run(quick: bool = False) -> str:
     n = 20000 if quick else 200000
     lines = ["## lms_core (bench_lms)", ""]
-    lines.append("One tick of the four-axis bank (`bank.tick(sample, out)` called from Python, "
-                 "the call the hard loop makes, replaying the inputs of a converged toy closed loop; the bare "
+    lines.append("One tick of the four-axis bank (called from Python as the hard loop calls it, "
+                 "replaying the inputs of a converged toy closed loop; the bare "
                  f"Python loop is subtracted; median and best over chunks of 5,000 ticks, {n} ticks in all, "
                  "at 12,000 rpm, tach locked, all four axes adapting):")
     lines.append("")
