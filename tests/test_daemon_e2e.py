@@ -126,6 +126,12 @@ def test_control_reload_and_sigterm(tmp_path):
                                          "runout_um", "attenuation_db", "correction_v",
                                          "weight_norm"}
         assert st["loop"]["ticks"] > 0 and st["driver"]["kind"] == "sim"
+        # the 1x runout demodulator (tau 0.1 s) has settled after 0.5 s of ticks; the socket
+        # can answer much sooner (16.9 um was read once in CI, 20 ms after the first tick)
+        end = time.monotonic() + 10.0
+        while st["loop"]["ticks"] < 1000 and time.monotonic() < end:
+            time.sleep(0.05)
+            st = _request(sock, {"id": 1, "cmd": "status"})
         assert st["axes"]["1x"]["runout_um"] > 20      # uncontrolled
         # out of range: refused, naming the range; running value unchanged
         bad = _request(sock, {"id": 2, "cmd": "set", "key": "mu", "value": 5, "axis": "1x"})
