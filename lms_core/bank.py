@@ -263,7 +263,11 @@ _GC_RE = 52
 _GC_IM = 53
 _VPREV = 54           # sensor volts at the previous tick (stuck-sensor test)
 _STUCK = 55           # consecutive ticks with a bit-identical sensor reading
-_W0 = 56              # FIR weights start here
+_UPOW = 56            # NLMS: running Σu² over the update's reference window (FIR modes)
+_UPOW_K = 57          # ticks since it was last summed exactly
+_UPOW_ALGO = 58       # the algorithm whose buffer it tracks (+1; 0 = none yet)
+_W0 = 59              # FIR weights start here
+UPOW_EXACT_TICKS = 32  # the running power is re-summed exactly this often (no drift)
 RH_N = 64             # raw reference history for the filtered-x path filter
 
 # --- bank globals (after the tach state in the shared ``g`` array) -----------------------------------
@@ -358,6 +362,20 @@ def _axis_reset(m, A, axl):
     m[A + _CLAMPFRAC] = 0.0
     m[A + ST_SAT_S] = 0.0
     m[A + _LOCK_S] = 0.0
+    m[A + _UPOW] = 0.0
+    m[A + _UPOW_ALGO] = 0.0
+
+
+@njit(cache=True)
+def _push_pow(m, A, base, pos, n, x):
+    """:func:`lms_core.kernels.push` that also keeps ``m[A + _UPOW]`` = Σx² over the window:
+    + the newest², − the one that drops out (the slot the push overwrites holds it)."""
+    p = pos - 1
+    if p < 0:
+        p = n - 1
+    old = m[base + p]
+    m[A + _UPOW] += x * x - old * old
+    return K.push(m, base, pos, n, x)
 
 
 @njit(cache=True)
@@ -665,7 +683,10 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
                     x += m[G + G_SIN + k - 1]
         wo = A + _W0
         xo = wo + taps
-        pos = K.push(m, xo, int(m[A + _POS]), taps, x)
+        if algo == ALGO_PAPER:
+            pos = _push_pow(m, A, xo, int(m[A + _POS]), taps, x)
+        else:
+            pos = K.push(m, xo, int(m[A + _POS]), taps, x)
         m[A + _POS] = pos
         y = K.fir_output(m, wo, m, xo + pos, taps)
         ub = xo + pos        # where the update's reference vector starts
@@ -695,13 +716,24 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
                 q = int(m[A + _FX_Q])
                 xf = m[A + _FX_A] * m[ro + rpos] + m[A + _FX_B] * m[ro + rpos + q]
             fo = wo + 3 * taps
-            fpos = K.push(m, fo, int(m[A + _FPOS]), taps, xf)
+            fpos = _push_pow(m, A, fo, int(m[A + _FPOS]), taps, xf)
             m[A + _FPOS] = fpos
             ub = fo + fpos
         sat_now = abs(y) >= clamp_v
         if adapting:
-            px = K.window_power(m, ub, taps)
-            step = mu / (m[S + SET_NLMS_EPS] + px) if normalise else mu
+            step = mu
+            if normalise:
+                # NLMS: the window's power, kept running by the pushes and summed exactly every
+                # UPOW_EXACT_TICKS ticks and whenever the tracked buffer changed (algorithm)
+                k = m[A + _UPOW_K] + 1.0
+                px = m[A + _UPOW]
+                if k >= UPOW_EXACT_TICKS or px < 0.0 or m[A + _UPOW_ALGO] != algo + 1.0:
+                    px = K.window_power(m, ub, taps)
+                    m[A + _UPOW] = px
+                    m[A + _UPOW_ALGO] = algo + 1.0
+                    k = 0.0
+                m[A + _UPOW_K] = k
+                step = mu / (m[S + SET_NLMS_EPS] + px)
             # anti-windup: at the clamp, skip an update that would push |y| further out
             dy = 0.0
             if sat_now:
