@@ -473,6 +473,20 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
 
 
 @njit(cache=True)
+def _rotated4(m, G, k):
+    """cos/sin of k·(θ + j·ω·dt) for j = 1..4: this tick's kθ rotated by the per-period rotation."""
+    c = m[G + G_COS + k - 1]
+    sn = m[G + G_SIN + k - 1]
+    rc = m[G + G_RCOS + k - 1]
+    rs = m[G + G_RSIN + k - 1]
+    c0, s0 = c * rc - sn * rs, sn * rc + c * rs
+    c1, s1 = c0 * rc - s0 * rs, s0 * rc + c0 * rs
+    c2, s2 = c1 * rc - s1 * rs, s1 * rc + c1 * rs
+    c3, s3 = c2 * rc - s2 * rs, s2 * rc + c2 * rs
+    return c0, s0, c1, s1, c2, s2, c3, s3
+
+
+@njit(cache=True)
 def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_step, o, omega, dt):
     """Predict this axis's output for the next AHEAD (= 4) periods into
     ``m[G + G_AHEAD + j*4 + a]``, j = 0..3 (RT-safe; unrolled for the four rows).
@@ -500,20 +514,13 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
         for k in range(1, MAX_HARMONICS + 1):
             if not ((hmask >> (k - 1)) & 1):
                 continue
-            c = m[G + G_COS + k - 1]
-            sn = m[G + G_SIN + k - 1]
-            rc = m[G + G_RCOS + k - 1]
-            rs = m[G + G_RSIN + k - 1]
             wr = m[so + 2 * (k - 1)]
             wi = m[so + 2 * (k - 1) + 1]
-            c, sn = c * rc - sn * rs, sn * rc + c * rs
-            y0 += wr * c - wi * sn
-            c, sn = c * rc - sn * rs, sn * rc + c * rs
-            y1 += wr * c - wi * sn
-            c, sn = c * rc - sn * rs, sn * rc + c * rs
-            y2 += wr * c - wi * sn
-            c, sn = c * rc - sn * rs, sn * rc + c * rs
-            y3 += wr * c - wi * sn
+            c0, s0, c1, s1, c2, s2, c3, s3 = _rotated4(m, G, k)
+            y0 += wr * c0 - wi * s0
+            y1 += wr * c1 - wi * s1
+            y2 += wr * c2 - wi * s2
+            y3 += wr * c3 - wi * s3
     else:
         # the predicted reference x(n+1) .. x(n+4)
         x0 = 0.0
@@ -541,18 +548,11 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
             for k in range(1, MAX_HARMONICS + 1):
                 if not ((hmask >> (k - 1)) & 1):
                     continue
-                c = m[G + G_COS + k - 1]
-                sn = m[G + G_SIN + k - 1]
-                rc = m[G + G_RCOS + k - 1]
-                rs = m[G + G_RSIN + k - 1]
-                c, sn = c * rc - sn * rs, sn * rc + c * rs
-                x0 += sn
-                c, sn = c * rc - sn * rs, sn * rc + c * rs
-                x1 += sn
-                c, sn = c * rc - sn * rs, sn * rc + c * rs
-                x2 += sn
-                c, sn = c * rc - sn * rs, sn * rc + c * rs
-                x3 += sn
+                c0, s0, c1, s1, c2, s2, c3, s3 = _rotated4(m, G, k)
+                x0 += s0
+                x1 += s1
+                x2 += s2
+                x3 += s3
         # y(n+1+j) = Σ_i w_i x(n+1+j-i): the history x(n-r) = m[xb + r] carries w_{r+1+j}
         wo = A + _W0
         xb = wo + taps + int(m[A + _POS])
