@@ -272,7 +272,7 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
     hold_on = False          # the bank's hold flag as last set
     ahead = bank.ahead       # the bank's predictions, sent with every command (protocol v2) ...
     rot = bank.rot           # ... with cos(ω·dt): the board continues past them and fades on a trip
-    gaps_window = 0
+    wire_prev = 0            # the driver's count of sequence numbers that never arrived
     bad_prev = 0
     in_prev = 0
     k_timer = 0
@@ -364,7 +364,6 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
             if 1 < d < 0x80000000:
                 missing = d - 1
                 st[shm.S_SEQ_GAPS] += missing
-                gaps_window += missing
                 if not timer:
                     st[shm.S_OVERRUNS] += missing
                 flags |= shm.F_SEQ_GAP
@@ -466,18 +465,22 @@ def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, s
             fbad = h.get("frames_bad", 0)
             st[shm.S_FRAMES_IN] = fin
             st[shm.S_FRAMES_BAD] = fbad
-            st[shm.S_DRV_SEQ_GAPS] = h.get("seq_gaps", 0)
+            wire = h.get("seq_gaps", 0)
+            st[shm.S_DRV_SEQ_GAPS] = wire
+            d_wire = wire - wire_prev
+            wire_prev = wire
             d_in = fin - in_prev
             d_bad = fbad - bad_prev
             in_prev, bad_prev = fin, fbad
             rate = d_bad / max(1, d_in + d_bad)
-            if gaps_window > max_gaps or (d_bad > 0 and rate > max_bad_rate):
+            # link quality: samples lost on the wire, not the ones this loop skipped after a
+            # late wake-up (those arrived; the board bridged their periods with the look-ahead)
+            if d_wire > max_gaps or (d_bad > 0 and rate > max_bad_rate):
                 hold_until = tick + fs_ticks
                 st[shm.S_LINK_HOLDS] += 1
                 st[shm.S_SAFE] = 1
             elif hold_until <= tick:
                 st[shm.S_SAFE] = 0
-            gaps_window = 0
     # stop: outputs to zero, disarm, close
     st[shm.S_STATE] = LS_STOPPING
     try:
