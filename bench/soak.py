@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 from tests._procs import child_env as _env
-from tests._procs import wait_control, wait_ready_line
+from tests._procs import terminate, wait_control, wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -92,13 +92,7 @@ class Bench:
         return self.t0
 
     def stop(self) -> dict | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            out, _ = self.proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, _ = self.proc.communicate()
+        out = terminate(self.proc, 10)
         self.err.close()
         try:
             return json.loads(out.strip().splitlines()[-1]) if out.strip() else None

@@ -17,6 +17,21 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def terminate(proc, timeout: float, kill_timeout: float | None = None) -> str:
+    """SIGTERM ``proc`` (if still running), wait ``timeout`` s for it, else SIGKILL and wait
+    ``kill_timeout`` s (None: as long as it takes); returns what it wrote on stdout."""
+    import signal
+    import subprocess
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate(timeout=kill_timeout)
+    return out
+
+
 def child_env() -> dict:
     """The environment for a child process: the checkout's numba cache unless one is set, no
     ``NOTIFY_SOCKET`` (the child is not a systemd service) and no ``AMBD_*`` overrides."""

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _procs import Poller, wait_control, wait_ready_line
+from _procs import Poller, terminate, wait_control, wait_ready_line
 from _procs import child_env as _env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,13 +97,7 @@ class Bench:
 
     def stop(self) -> dict | None:
         """SIGTERM (clean stop, JSON summary on stdout); SIGKILL if it does not stop."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            out, _ = self.proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, _ = self.proc.communicate(timeout=10)
+        out = terminate(self.proc, 20, 10)
         self.err.close()
         if out and out.strip():
             self.summary = json.loads(out.strip().splitlines()[-1])
