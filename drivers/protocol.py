@@ -244,10 +244,8 @@ def _ahead_clean_kernel(src, lim, dst, counts):  # pragma: no cover - jitted
     NaN (counts[0] += 1 each), beyond +-lim clamped (counts[1] += 1 each)."""
     for j in range(src.shape[0]):
         for i in range(src.shape[1]):
-            v = src[j, i]
-            if v != v:
-                pass
-            elif v == np.inf or v == -np.inf:
+            v = src[j, i]                # NaN fails every test below and stays NaN
+            if v == np.inf or v == -np.inf:
                 v = np.nan
                 counts[0] += 1
             elif v > lim:
