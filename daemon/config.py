@@ -113,6 +113,19 @@ class LoopConfig:
                           "(it checks every 5 ms for stall_ms − 10 ms without a wake-up), stops "
                           "feeding the systemd watchdog and reports `stalled`.", lo=5.0,
                           hi=10000.0)
+    horizon_ms: float = opt(20.0, "The board bridges a late PC for this long with the "
+                            "predictions each command carries (protocol v3: the loop alternates "
+                            "near rows and far rows reaching this far ahead); H = "
+                            "round(horizon_ms·fs/1000) periods, kept within 4..255.  Longer "
+                            "stalls run on the board's continuation, then its watchdog fade.",
+                            lo=1.0, hi=1000.0)
+    deadlines: Literal["auto", "on", "off"] = opt(
+        "auto", "Count and report deadline misses (a command written after the next sample was "
+        "due; the board bridges them): `auto` = not for the embedded rig in lockstep, where the "
+        "plant waits for the loop; `off` for a lockstep bench over a real transport.")
+    probe_host_s: float = opt(2.0, "At start-up, measure the host's wake-up latency for this "
+                              "long (as cyclictest does) and warn when the horizon does not "
+                              "cover its p99.9; 0 = skip.", lo=0.0, hi=60.0)
     ready_timeout_s: float = opt(120.0, "Longest wait for the loop to report ready (driver "
                                  "open, kernels compiled, ticking); a cold numba cache is slow.",
                                  lo=1.0, hi=3600.0)
@@ -198,9 +211,12 @@ class AutoResetConfig:
 @dataclass(frozen=True)
 class SafetyConfig:
     """Fault thresholds (issue 6).  Output clamp and slew limit are always on (per axis)."""
-    sample_timeout_s: float = opt(0.010, "A driver read that waits this long without a sample is "
-                                  "loss of samples → safe state (correction zero, weights "
-                                  "frozen); recovery when samples return.",
+    sample_timeout_s: float = opt(0.100, "No sample from the board for this long is loss of "
+                                  "samples → safe status (weights frozen, nothing sent: the "
+                                  "board's watchdog fades the correction out); the samples that "
+                                  "come back are processed in order (a gap in their sequence "
+                                  "is loss).  A late PC is not silence: its samples wait in the "
+                                  "board's FIFO.",
                                   lo=0.0005, hi=1.0)
     max_seq_gaps_per_s: float = opt(100.0, "More samples lost on the link in one second than "
                                     "this (board sequence numbers that never arrived; samples the "

@@ -1,36 +1,46 @@
-"""The hard-loop process: driver read → parameter pickup → ``bank.tick`` → driver write →
-telemetry → timing.  Started by the supervisor with the ``spawn`` multiprocessing context, so it
-shares no interpreter (no GIL) with the supervisor's threads.
+"""The hard-loop process: the board owns time, and this loop may be late.
 
-Per tick (driver-clocked, the default): wait for the driver's next sample (``read(...,
-latest=True)``: after an overrun only the newest buffered sample is kept — skip ahead, never
-burst) → take a newly published parameter block if there is one (seqlock, never waits) →
-``bank.step()`` (= ``bank.tick(bank.sample, bank.out)``; the driver reads into ``bank.sample``) → ``driver.write(out, bank.ahead, bank.rot)`` (the correction, its
-predictions for the next four periods, which the board applies over a period whose command is
-late, and the 1× rotation per period, with which it continues past them and fades the
-correction out on a watchdog trip: docs/protocol.md) → acknowledge the parameter block → one
-telemetry record into the shared ring and the three timing histograms (one jitted call).
-Timer-clocked: the same after an absolute deadline (sleep, then spin the last ``spin_us``); a
-deadline already more than a period past is skipped (counted), never caught up in a burst.
+Started by the supervisor with the ``spawn`` multiprocessing context, so it shares no
+interpreter (no GIL) with the supervisor's threads.  :class:`_HardLoop` runs named steps, one
+block of samples at a time (ros2_control's read → update → write):
 
-Loss of samples (a read that times out after ``safety.sample_timeout_s``): the correction goes to
-zero at once (a zero command is written), the weights freeze (the bank is not stepped), the
-event is counted and the status block says ``safe``.  When samples return the tach is re-acquired
-and the correction fades back in from zero (the bank's fade, once the tach locks again), and the
-board watchdog is re-armed if it tripped.  Board sequence gaps (samples the loop never saw) are
-counted; the bank's tach clock, which advances one period per tick, is kept in step by ticking it
-over the missing samples with the last sample held (nothing is written for them; at most 10 ms,
-a longer gap re-acquires the tach and fades the correction back in).  Link degradation (board
-sequence gaps or bad frames above ``safety.max_seq_gaps_per_s`` / ``safety.max_bad_frame_rate``
-over one second) holds the bank for the next second (``Bank.set_hold``): the weights freeze and
-the correction fades out over ``fade_s`` (an abrupt zero kicks the rotor as hard as a wrong
-command), then fades back in with the same weights when the hold ends.
+* **drain** -- ``driver.read_block``: every sample the board has sent since the last drain,
+  oldest first (the board's FIFO and the transport hold them while this process is late);
+  waits up to ``safety.sample_timeout_s`` for the first.
+* **parameters** -- a newly published parameter block (seqlock, never waits), the resets, the
+  identification requests and a new secondary-path table; once per block.
+* per sample, in order, exactly once: **update** (the board's flags: watchdog re-arm,
+  periods the board bridged or could not bridge; sequence continuity; then the controller,
+  ``bank.step()`` with the identifier's probe on top while it runs), **write**
+  (``driver.write(out, bank.ahead, bank.rot, bank.lead)``: the correction, its predictions and
+  the 1× rotation; the board applies them over periods whose command comes late, so a late
+  loop is bridged, not punished; a command whose every period the board has already passed
+  is not sent), **telemetry** (one record into the shared ring, the timing histograms).
+* about once a second, **link check**: the driver's counts (no dict: ``link_counts``) and the
+  link quality.
 
-Timing (ns, ``time.monotonic_ns``): *wake latency* = wake-up − the sample's expected instant
-(timer: the deadline; driver: the board timestamp mapped onto the host clock by the earliest
-arrival seen, so it is the jitter above the best case); *compute* = parameter pickup +
-``bank.tick``; *io latency* = sample in → output written.  A *deadline miss* is an output
-written after the next sample was due.
+Loss is only what never arrived: board sequence numbers missing (a frame lost or damaged on the
+wire, a FIFO overflow on the board).  Over a short gap (≤ 10 ms) the bank is ticked with the
+last sample held, so its tach clock stays in step (nothing is written for those); a longer gap
+re-acquires the tach and fades the correction back in.  A link that loses more than
+``safety.max_seq_gaps_per_s`` samples or ``safety.max_bad_frame_rate`` of its frames in a
+second holds the bank for the next second (``Bank.set_hold``: weights frozen, the correction
+faded out over ``fade_s`` and back in after).  The loop's own lateness is not a fault and not a
+link problem: it is measured (wake latency, backlogs, deadline misses as statistics) and the
+board reports what it bridged (``FLAG_BRIDGED``: ``commands_late``) and what it could not
+(``FLAG_UNBRIDGED``: ``periods_unbridged``).
+
+No sample for ``safety.sample_timeout_s``: the safe status (weights frozen, nothing sent -- a
+command answers a sample; the board's watchdog fades the correction out if the silence lasts;
+the parameters are still taken).  A tripped or restarted board is re-armed and the correction
+fades back in from zero.
+
+Timing (ns, ``time.monotonic_ns``): *wake latency* = wake-up − the sample's expected arrival
+(its board timestamp mapped onto the host clock by the earliest arrival seen); *compute* =
+``bank.step`` and the bookkeeping of one sample; *io latency* = wake-up → its command written.
+A *deadline miss* is a command written after the next sample was due (not counted where there
+is no deadline: the embedded rig in lockstep, ``loop.deadlines``).  Timer clocking
+(``loop.clocking: timer``) first waits for an absolute deadline at fs, then drains.
 
 The loop never logs, allocates no arrays per tick and takes no locks; everything it has to say
 goes through :mod:`daemon.shm` (and the start-up report over a pipe).
@@ -112,6 +122,11 @@ def _warm_post_tick(bank, ring, status, status_cols, tach_cols):
     timing.hist_add(status.hist_counts[0].copy(), status.hist_stats[0].copy(), 1.0)
 
 
+def horizon_periods(cfg) -> int:
+    """The prediction horizon in periods for ``loop.horizon_ms`` at ``fs`` (4 .. 255)."""
+    return max(S.AHEAD, min(255, int(round(cfg.loop.horizon_ms * 1e-3 * cfg.fs))))
+
+
 def build_bank(cfg, path=None):
     """The lms_core bank for ``cfg`` (allocates; not RT).  ``path``: a secondary-path JSON file
     (the supervisor passes ``lms.secondary_path_file`` once it has checked it loads), else the
@@ -138,6 +153,12 @@ def loop_main(cfg, names: dict, conn) -> int:
         from lms_core import tach as T
 
         bank = build_bank(cfg, names.get("path_file"))
+        horizon = horizon_periods(cfg)
+        if hasattr(bank, "set_horizon"):
+            bank.set_horizon(horizon)
+        else:
+            horizon = S.AHEAD
+        st[shm.S_HORIZON] = horizon
         bank.warmup()
         ident = None
         if names.get("ident"):     # secondary-path identification (daemon/identify.py)
@@ -217,282 +238,402 @@ def loop_main(cfg, names: dict, conn) -> int:
     return 0
 
 
-def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, status,
-         status_cols, tach_cols, ident=None):
-    from lms_core.bank import ST_FADE
-    # secondary-path identification (daemon/identify.py): requests, the probe, path swaps
-    from daemon import identify as I
-    ihdr = ident[0].hdr if ident else np.zeros(I.N_HDR, dtype=np.int64)
-    ipath = ident[0].path if ident else None
-    idf = ident[1] if ident else None
-    id_seq = int(ihdr[I.H_REQ])          # requests before this loop started are not runs
-    id_on = False
-    path_seq = int(ihdr[I.H_PATH_SEQ])
-    h_req, h_pseq = I.H_REQ, I.H_PATH_SEQ
-    probe = S.new_command()
-    st = status.ints
-    hc = status.hist_counts
-    hs = status.hist_stats
-    ring_data = ring.data
-    ring_hdr = ring.hdr
-    sample = bank.sample      # the driver reads straight into the bank's own buffer ...
-    prev = S.new_sample()
-    held = S.new_sample()
-    out = bank.out            # ... and bank.step() writes its output here (one argument: cheaper)
-    zero = S.new_command()
-    max_catchup = max(1, int(cfg.fs * 0.01))    # replay at most 10 ms of held input
-    bstatus = bank.status
-    btach = bank.tach_status
-    step = bank.step
-    read = drv.read
-    write = drv.write
-    try_load = params.try_load
-    mono = time.monotonic_ns
-    period_ns = int(round(1e9 / cfg.fs))
-    timeout_s = cfg.safety.sample_timeout_s
-    timer = cfg.loop.clocking == "timer"
-    spin_ns = int(cfg.loop.spin_us * 1000)
-    decim = cfg.telemetry.decimation
-    fs_ticks = max(1, int(round(cfg.fs)))
-    max_gaps = cfg.safety.max_seq_gaps_per_s
-    max_bad_rate = cfg.safety.max_bad_frame_rate
-    tripped_bit = S.FLAG_WATCHDOG_TRIPPED
-    armed_bit = S.FLAG_WATCHDOG_ARMED
-    rearm_ticks = max(1, int(cfg.fs * 0.005))
-    rearm_at = 0
-    sc0, sc1, sc2, sc3 = status_cols
-    tc0, tc1, tc2 = tach_cols
+class _HardLoop:
+    """The hard loop as named steps, one block of samples at a time (ros2_control's read →
+    update → write): :meth:`drain` → :meth:`parameters` → per sample :meth:`update` (the
+    controller: the bank, with the identifier's probe on top while it runs) → :meth:`write` →
+    :meth:`telemetry`; about once a second :meth:`link_check`.  Every method is RT-safe (no
+    allocation beyond CPython's small transient objects, no logging, no locks) except
+    ``__init__`` and :meth:`stop`."""
 
-    tick = 0
-    w = int(ring_hdr[shm.T_WRITE])
-    anchor = None            # driver clocking: host ns - board ns of the earliest arrival
-    last_bseq = -1
-    safe = False             # no samples
-    hold_until = 0           # link degraded: hold (fade out, weights frozen) until this tick
-    hold_on = False          # the bank's hold flag as last set
-    ahead = bank.ahead       # the bank's predictions, sent with every command (protocol v2) ...
-    rot = bank.rot           # ... with cos(ω·dt): the board continues past them and fades on a trip
-    wire_prev = 0            # the driver's count of sequence numbers that never arrived
-    bad_prev = 0
-    in_prev = 0
-    k_timer = 0
-    t_timer = 0
-    deadline = 0
-    start_ns = mono()
-    st[shm.S_START_NS] = start_ns
-    st[shm.S_STATE] = LS_TICKING
-    next_health = fs_ticks
+    BLOCK = 256           # samples taken per drain at most (a backlog spans several drains)
 
-    while st[shm.S_STOP] == 0:
-        if timer:
-            deadline = start_ns + k_timer * period_ns
-            now = mono()
-            if now > deadline + period_ns:                 # overrun: skip ahead, never burst
-                skipped = (now - deadline) // period_ns
-                k_timer += skipped
+    def __init__(self, cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring,
+                 status, status_cols, tach_cols, ident=None):
+        from daemon import identify as I
+        from lms_core.bank import ST_FADE
+        self.I = I
+        self.ST_FADE = ST_FADE
+        self.cfg = cfg
+        self.drv = drv
+        self.bank = bank
+        self.params = params
+        self.pbuf = pbuf
+        self.settings = settings
+        self.resets = resets
+        self.applied_resets = applied_resets
+        self.ring_data = ring.data
+        self.ring_hdr = ring.hdr
+        self.st = status.ints
+        self.hc = status.hist_counts
+        self.hs = status.hist_stats
+        self.status_cols = status_cols
+        self.tach_cols = tach_cols
+        # identification (daemon/identify.py): requests, the probe, path swaps
+        self.ihdr = ident[0].hdr if ident else np.zeros(I.N_HDR, dtype=np.int64)
+        self.ipath = ident[0].path if ident else None
+        self.idf = ident[1] if ident else None
+        self.id_seq = int(self.ihdr[I.H_REQ])     # requests before this loop started are not runs
+        self.id_on = False
+        self.path_seq = int(self.ihdr[I.H_PATH_SEQ])
+        self.probe = S.new_command()
+        # buffers
+        self.block = S.new_block(self.BLOCK)
+        self.sample = bank.sample     # each sample is copied into the bank's own buffer ...
+        self.out = bank.out           # ... and bank.step() writes its output here
+        self.prev = S.new_sample()
+        self.held = S.new_sample()
+        self.zero = S.new_command()
+        self.ahead = bank.ahead       # the predictions sent with every command (protocol v3) ...
+        self.rot = bank.rot           # ... cos(ω·dt), for the board's continuation ...
+        self.lead = getattr(bank, "lead", None)   # ... and the lead of the ahead rows
+        self.link = np.zeros(3, dtype=np.int64)   # driver link counts (frames in, bad, gaps)
+        # settings
+        fs = cfg.fs
+        self.period_ns = int(round(1e9 / fs))
+        self.timeout_s = cfg.safety.sample_timeout_s
+        self.timer = cfg.loop.clocking == "timer"
+        self.spin_ns = int(cfg.loop.spin_us * 1000)
+        self.decim = cfg.telemetry.decimation
+        self.fs_ticks = max(1, int(round(fs)))
+        self.max_catchup = max(1, int(fs * 0.01))   # replay at most 10 ms over lost samples
+        self.max_gaps = cfg.safety.max_seq_gaps_per_s
+        self.max_bad_rate = cfg.safety.max_bad_frame_rate
+        self.rearm_ticks = max(1, int(fs * 0.005))
+        self.deadlines = deadlines_apply(cfg)
+        # state
+        self.tick = 0
+        self.w = int(self.ring_hdr[shm.T_WRITE])
+        self.anchor = None        # host ns - board ns of the earliest arrival
+        self.last_bseq = -1
+        self.safe = False         # no samples
+        self.hold_until = 0       # link degraded: hold (fade out, weights frozen) until this tick
+        self.hold_on = False      # the bank's hold flag as last set
+        self.rearm_at = 0
+        self.gaps_prev = 0
+        self.bad_prev = 0
+        self.in_prev = 0
+        self.k_timer = 0
+        self.next_health = self.fs_ticks
+        self.start_ns = 0
+
+    # --- the steps ---------------------------------------------------------------------------
+    def drain(self) -> int:
+        """Read every sample the board has sent since the last drain, oldest first (waiting up
+        to ``safety.sample_timeout_s`` for the first).  0 = none came (safe status).  Timer
+        clocking first waits for the next absolute deadline."""
+        st = self.st
+        if self.timer:
+            deadline = self.start_ns + self.k_timer * self.period_ns
+            now = time.monotonic_ns()
+            if now > deadline + self.period_ns:        # overrun: skip ahead, never burst
+                skipped = (now - deadline) // self.period_ns
+                self.k_timer += skipped
                 st[shm.S_OVERRUNS] += skipped
-                deadline = start_ns + k_timer * period_ns
-            wait = deadline - spin_ns - mono()
+                deadline = self.start_ns + self.k_timer * self.period_ns
+            wait = deadline - self.spin_ns - time.monotonic_ns()
             if wait > 0:
                 time.sleep(wait * 1e-9)
-            while mono() < deadline:
+            while time.monotonic_ns() < deadline:
                 pass
-            t_timer = mono()            # the wake-up the timer latency is measured at
-            k_timer += 1
-        ok = read(sample, timeout_s, True)
-        t_wake = mono()
-        st[shm.S_ALIVE_NS] = t_wake
-        if not ok:
-            # loss of samples: correction zero now, weights frozen (the bank is not stepped)
-            st[shm.S_TIMEOUT_TICKS] += 1
-            if not safe:
-                safe = True
-                st[shm.S_SAMPLE_LOSS] += 1
-                st[shm.S_SAFE] = 1
-                st[shm.S_STATE] = LS_SAFE
-            if id_on:                 # the probe record has a hole: abort the identification
-                id_on = False
-                ihdr[I.H_ABORT_WHY] = 1
-                ihdr[I.H_ABORT] = id_seq
-            try:
-                write(zero)
-            except Exception:
-                pass
-            if try_load(pbuf):        # keep the control path answering while safe
-                bank.apply(settings)
-                for a in range(N_AXES):
-                    if resets[a] != applied_resets[a]:
-                        bank.reset(a)
-                        applied_resets[a] = resets[a]
-                params.ack()
-            continue
+            self.k_timer += 1
+        n = self.drv.read_block(self.block, self.timeout_s)
+        st[shm.S_ALIVE_NS] = time.monotonic_ns()
+        if n > 1:
+            st[shm.S_BACKLOGS] += 1
+            if n > st[shm.S_BACKLOG_MAX]:
+                st[shm.S_BACKLOG_MAX] = n
+        return n
+
+    def silence(self) -> None:
+        """No sample within the timeout: the safe status.  Nothing is written (a command needs
+        a sample to answer; the board's watchdog fades the correction out if the silence lasts),
+        the bank is not stepped (weights frozen), identification aborts; the control path keeps
+        answering."""
+        st = self.st
+        st[shm.S_TIMEOUT_TICKS] += 1
+        if not self.safe:
+            self.safe = True
+            st[shm.S_SAMPLE_LOSS] += 1
+            st[shm.S_SAFE] = 1
+            st[shm.S_STATE] = LS_SAFE
+        if self.id_on:                # the probe record has a hole: abort the identification
+            self._abort_ident(1)
+        if self.params.try_load(self.pbuf):
+            self._take_params()
+            self.params.ack()
+
+    def parameters(self) -> bool:
+        """Take a newly published parameter block, if any (seqlock; never waits), and the
+        identification requests.  Once per drained block.  Returns whether a block was taken
+        (acknowledged after the block's commands are written)."""
+        newp = self.params.try_load(self.pbuf)
+        if newp:
+            self._take_params()
+        I = self.I
+        ihdr = self.ihdr
+        if ihdr[I.H_REQ] != self.id_seq:          # identification requested: start the probe
+            self.id_seq = int(ihdr[I.H_REQ])
+            if self.idf is not None:
+                self.idf.restart()
+                ihdr[I.H_GAPS] = 0
+                ihdr[I.H_PROGRESS] = 0
+                self.id_on = True
+        if ihdr[I.H_PATH_SEQ] != self.path_seq:   # a new secondary-path table: swap it in
+            self.path_seq = int(ihdr[I.H_PATH_SEQ])
+            if self.ipath is not None:
+                I.swap_path(self.bank, self.ipath, int(ihdr[I.H_PATH_LEN]))
+            ihdr[I.H_PATH_ACK] = self.path_seq
+        return newp
+
+    def _take_params(self) -> None:
+        bank = self.bank
+        bank.apply(self.settings)
+        resets, applied = self.resets, self.applied_resets
+        for a in range(N_AXES):
+            if resets[a] != applied[a]:
+                bank.reset(a)
+                applied[a] = resets[a]
+
+    def update(self, row) -> int:
+        """One sample, in order: the board's flags (watchdog re-arm, bridged / unbridged
+        periods), sequence continuity (only numbers that never arrived are loss), then the
+        controller: ``bank.step()`` (with the identifier's probe on top while it runs).
+        Returns the telemetry flags."""
+        st = self.st
+        bank = self.bank
+        sample = self.sample
+        sample[:] = row
         flags = 0
-        holding = hold_until > tick
-        if holding != hold_on:
+        holding = self.hold_until > self.tick
+        if holding != self.hold_on:
             # a degraded link: the bank fades the correction out over fade_s and freezes the
             # weights (no abrupt zero: that is a kick of its own); when the hold ends it fades
             # back in with the weights it had
             bank.set_hold(holding)
-            hold_on = holding
-        if safe:
-            # samples are back: re-acquire the tach, fade the correction in from zero (the
-            # bank's own fade starts again once its tach locks)
-            last_bseq = -1
-            anchor = None
-            safe = False
-            bank.reset_tach()
-            bstatus[:, ST_FADE] = 0.0
+            self.hold_on = holding
+        if self.safe:             # samples are back (the sequence check below judges the gap)
+            self.safe = False
             st[shm.S_SAFE] = 1 if holding else 0
             st[shm.S_STATE] = LS_TICKING
         fl = sample[S.FLAGS]
         if fl == fl:
-            if int(fl) & tripped_bit:
+            f = int(fl)
+            if f & S.FLAG_BRIDGED:
+                st[shm.S_CMDS_LATE] += 1
+                flags |= shm.F_BRIDGED
+            if f & S.FLAG_UNBRIDGED:
+                st[shm.S_UNBRIDGED] += 1
+                flags |= shm.F_UNBRIDGED
+            if f & S.FLAG_WATCHDOG_TRIPPED:
                 # the board watchdog tripped (its outputs fade to zero): re-arm it, and fade
                 # the correction back in from zero rather than stepping it back on
-                drv.arm()
-                bstatus[:, ST_FADE] = 0.0
-            elif not int(fl) & armed_bit and tick >= rearm_at:
+                self.drv.arm()
+                bank.status[:, self.ST_FADE] = 0.0
+            elif not f & S.FLAG_WATCHDOG_ARMED and self.tick >= self.rearm_at:
                 # the board is not armed at all (it restarted: a power cycle, a crashed
                 # bench) and discards every correction: arm it (at most every 5 ms)
-                drv.arm()
-                bstatus[:, ST_FADE] = 0.0
-                rearm_at = tick + rearm_ticks
-        bseq = sample[S.SEQ]
-        missing = 0
-        if last_bseq >= 0:
-            d = (int(bseq) - last_bseq) & 0xFFFFFFFF
-            if 1 < d < 0x80000000:
-                missing = d - 1
-                st[shm.S_SEQ_GAPS] += missing
-                if not timer:
-                    st[shm.S_OVERRUNS] += missing
-                flags |= shm.F_SEQ_GAP
-                if id_on:
-                    ihdr[I.H_GAPS] += missing
-        last_bseq = int(bseq)
-        tb = int(sample[S.T] * 1e9)
-        if timer:
-            expected = deadline
-            wake_ns = t_timer - deadline
-        else:
-            off = t_wake - tb
-            if anchor is None or off < anchor:
-                anchor = off
-            expected = anchor + tb
-            wake_ns = t_wake - expected
-        t0 = mono()
-        newp = try_load(pbuf)
-        if newp:
-            bank.apply(settings)
-            for a in range(N_AXES):
-                if resets[a] != applied_resets[a]:
-                    bank.reset(a)
-                    applied_resets[a] = resets[a]
-            flags |= shm.F_PARAM_NEW
-        if ihdr[h_req] != id_seq:       # identification requested: start the probe here
-            id_seq = int(ihdr[I.H_REQ])
-            if idf is not None:
-                idf.restart()
-                ihdr[I.H_GAPS] = 0
-                ihdr[I.H_PROGRESS] = 0
-                id_on = True
-        if ihdr[h_pseq] != path_seq:    # a new secondary-path table: swap it in here
-            path_seq = int(ihdr[I.H_PATH_SEQ])
-            if ipath is not None:
-                I.swap_path(bank, ipath, int(ihdr[I.H_PATH_LEN]))
-            ihdr[I.H_PATH_ACK] = path_seq
+                self.drv.arm()
+                bank.status[:, self.ST_FADE] = 0.0
+                self.rearm_at = self.tick + self.rearm_ticks
+        bseq = int(sample[S.SEQ])
+        last = self.last_bseq
+        if last >= 0:
+            d = (bseq - last) & 0xFFFFFFFF
+            if d != 1:
+                if 1 < d < 0x80000000:
+                    missing = d - 1       # never arrived: the only samples that count as lost
+                    st[shm.S_SEQ_GAPS] += missing
+                    flags |= shm.F_SEQ_GAP
+                    if self.id_on:
+                        self.ihdr[self.I.H_GAPS] += missing
+                    if missing <= self.max_catchup:
+                        # the bank's tach clock advances one period per tick: over the lost
+                        # samples hold the last one (ZOH of the input) so the rotor angle stays
+                        # in step -- internal state only, nothing is written for them
+                        self.held[:] = sample
+                        sample[:] = self.prev
+                        for _ in range(missing):
+                            bank.step()
+                        sample[:] = self.held
+                    else:                 # a long gap: re-acquire, fade back in
+                        bank.reset_tach()
+                        bank.status[:, self.ST_FADE] = 0.0
+                else:                     # the board restarted its count
+                    bank.reset_tach()
+                    bank.status[:, self.ST_FADE] = 0.0
+        self.last_bseq = bseq
         if holding:
-            # degraded link: the bank is held (above); it still ticks so the correction fades
-            # out smoothly and the predictions stay in step
             flags |= shm.F_SAFE
-            if id_on:
-                id_on = False
-                ihdr[I.H_ABORT_WHY] = 2
-                ihdr[I.H_ABORT] = id_seq
-        if missing:
-            # The bank's tach clock advances one period per tick: over missing samples
-            # hold the last one (ZOH of the input) so the rotor angle stays in step —
-            # internal state only, nothing is written for them.  A long gap re-acquires.
-            if missing <= max_catchup:
-                held[:] = sample
-                sample[:] = prev
-                for _ in range(missing):
-                    step()
-                sample[:] = held
-            else:
-                bank.reset_tach()
-                bstatus[:, ST_FADE] = 0.0
-        step()
-        prev[:] = sample
-        if id_on:
-            # the probe on top of the (faded-out) balancer output
-            idf.tick(sample, probe)
-            np.add(out, probe, out)
-            ihdr[I.H_PROGRESS] = idf._k
-            if idf._k >= idf.n_ticks:
-                id_on = False
-                ihdr[I.H_DONE] = id_seq
-            elif ihdr[I.H_CANCEL] == id_seq:
-                id_on = False
-                ihdr[I.H_ABORT_WHY] = 3
-                ihdr[I.H_ABORT] = id_seq
-        t1 = mono()
-        write(out, ahead, rot)
-        t2 = mono()
-        if newp:
-            params.ack()
-        if t2 > expected + period_ns:
+            if self.id_on:
+                self._abort_ident(2)
+        bank.step()
+        self.prev[:] = sample
+        st[shm.S_SAMPLES] += 1
+        if self.id_on:
+            self._ident_step()
+        return flags
+
+    def _ident_step(self) -> None:
+        """The identifier's probe on top of the (faded-out) balancer output."""
+        I = self.I
+        ihdr = self.ihdr
+        idf = self.idf
+        idf.tick(self.sample, self.probe)
+        np.add(self.out, self.probe, self.out)
+        ihdr[I.H_PROGRESS] = idf._k
+        if idf._k >= idf.n_ticks:
+            self.id_on = False
+            ihdr[I.H_DONE] = self.id_seq
+        elif ihdr[I.H_CANCEL] == self.id_seq:
+            self._abort_ident(3)
+
+    def _abort_ident(self, why: int) -> None:
+        self.id_on = False
+        self.ihdr[self.I.H_ABORT_WHY] = why
+        self.ihdr[self.I.H_ABORT] = self.id_seq
+
+    def write(self, newest: int) -> bool:
+        """Send this sample's command (correction, predictions, rotation, lead) unless the
+        board has already passed every period it covers (a sample deep in a backlog, with
+        ``newest`` the newest sample in hand): its rows would all be stale.  Returns whether
+        it was written."""
+        bseq = self.last_bseq
+        lead = self.lead
+        reach = bseq + (int(lead[0]) if lead is not None else 1) + S.AHEAD - 1
+        if bseq != newest and reach <= newest:
+            return False
+        if lead is None:
+            self.drv.write(self.out, self.ahead, self.rot)
+        else:
+            self.drv.write(self.out, self.ahead, self.rot, lead)
+        return True
+
+    def telemetry(self, flags: int, t_wake: int, t0: int, t1: int, t2: int) -> None:
+        """Timing of this sample and one telemetry record (every ``decimation``-th) into the
+        shared ring; the three histograms (one jitted call).  Wake latency: the time from the
+        sample's expected arrival (its board timestamp on the host clock, by the earliest
+        arrival seen) to the wake-up that found it; a *deadline miss*: its command written (or
+        found stale) after the next sample was due -- a statistic, not a fault (the board
+        bridges it); not counted where there is no deadline (lockstep)."""
+        st = self.st
+        sample = self.sample
+        tb = int(sample[S.T] * 1e9)
+        off = t_wake - tb
+        if self.anchor is None or off < self.anchor:
+            self.anchor = off
+        expected = self.anchor + tb
+        wake_ns = t_wake - expected
+        if self.deadlines and t2 > expected + self.period_ns:
             st[shm.S_DEADLINE_MISSES] += 1
             flags |= shm.F_DEADLINE_MISS
-        if tick % decim == 0:
-            _post_tick(ring_data, w, sample, out, bstatus, btach, hc, hs, tick,
-                       float(wake_ns), float(t1 - t0), float(t2 - t_wake), float(flags),
-                       float(t_wake), sc0, sc1, sc2, sc3, tc0, tc1, tc2)
-            w += 1
-            ring_hdr[shm.T_WRITE] = w
+        tick = self.tick
+        if tick % self.decim == 0:
+            sc0, sc1, sc2, sc3 = self.status_cols
+            tc0, tc1, tc2 = self.tach_cols
+            _post_tick(self.ring_data, self.w, sample, self.out, self.bank.status,
+                       self.bank.tach_status, self.hc, self.hs, tick, float(wake_ns),
+                       float(t1 - t0), float(t2 - t_wake), float(flags), float(t_wake),
+                       sc0, sc1, sc2, sc3, tc0, tc1, tc2)
+            self.w += 1
+            self.ring_hdr[shm.T_WRITE] = self.w
         else:
+            hc, hs = self.hc, self.hs
             timing.hist_add(hc[0], hs[0], float(wake_ns))
             timing.hist_add(hc[1], hs[1], float(t1 - t0))
             timing.hist_add(hc[2], hs[2], float(t2 - t_wake))
-        tick += 1
-        st[shm.S_TICKS] = tick
+        self.tick = tick + 1
+        st[shm.S_TICKS] = self.tick
         st[shm.S_HEARTBEAT_NS] = t2
-        if tick >= next_health:
-            # about once per second: driver health into the status block; link-quality check
-            next_health = tick + fs_ticks
-            h = drv.health()
-            fin = h.get("frames_in", 0)
-            fbad = h.get("frames_bad", 0)
-            st[shm.S_FRAMES_IN] = fin
-            st[shm.S_FRAMES_BAD] = fbad
-            wire = h.get("seq_gaps", 0)
-            st[shm.S_DRV_SEQ_GAPS] = wire
-            d_wire = wire - wire_prev
-            wire_prev = wire
-            d_in = fin - in_prev
-            d_bad = fbad - bad_prev
-            in_prev, bad_prev = fin, fbad
-            rate = d_bad / max(1, d_in + d_bad)
-            # link quality: samples lost on the wire, not the ones this loop skipped after a
-            # late wake-up (those arrived; the board bridged their periods with the look-ahead)
-            if d_wire > max_gaps or (d_bad > 0 and rate > max_bad_rate):
-                hold_until = tick + fs_ticks
-                st[shm.S_LINK_HOLDS] += 1
-                st[shm.S_SAFE] = 1
-            elif hold_until <= tick:
-                st[shm.S_SAFE] = 0
-    # stop: outputs to zero, disarm, close
-    st[shm.S_STATE] = LS_STOPPING
-    try:
-        write(zero)
-    except Exception:
-        pass
-    try:
-        h = drv.health()
-        st[shm.S_FRAMES_IN] = h.get("frames_in", 0)
-        st[shm.S_FRAMES_BAD] = h.get("frames_bad", 0)
-        st[shm.S_DRV_SEQ_GAPS] = h.get("seq_gaps", 0)
-        drv.close()
-    except Exception:
-        pass
-    st[shm.S_STATE] = LS_STOPPED
+
+    def link_check(self) -> None:
+        """About once a second: the driver's link counts into the status block, and the link
+        quality judged on what the board and the wire report -- samples that never arrived and
+        bad frames -- never on this loop's own lateness (samples that came late arrived, and
+        the board bridged their periods).  A degraded link holds the bank for a second."""
+        st = self.st
+        self.next_health = self.tick + self.fs_ticks
+        link = self.link
+        self.drv.link_counts(link)
+        fin, fbad = int(link[0]), int(link[1])
+        st[shm.S_FRAMES_IN] = fin
+        st[shm.S_FRAMES_BAD] = fbad
+        st[shm.S_DRV_SEQ_GAPS] = link[2]
+        gaps = int(st[shm.S_SEQ_GAPS])
+        d_gaps = gaps - self.gaps_prev
+        self.gaps_prev = gaps
+        d_in = fin - self.in_prev
+        d_bad = fbad - self.bad_prev
+        self.in_prev, self.bad_prev = fin, fbad
+        rate = d_bad / max(1, d_in + d_bad)
+        if d_gaps > self.max_gaps or (d_bad > 0 and rate > self.max_bad_rate):
+            self.hold_until = self.tick + self.fs_ticks
+            st[shm.S_LINK_HOLDS] += 1
+            st[shm.S_SAFE] = 1
+        elif self.hold_until <= self.tick:
+            st[shm.S_SAFE] = 0
+
+    # --- the loop ----------------------------------------------------------------------------
+    def run(self) -> None:
+        st = self.st
+        mono = time.monotonic_ns
+        block = self.block
+        self.start_ns = mono()
+        st[shm.S_START_NS] = self.start_ns
+        st[shm.S_STATE] = LS_TICKING
+        st[shm.S_DEADLINES_ON] = 1 if self.deadlines else 0
+        while st[shm.S_STOP] == 0:
+            n = self.drain()
+            if n == 0:
+                self.silence()
+                continue
+            t_wake = mono()
+            newest = int(block[n - 1, S.SEQ])
+            newp = self.parameters()
+            for i in range(n):
+                t0 = mono()
+                flags = self.update(block[i])
+                if newp and i == 0:
+                    flags |= shm.F_PARAM_NEW
+                t1 = mono()
+                self.write(newest)
+                t2 = mono()
+                self.telemetry(flags, t_wake, t0, t1, t2)
+            if newp:
+                self.params.ack()
+            if self.tick >= self.next_health:
+                self.link_check()
+        self.stop()
+
+    def stop(self) -> None:
+        """Outputs to zero, disarm, close (not RT)."""
+        st = self.st
+        st[shm.S_STATE] = LS_STOPPING
+        try:
+            self.drv.write(self.zero)
+        except Exception:
+            pass
+        try:
+            self.drv.link_counts(self.link)
+            st[shm.S_FRAMES_IN] = self.link[0]
+            st[shm.S_FRAMES_BAD] = self.link[1]
+            st[shm.S_DRV_SEQ_GAPS] = self.link[2]
+            self.drv.close()
+        except Exception:
+            pass
+        st[shm.S_STATE] = LS_STOPPED
+
+
+def deadlines_apply(cfg) -> bool:
+    """Whether the loop has deadlines to miss: ``loop.deadlines`` ``on``/``off``; ``auto`` =
+    off for the embedded rig in lockstep (the plant waits for the loop), on otherwise."""
+    mode = getattr(cfg.loop, "deadlines", "auto")
+    if mode == "auto":
+        return not (cfg.driver.kind == "sim" and cfg.driver.sim.mode == "lockstep")
+    return mode == "on"
+
+
+def _run(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, status,
+         status_cols, tach_cols, ident=None):
+    _HardLoop(cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring, status,
+              status_cols, tach_cols, ident).run()

@@ -222,6 +222,8 @@ F_SAFE = 1          # loop in its safe state (no samples): correction zero, weig
 F_PARAM_NEW = 2     # a new parameter block was taken at this tick
 F_SEQ_GAP = 4       # the board sequence jumped before this sample
 F_DEADLINE_MISS = 8  # output written after the next sample was due
+F_BRIDGED = 16      # board: the period ending at this sample was bridged by a prediction
+F_UNBRIDGED = 32    # board: that period had no fresh command and no prediction
 
 RECORD_FIELDS = (["wseq", "tick", "board_seq", "t"]
                  + [f"sensor_{a}" for a in ("1x", "1y", "2x", "2y")]
@@ -363,6 +365,13 @@ S_RT_FLAGS = 16      # bit 0 SCHED_FIFO, bit 1 affinity, bit 2 mlockall, bit 3 g
 S_LAST_TICK_TS = 17  # board time of the last sample, in ns
 S_ALIVE_NS = 18      # time.monotonic_ns() of the last wake-up (also while safe: alive, not ticking)
 S_LINK_HOLDS = 19    # one-second safe holds for a degraded link (gaps / bad frames)
+S_SAMPLES = 20       # samples processed (each board sample once, in order)
+S_CMDS_LATE = 21     # board-reported: periods bridged by a prediction (FLAG_BRIDGED)
+S_UNBRIDGED = 22     # board-reported: periods with neither (FLAG_UNBRIDGED: continuation / fade)
+S_BACKLOGS = 23      # drains that found more than one sample (the loop woke late)
+S_BACKLOG_MAX = 24   # the largest backlog taken at once, samples
+S_DEADLINES_ON = 25  # 1: deadline misses are counted; 0: no deadline (lockstep)
+S_HORIZON = 26       # the prediction horizon sent to the board, periods
 N_INT = 32
 
 # loop states

@@ -165,6 +165,37 @@ class Driver:
         self._lost = True
         return False
 
+    def read_block(self, block: np.ndarray, timeout_s: float) -> int:
+        """Wait up to ``timeout_s`` for the next good sample, then take every further one
+        already buffered, oldest first, into the rows of ``block`` (a preallocated
+        ``float64[N, SAMPLE_LEN]``, e.g. ``drivers.sample.new_block(N)``), at most N.  Returns
+        how many rows were filled (0 on timeout).  Nothing is skipped: a reader that was late
+        gets every sample it missed, in order, over one or more calls (the board's FIFO and the
+        transport hold them); only sequence numbers that never arrived count as loss
+        (``seq_gaps``).  Damaged, duplicate and out-of-order frames are counted and skipped, as
+        in :meth:`read`.
+
+        RT-safe as :meth:`read` (no buffer allocation on the serial and sim drivers)."""
+        if not self._is_open:
+            raise DriverError(f"{self.kind} driver: read_block() on a closed driver")
+        cap = block.shape[0]
+        stage = self._stage
+        deadline = time.monotonic() + timeout_s
+        n = 0
+        while n < cap and self._recv_into(stage, deadline):
+            self._n_in += 1
+            if self._accept(int(stage[S.SEQ])):
+                np.copyto(block[n], stage)
+                self._last_flags = int(stage[S.FLAGS])
+                n += 1
+                deadline = DRAIN          # then only what is already buffered
+            elif deadline != DRAIN and time.monotonic() >= deadline:
+                break                     # a flood of duplicates must not stretch the timeout
+        if n == 0:
+            self._timeouts += 1
+            self._lost = True
+        return n
+
     def _accept(self, seq: int) -> bool:
         last = self._last_seq
         if last < 0:
@@ -329,6 +360,18 @@ class Driver:
             h[P.STATUS_NAMES[c]] = b[c]
         h.update(self._health_extra())
         return h
+
+    def link_counts(self, out) -> None:
+        """``out[0:3]`` = frames in, bad frames, sequence numbers that never arrived (an int64
+        array of at least 3; the hard loop's once-a-second link check).  RT-safe: no dict, no
+        allocation (unlike :meth:`health`)."""
+        b = self._bad_counts
+        bad = 0
+        for c in P.BAD_CODES:
+            bad += b[c]
+        out[0] = self._n_in
+        out[1] = bad
+        out[2] = self._gaps
 
     def _health_extra(self) -> dict:
         return {}

@@ -35,6 +35,9 @@ SAMPLE_LEN = 16    # 14, 15 reserved (zero)
 
 FLAG_WATCHDOG_ARMED = 1     # board: correction outputs are live (watchdog armed)
 FLAG_WATCHDOG_TRIPPED = 2   # board: watchdog fired since the last re-arm; outputs are zero
+FLAG_BRIDGED = 4            # board: the period ending at this sample had no fresh command; a
+                            # prediction an earlier command carried for it was applied
+FLAG_UNBRIDGED = 8          # board: that period had neither (continuation, or the trip fade)
 FLAG_PID_OFF_1X = 16        # bits 4..7: that axis's analog PID is switched off (front panel)
 
 TACH_HIGH_V = 5.0
@@ -53,6 +56,14 @@ def new_sample() -> np.ndarray:
     """A zeroed sample buffer (allocates: set-up only)."""
     buf = np.zeros(SAMPLE_LEN, dtype=np.float64)
     buf[TACH_EDGE_AGE] = np.nan
+    return buf
+
+
+def new_block(n: int) -> np.ndarray:
+    """``n`` zeroed sample rows, ``float64[n, SAMPLE_LEN]``, for ``Driver.read_block``
+    (allocates: set-up only)."""
+    buf = np.zeros((int(n), SAMPLE_LEN), dtype=np.float64)
+    buf[:, TACH_EDGE_AGE] = np.nan
     return buf
 
 

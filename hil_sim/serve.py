@@ -6,9 +6,11 @@
     amb-hil serve --transport can --can-interface udp_multicast --can-channel 239.74.163.2
     amb-hil serve ... --lockstep                                    # plant advances per command
 
-The bench streams sample frames at ``--fs`` (real time: absolute deadlines on the monotonic
-clock; a late tick is skipped, never burst) and applies each valid command frame through the
-board watchdog (``drivers.protocol.BoardWatchdog``: outputs zero until ARM, faded to zero
+The bench runs the board model (hil_sim/board.py) and streams its sample frames at ``--fs``
+(real time: absolute deadlines on the monotonic clock; when the bench process itself was late it
+catches up, ticking every missed period at its own instant, and sends every sample it made; what
+the link does not take at once waits in the board's sample FIFO) and applies each valid command
+frame through the board watchdog (``drivers.protocol.BoardWatchdog``: outputs zero until ARM, faded to zero
 over ``--trip-fade-ms`` when commands stop for the armed timeout).  Wire format: docs/protocol.md.  ``--lockstep`` advances
 the plant only on a command answering the current sample (deterministic, as fast as the PC
 answers).  ``--inject`` schedules faults (hil_sim/inject.py).  SIGTERM/SIGINT stop it cleanly
@@ -37,110 +39,15 @@ import numpy as np
 
 from drivers import protocol as P
 from drivers import sample as S
-
-_M32 = 0xFFFFFFFF
-_WD_BITS = S.FLAG_WATCHDOG_ARMED | S.FLAG_WATCHDOG_TRIPPED
-LAT_BIN_S = 10e-6
-LAT_BINS = 10000            # 0 .. 100 ms in 10 µs bins (last bin: beyond)
+from hil_sim import board as _board
 
 
 class ServeError(RuntimeError):
     pass
 
 
-# --- the board: plant + watchdog + bookkeeping ----------------------------------------------------
-class Board:
-    """The board's logic, independent of the transport.  ``tick`` makes the next sample."""
-
-    def __init__(self, plant, fs: float, watchdog_ms: float = 5.0, injector=None,
-                 trip_fade_ms: float = P.TRIP_FADE_DEFAULT_S * 1e3):
-        self.plant = plant
-        self.fs = fs
-        self.wd = P.BoardWatchdog(watchdog_ms * 1e-3, trip_fade_ms * 1e-3, fs)
-        self.injector = injector
-        self.sample = S.new_sample()
-        self.u = np.zeros(S.N_AXES)
-        self.n = 0
-        self.rec = np.zeros(P.COMMAND_REC_LEN)
-        self.sent_at = 0.0          # wall time the current sample went out
-        self.answered = False       # a plain command answering the current sample arrived
-        self.answers = 0
-        self.cmds_in = 0
-        self.cmds_bad = 0
-        self.cmds_stale = 0
-        self.cmds_unarmed = 0
-        self.arms = 0
-        self.lat_hist = np.zeros(LAT_BINS, dtype=np.int64)
-        self.lat_max = 0.0
-        self.trip_delays: list[float] = []
-
-    @property
-    def t(self) -> float:
-        return self.n / self.fs
-
-    def tick(self, board_now: float, sent: bool = True) -> None:
-        """Check the watchdog, step the plant over the period that starts at sample n with the
-        board's output for it (the answer to sample n, or the newest command's look-ahead for
-        this period when the answer is late: ``BoardWatchdog.output_for``), fill ``sample``
-        (n+1).  ``sent=False``: a skipped (late) tick whose sample is not sent (no sample
-        faults)."""
-        wd = self.wd
-        if wd.check(board_now):
-            self.trip_delays.append(board_now - wd.last_feed)
-        o = wd.output_for(self.n)
-        u = self.u
-        u[0], u[1], u[2], u[3] = o[0], o[1], o[2], o[3]
-        inj = self.injector
-        if inj:
-            inj.before_step(self.plant, self.t)
-        s = self.sample
-        self.plant.step(u, s)
-        self.n += 1
-        s[S.SEQ] = self.n & _M32
-        s[S.T] = self.n / self.fs
-        f = s[S.FLAGS]
-        s[S.FLAGS] = ((int(f) if f == f else 0) & ~_WD_BITS) | wd.flags()
-        if inj and sent:
-            inj.on_sample(s, self.t)
-        self.answered = False
-
-    def on_status(self, st: int, board_now: float) -> None:
-        """One decoded command (``self.rec``) or a bad frame code."""
-        if st != P.OK:
-            self.cmds_bad += 1
-            return
-        r = self.rec
-        self.cmds_in += 1
-        seq = int(r[P.CMD_SEQ])
-        flags = int(r[P.CMD_FLAGS])
-        if flags & P.CMD_ARM:
-            self.arms += 1
-        if not (self.wd.armed or flags & P.CMD_ARM):
-            self.cmds_unarmed += 1
-        self.wd.command_rec(r, board_now)
-        if seq == (self.n & _M32):
-            if not (flags & (P.CMD_ARM | P.CMD_DISARM)) and not self.answered:
-                self.answered = True
-                self.answers += 1
-                lat = time.monotonic() - self.sent_at
-                b = int(lat / LAT_BIN_S)
-                self.lat_hist[b if b < LAT_BINS else LAT_BINS - 1] += 1
-                if lat > self.lat_max:
-                    self.lat_max = lat
-        else:
-            self.cmds_stale += 1
-
-    def latency_percentiles(self) -> dict:
-        h = self.lat_hist
-        n = int(h.sum())
-        out = {"n": n}
-        if n == 0:
-            return out
-        c = np.cumsum(h)
-        for name, q in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
-            out[name + "_us"] = round((int(np.searchsorted(c, q * n)) + 1) * LAT_BIN_S * 1e6, 1)
-        out["max_us"] = round(self.lat_max * 1e6, 1)
-        return out
+# --- the board: the one model, shared with the sim driver (hil_sim/board.py) ---------------------
+Board = _board.Board
 
 
 # --- transports -----------------------------------------------------------------------------------
@@ -175,23 +82,30 @@ class PtyLink:
     def describe(self) -> str:
         return f"serial link {self.path} -> {self.slave_name}"
 
-    def send(self, data) -> bool:
-        """Write one frame to the master; False (counted ``tx_dropped``) when the PC is not
-        reading and the pty is full: frames are dropped whole, never queued without bound."""
+    def ready(self) -> bool:
+        """Whether the link takes a frame now: the remainder of an earlier frame that the pty
+        did not take is written first; while some of it is still pending, the next sample stays
+        in the board's FIFO (a UART does not start a frame before the last one is out)."""
         if self._pending:
             try:
                 n = os.write(self.master, self._pending)
                 self._pending = self._pending[n:]
             except BlockingIOError:
                 pass
-            except OSError:
+            except OSError:               # EIO: no slave open; the frame is lost on the wire
                 self._pending = b""
-            if self._pending:
                 self.tx_dropped += 1
-                return False
+        return not self._pending
+
+    def send(self, data) -> bool:
+        """Write one frame to the master (call after :meth:`ready`).  What the pty does not
+        take now is kept and written first by the next :meth:`ready`; a frame is never dropped
+        for a slow reader (the FIFO behind it holds the rest).  False when the pty is gone."""
         try:
             n = os.write(self.master, data)
-        except OSError:                 # BlockingIOError included
+        except BlockingIOError:
+            n = 0
+        except OSError:                 # EIO: no slave open at the moment
             self.tx_dropped += 1
             return False
         self.frames_out += 1
@@ -269,6 +183,9 @@ class CanLink:
     def describe(self) -> str:
         return f"can {self.bus_config.get('interface')}:{self.bus_config.get('channel')}"
 
+    def ready(self) -> bool:
+        return True
+
     def send(self, data) -> bool:
         msg = self.msg
         n = len(data)
@@ -332,21 +249,29 @@ class Bench:
         self.starved = 0
         self.frames = bytearray(P.SAMPLE_FRAME_LEN)
         self._sync = link.kind == "serial"
+        self.late_wakeups = 0       # real time: wake-ups after the period had ended ...
+        self.max_late_s = 0.0       # ... the worst of them
         self.wall_s = 0.0
 
     def stop(self, *_):
         self.stopping = True
 
-    def _send_current(self) -> None:
-        b = self.board
-        n = P.encode_sample_into(self.frames, b.sample, sync=self._sync)
-        view = memoryview(self.frames)[:n]
-        b.sent_at = time.monotonic()
+    def _flush(self) -> None:
+        """Send the queued samples, oldest first, as fast as the link takes them; what it does
+        not take now stays in the board's FIFO for the next period."""
+        b, link = self.board, self.link
+        fifo = b.fifo
         inj = b.injector
-        if inj:
-            inj.transmit(view, b.t, self.link.send)
-        else:
-            self.link.send(view)
+        while fifo.count and link.ready():
+            s = fifo.oldest()
+            n = P.encode_sample_into(self.frames, s, sync=self._sync)
+            view = memoryview(self.frames)[:n]
+            if inj:
+                inj.transmit(view, s[S.T], link.send)
+            elif not link.send(view):
+                break                      # the bus refused it: try again next period
+            b.mark_sent(s)
+            fifo.drop()
 
     def _done(self) -> bool:
         return self.stopping or (self.seconds is not None and self.board.t >= self.seconds)
@@ -362,6 +287,12 @@ class Bench:
             self.wall_s = time.monotonic() - t0
 
     def _run_realtime(self, t0: float) -> None:
+        """Period k ends at ``t0 + k / fs`` on the monotonic clock.  Commands are read as they
+        arrive until the period ends; then the board ticks.  When this process was itself late
+        (a loaded host, SIGSTOP) it first reads the commands that came meanwhile, as a real
+        board's UART/CAN interrupt would have, then ticks every period it missed, each at its
+        own instant, and sends every sample it made: the plant never waits and no sample is
+        skipped (the lateness is reported: ``bench_late``)."""
         b, link = self.board, self.link
         fs = b.fs
         k = 0
@@ -372,24 +303,23 @@ class Bench:
                 if now >= due or self.stopping:
                     break
                 link.poll(due - now, b, t0)
-            late = int((time.monotonic() - due) * fs)
+            late_s = time.monotonic() - due
+            late = int(late_s * fs)
             if late > 0:
-                # the bench itself was stalled (a loaded host, not the PC): read the commands
-                # that arrived meanwhile before the watchdog judges the PC's silence, as a real
-                # board's UART/CAN interrupt would have done
                 link.poll(0.0, b, t0)
-            for _ in range(late):          # a late tick: the plant moves on, nothing is sent
-                b.tick(time.monotonic() - t0, sent=False)
+                self.late_wakeups += 1
+                self.overruns += late
+                if late_s > self.max_late_s:
+                    self.max_late_s = late_s
+            for _ in range(late + 1):
                 k += 1
-                self.overruns += 1
-            b.tick(time.monotonic() - t0)
-            k += 1
-            self._send_current()
+                b.tick(k / fs)
+            self._flush()
 
     def _run_lockstep(self, t0: float) -> None:
         b, link = self.board, self.link
         b.tick(b.t)
-        self._send_current()
+        self._flush()
         while not self._done():
             end = time.monotonic() + self.lockstep_timeout
             while not b.answered and not self.stopping:
@@ -403,14 +333,22 @@ class Bench:
                 if b.wd.armed:
                     b.wd.last_feed = b.t   # lockstep: the board clock is the plant clock
                 b.tick(b.t)
+                self._flush()
             elif b.answers == 0:           # no PC in step yet (none, or only its ARM): offer it again
                 self.resends += 1
+                self._resend_newest()
             else:                          # the PC stopped answering: starve the watchdog, go on
                 if b.wd.check(math.inf):
                     b.trip_delays.append(math.nan)
                 self.starved += 1
                 b.tick(b.t)
-            self._send_current()
+                self._flush()
+
+    def _resend_newest(self) -> None:
+        b = self.board
+        if not b.fifo.count:
+            b.fifo.push(b.sample)
+        self._flush()
 
     def summary(self) -> dict:
         b, link = self.board, self.link
@@ -426,6 +364,11 @@ class Bench:
             "frames_out": link.frames_out,
             "tx_dropped": link.tx_dropped,
             "overruns": self.overruns,
+            "bench_late": {"wakeups": self.late_wakeups, "periods_caught_up": self.overruns,
+                           "max_ms": round(self.max_late_s * 1e3, 3)},
+            "samples": {"made": b.n, "sent": b.samples_sent, "queued": b.fifo.count,
+                        "fifo_overflow": b.fifo.overflow, "fifo_high_water": b.fifo.high_water,
+                        "fifo_capacity": b.fifo.capacity},
             "resends": self.resends,
             "starved": self.starved,
             "commands": {"valid": b.cmds_in, "bad": b.cmds_bad, "stale": b.cmds_stale,

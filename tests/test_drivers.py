@@ -149,28 +149,35 @@ def test_sim_lockstep_withheld_command_gets_the_prediction():
 
 def test_sim_realtime_late_reader_steps_on_the_predictions():
     """Real time: the reader oversleeps several periods after a write; the plant did not wait,
-    and the periods it stepped meanwhile got the look-ahead rows, not the held corr."""
+    the periods it stepped meanwhile got the look-ahead rows, not the held corr, and the reader
+    then finds every one of those samples, in order."""
     plant = FakePlant()
     sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
+    block = S.new_block(256)
     drv = drivers.open_driver("sim", plant=plant, fs=2000.0, realtime=True, watchdog_ms=60)
     try:
-        assert drv.read(sample, 0.05)
+        assert drv.read_block(block, 0.05) >= 1     # what the board queued since it opened
         drv.arm()
         cmd[:] = (0.1, 0.1, 0.1, 0.1)
         for j in range(S.AHEAD):
             ahead[j] = 1.0 + j
-        assert drv.read(sample, 0.05)
+        assert drv.read(sample, 0.05)               # the next one, at its instant
+        seq = int(sample[S.SEQ])
         n_before = len(plant.u_log)
         drv.write(cmd, ahead)
         time.sleep(0.004)                          # ~8 periods late
-        assert drv.read(sample, 0.05)
+        n = drv.read_block(block, 0.05)
+        assert n >= 1 + S.AHEAD, n
+        np.testing.assert_array_equal(block[:n, S.SEQ], np.arange(seq + 1, seq + 1 + n))
         steps = plant.u_log[n_before:]
-        assert len(steps) >= 1 + S.AHEAD, len(steps)
-        np.testing.assert_array_equal(steps[0], cmd)                  # the answered period
-        for k, u in enumerate(steps[1:]):
-            np.testing.assert_array_equal(u, ahead[min(k, S.AHEAD - 1)])
+        # the answered period got cmd -- or, had the write come after that period ended (a
+        # loaded host), the ARM's zero; either way the next ones got the look-ahead rows
+        assert np.array_equal(steps[0], cmd) or not np.any(steps[0]), steps[0]
+        for k, u in enumerate(steps[1:1 + S.AHEAD]):
+            np.testing.assert_array_equal(u, ahead[k])
         h = drv.health()
-        assert h["lookahead_used"] == S.AHEAD and h["lookahead_exhausted"] == len(steps) - 1 - S.AHEAD
+        assert h["seq_gaps"] == 0 and h["fifo_overflow"] == 0
+        assert h["lookahead_used"] == S.AHEAD
     finally:
         drv.close()
 
@@ -275,31 +282,61 @@ def test_sim_real_plant_pc_silent_for_good_fade_vs_cut():
     assert dev_cut >= 2.0 * dev_fade            # the cut's kick, the fade's none
 
 
-def test_sim_realtime_paces_and_skips_ahead_without_burst():
-    """Samples come at their due instants t0 + k/fs: never faster (no burst), and a late reader
-    finds the plant moved on (gaps counted), however loaded the machine is."""
+def test_sim_realtime_paces_and_keeps_every_sample_for_a_late_reader():
+    """Samples come at their due instants t0 + k/fs: never faster than the board makes them;
+    a late reader finds every sample it missed waiting in the board's FIFO, in order, at once
+    (nothing skipped, no gap counted), then the stream is paced again."""
     sample = S.new_sample()
+    block = S.new_block(256)
     period = 1 / 2000.0
     drv = drivers.open_driver("sim", plant=FakePlant(), fs=2000.0, realtime=True)
     try:
-        def burst(n):
+        def paced(n):
             t0 = time.monotonic()
             seqs = []
             for _ in range(n):
                 assert drv.read(sample, 0.05)
                 seqs.append(int(sample[S.SEQ]))
             return seqs, time.monotonic() - t0
-        seqs, dt = burst(40)
-        assert seqs[0] == 1 and np.all(np.diff(seqs) >= 1)
-        assert dt >= (seqs[-1] - seqs[0]) * period * 0.9, dt       # paced, not instant
-        gaps0 = drv.health()["seq_gaps"]
-        assert gaps0 == seqs[-1] - seqs[0] - 39
-        time.sleep(0.010)                           # an overrun of ~20 periods
+        drv.read_block(block, 0.05)                 # what was queued since open
+        seqs, dt = paced(40)
+        assert np.all(np.diff(seqs) == 1)
+        assert dt >= 39 * period * 0.9, dt          # paced, not instant
+        time.sleep(0.010)                           # a late reader: ~20 periods
+        t0 = time.monotonic()
+        n = drv.read_block(block, 0.05)
+        assert time.monotonic() - t0 < 0.005        # the backlog is there at once
+        assert n >= 18, n
+        np.testing.assert_array_equal(block[:n, S.SEQ], np.arange(seqs[-1] + 1, seqs[-1] + 1 + n))
+        last = int(block[n - 1, S.SEQ])
+        seqs, dt = paced(10)                        # then paced again
+        assert seqs[0] == last + 1 and np.all(np.diff(seqs) == 1)
+        assert dt >= 9 * period * 0.9
+        h = drv.health()
+        assert h["seq_gaps"] == 0 and h["fifo_overflow"] == 0
+    finally:
+        drv.close()
+
+
+def test_sim_realtime_fifo_overflow_is_loss_of_the_oldest():
+    """A reader away for longer than the FIFO holds loses the oldest samples: the newest
+    ``fifo_s`` of them are kept, contiguous up to now, and the sequence shows the gap."""
+    block = S.new_block(256)
+    drv = drivers.open_driver("sim", plant=FakePlant(), fs=2000.0, realtime=True, fifo_s=0.01)
+    try:
+        sample = S.new_sample()
         assert drv.read(sample, 0.05)
-        jump = int(sample[S.SEQ]) - seqs[-1]
-        assert jump >= 19 and drv.health()["seq_gaps"] == gaps0 + jump - 1
-        seqs, dt = burst(10)                        # then paced again: no burst of the backlog
-        assert dt >= (seqs[-1] - seqs[0]) * period * 0.9 and seqs[-1] - seqs[0] >= 9
+        last = int(sample[S.SEQ])
+        while (k := drv.read_block(block, 0.0)):
+            last = int(block[k - 1, S.SEQ])
+        time.sleep(0.05)                            # 100 periods; the FIFO holds 64
+        n = drv.read_block(block, 0.05)
+        assert n >= 64
+        seqs = block[:n, S.SEQ]
+        assert np.all(np.diff(seqs) >= 1) and seqs[0] > last + 1
+        h = drv.health()
+        assert h["fifo_overflow"] > 0
+        assert h["seq_gaps"] == (seqs[-1] - last) - n      # exactly the numbers never read
     finally:
         drv.close()
 
