@@ -254,9 +254,15 @@ def render_status(st: dict) -> str:
     lines.append(f"speed {_fmt(st.get('rpm'), '.0f')} rpm   tach {_fmt(st.get('tach'))}")
     lp = st.get("loop") or {}
     wl, cu = lp.get("wake_latency_us"), lp.get("compute_us")
+    dl = (f"deadline misses {_fmt(lp.get('deadline_misses'))}"
+          if lp.get("deadlines", True) else "lockstep: no deadline")
     lines.append(f"loop {_fmt(lp.get('rate_hz'), '.0f')} Hz   ticks {_fmt(lp.get('ticks'))}   "
-                 f"deadline misses {_fmt(lp.get('deadline_misses'))}   wake p99 {_pct(wl, 'p99')} us "
+                 f"{dl}   wake p99 {_pct(wl, 'p99')} us "
                  f"max {_pct(wl, 'max')} us   compute p99 {_pct(cu, 'p99')} us max {_pct(cu, 'max')} us")
+    lines.append(f"samples sent {_fmt(lp.get('samples_sent'))}   processed "
+                 f"{_fmt(lp.get('samples_processed'))}   lost {_fmt(lp.get('samples_lost'))}   "
+                 f"commands late {_fmt(lp.get('commands_late'))} (bridged)   unbridged "
+                 f"{_fmt(lp.get('periods_unbridged'))}   horizon {_fmt(lp.get('horizon_ms'))} ms")
     lines.append("")
     lines.append(f"{'axis':<5}{'on':<4}{'algorithm':<11}{'mu':>10}  {'state':<11}{'fault':<15}"
                  f"{'runout um':>10}{'atten dB':>10}{'corr V':>9}{'|w|':>9}")

@@ -102,10 +102,12 @@ def main(argv=None) -> int:
             print(f"{a:>5} {v['runout_um_before'] or float('nan'):10.2f} "
                   f"{v['runout_um'] or float('nan'):9.3f} {att:>12} {v['state']:>11}")
         w, c = loop["wake_latency_us"], loop["compute_us"]
-        print(f"loop: {loop['rate_hz']} Hz, {loop['ticks']} ticks, {loop['deadline_misses']} "
-              f"deadline misses, {loop['overruns']} samples missed; wake latency p50/p99/p99.9/max "
-              f"{w['p50']}/{w['p99']}/{w['p999']}/{w['max']} us; compute {c['p50']}/{c['p99']}/"
-              f"{c['p999']}/{c['max']} us")
+        print(f"loop: {loop['rate_hz']} Hz; samples sent {loop['samples_sent']}, processed "
+              f"{loop['samples_processed']}, lost {loop['samples_lost']}; commands late (bridged "
+              f"by the board) {loop['commands_late']}, periods unbridged "
+              f"{loop['periods_unbridged']} (horizon {loop['horizon_ms']} ms); wake latency "
+              f"p50/p99/p99.9/max {w['p50']}/{w['p99']}/{w['p999']}/{w['max']} us; compute "
+              f"{c['p50']}/{c['p99']}/{c['p999']}/{c['max']} us")
     png = out / "demo.png"
     try:
         from hil_sim.record import read_record  # noqa: F401

@@ -310,6 +310,8 @@ class _HardLoop:
         self.hold_until = 0       # link degraded: hold (fade out, weights frozen) until this tick
         self.hold_on = False      # the bank's hold flag as last set
         self.rearm_at = 0
+        self.arm_seq = -1         # the newest sample in hand when the last ARM went out
+        self.newest = -1          # the newest sample of the block being processed
         self.gaps_prev = 0
         self.bad_prev = 0
         self.in_prev = 0
@@ -425,17 +427,19 @@ class _HardLoop:
             if f & S.FLAG_UNBRIDGED:
                 st[shm.S_UNBRIDGED] += 1
                 flags |= shm.F_UNBRIDGED
-            if f & S.FLAG_WATCHDOG_TRIPPED:
-                # the board watchdog tripped (its outputs fade to zero): re-arm it, and fade
-                # the correction back in from zero rather than stepping it back on
-                self.drv.arm()
-                bank.status[:, self.ST_FADE] = 0.0
-            elif not f & S.FLAG_WATCHDOG_ARMED and self.tick >= self.rearm_at:
-                # the board is not armed at all (it restarted: a power cycle, a crashed
-                # bench) and discards every correction: arm it (at most every 5 ms)
+            if (f & S.FLAG_WATCHDOG_TRIPPED or not f & S.FLAG_WATCHDOG_ARMED) and \
+                    self.tick >= self.rearm_at and (
+                        self.arm_seq < 0
+                        or 0 < ((int(sample[S.SEQ]) - self.arm_seq) & 0xFFFFFFFF) < 0x80000000):
+                # the board watchdog tripped (its outputs faded to zero), or the board is not
+                # armed at all (it restarted: a power cycle, a crashed bench) and discards every
+                # correction: arm it, and fade the correction back in from zero rather than
+                # stepping it back on.  Not again for the samples already in hand (the board
+                # made them before it could see this ARM), and at most every 5 ms.
                 self.drv.arm()
                 bank.status[:, self.ST_FADE] = 0.0
                 self.rearm_at = self.tick + self.rearm_ticks
+                self.arm_seq = self.newest
         bseq = int(sample[S.SEQ])
         last = self.last_bseq
         if last >= 0:
@@ -462,6 +466,8 @@ class _HardLoop:
                 else:                     # the board restarted its count
                     bank.reset_tach()
                     bank.status[:, self.ST_FADE] = 0.0
+                    self.arm_seq = -1
+                    self.rearm_at = 0
         self.last_bseq = bseq
         if holding:
             flags |= shm.F_SAFE
@@ -589,6 +595,7 @@ class _HardLoop:
                 continue
             t_wake = mono()
             newest = int(block[n - 1, S.SEQ])
+            self.newest = newest
             newp = self.parameters()
             for i in range(n):
                 t0 = mono()

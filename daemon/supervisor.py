@@ -753,7 +753,19 @@ class Supervisor:
         rate = None
         if ticks > 1 and last > start:
             rate = round((ticks - 1) / ((last - start) * 1e-9), 2)
-        return {"rate_hz": rate, "ticks": ticks, "deadline_misses": st.get(shm.S_DEADLINE_MISSES),
+        deadlines = bool(st.get(shm.S_DEADLINES_ON)) if ticks else True
+        processed = st.get(shm.S_SAMPLES)
+        lost = st.get(shm.S_SEQ_GAPS)
+        horizon = st.get(shm.S_HORIZON)
+        return {"rate_hz": rate, "ticks": ticks,
+                "deadline_misses": st.get(shm.S_DEADLINE_MISSES) if deadlines else None,
+                "deadlines": deadlines,
+                "samples_sent": processed + lost, "samples_processed": processed,
+                "samples_lost": lost, "commands_late": st.get(shm.S_CMDS_LATE),
+                "periods_unbridged": st.get(shm.S_UNBRIDGED),
+                "backlogs": st.get(shm.S_BACKLOGS), "backlog_max": st.get(shm.S_BACKLOG_MAX),
+                "horizon_periods": horizon,
+                "horizon_ms": round(horizon * 1e3 / self.cfg.fs, 3) if horizon else None,
                 "overruns": st.get(shm.S_OVERRUNS), "sample_loss_events": st.get(shm.S_SAMPLE_LOSS),
                 "telemetry_lost": int(self.ring.hdr[shm.T_OVERRUN]) if self.ring else 0,
                 "wake_latency_us": st.histogram(shm.H_WAKE).summary_us(),
@@ -1371,7 +1383,11 @@ class Supervisor:
         st = self.status_blk
         counters = {"deadline_misses": shm.S_DEADLINE_MISSES, "overruns": shm.S_OVERRUNS,
                     "seq_gaps": shm.S_SEQ_GAPS, "sample_loss": shm.S_SAMPLE_LOSS,
-                    "link_holds": shm.S_LINK_HOLDS, "read_timeouts": shm.S_TIMEOUT_TICKS}
+                    "link_holds": shm.S_LINK_HOLDS, "read_timeouts": shm.S_TIMEOUT_TICKS,
+                    "commands_late": shm.S_CMDS_LATE, "periods_unbridged": shm.S_UNBRIDGED,
+                    "backlogs": shm.S_BACKLOGS}
+        if not st.get(shm.S_DEADLINES_ON):
+            del counters["deadline_misses"]       # lockstep: there is no deadline to miss
         cur = {k: st.get(w) for k, w in counters.items()}
         cur["telemetry_lost"] = self._lost_telemetry
         cur["safe"] = st.get(shm.S_SAFE)
@@ -1385,7 +1401,10 @@ class Supervisor:
             fields = {k: v for k, v in delta.items() if v}
             if cur["safe"] != self._prev_counts.get("safe"):
                 fields["safe_state"] = bool(cur["safe"])
-            level = log.warning if (delta.get("sample_loss") or delta.get("deadline_misses")
+            # a late loop is bridged by the board (commands_late, backlogs, deadline misses:
+            # information); what was lost or not bridged is a warning
+            level = log.warning if (delta.get("sample_loss") or delta.get("seq_gaps")
+                                    or delta.get("periods_unbridged") or delta.get("link_holds")
                                     or cur["safe"]) else log.info
             level("loop_events", window_s=1.0, totals={k: cur[k] for k in counters}, **fields)
         self._prev_counts = cur
@@ -1458,6 +1477,10 @@ class Supervisor:
         loop = self.loop_stats()
         return {"axes": axes,
                 "loop": {k: loop[k] for k in ("rate_hz", "ticks", "deadline_misses",
+                                              "deadlines", "samples_sent", "samples_processed",
+                                              "samples_lost", "commands_late",
+                                              "periods_unbridged", "backlogs", "backlog_max",
+                                              "horizon_periods", "horizon_ms",
                                               "wake_latency_us", "compute_us", "overruns",
                                               "io_latency_us")},
                 "driver": self._driver_status()}
