@@ -247,6 +247,7 @@ class _HardLoop:
     ``__init__`` and :meth:`stop`."""
 
     BLOCK = 256           # samples taken per drain at most (a backlog spans several drains)
+    REARM_NS = 20_000_000  # an unanswered ARM is repeated after 20 ms (a board answers in ~1)
 
     def __init__(self, cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring,
                  status, status_cols, tach_cols, ident=None):
@@ -299,7 +300,6 @@ class _HardLoop:
         self.max_catchup = max(1, int(fs * 0.01))   # replay at most 10 ms over lost samples
         self.max_gaps = cfg.safety.max_seq_gaps_per_s
         self.max_bad_rate = cfg.safety.max_bad_frame_rate
-        self.rearm_ticks = max(1, int(fs * 0.005))
         self.deadlines = deadlines_apply(cfg)
         # state
         self.tick = 0
@@ -309,9 +309,7 @@ class _HardLoop:
         self.safe = False         # no samples
         self.hold_until = 0       # link degraded: hold (fade out, weights frozen) until this tick
         self.hold_on = False      # the bank's hold flag as last set
-        self.rearm_at = 0
-        self.arm_seq = -1         # the newest sample in hand when the last ARM went out
-        self.newest = -1          # the newest sample of the block being processed
+        self.rearm_at = 0         # monotonic ns before which no new ARM is sent
         self.gaps_prev = 0
         self.bad_prev = 0
         self.in_prev = 0
@@ -428,18 +426,16 @@ class _HardLoop:
                 st[shm.S_UNBRIDGED] += 1
                 flags |= shm.F_UNBRIDGED
             if (f & S.FLAG_WATCHDOG_TRIPPED or not f & S.FLAG_WATCHDOG_ARMED) and \
-                    self.tick >= self.rearm_at and (
-                        self.arm_seq < 0
-                        or 0 < ((int(sample[S.SEQ]) - self.arm_seq) & 0xFFFFFFFF) < 0x80000000):
+                    time.monotonic_ns() >= self.rearm_at:
                 # the board watchdog tripped (its outputs faded to zero), or the board is not
                 # armed at all (it restarted: a power cycle, a crashed bench) and discards every
                 # correction: arm it, and fade the correction back in from zero rather than
-                # stepping it back on.  Not again for the samples already in hand (the board
-                # made them before it could see this ARM), and at most every 5 ms.
+                # stepping it back on.  At most every REARM_NS of wall time: the samples of a
+                # backlog were made before the board could see the ARM and still show it unarmed
                 self.drv.arm()
                 bank.status[:, self.ST_FADE] = 0.0
-                self.rearm_at = self.tick + self.rearm_ticks
-                self.arm_seq = self.newest
+                self.rearm_at = time.monotonic_ns() + self.REARM_NS
+                st[shm.S_REARMS] += 1
         bseq = int(sample[S.SEQ])
         last = self.last_bseq
         if last >= 0:
@@ -466,7 +462,6 @@ class _HardLoop:
                 else:                     # the board restarted its count
                     bank.reset_tach()
                     bank.status[:, self.ST_FADE] = 0.0
-                    self.arm_seq = -1
                     self.rearm_at = 0
         self.last_bseq = bseq
         if holding:
@@ -510,9 +505,9 @@ class _HardLoop:
         if bseq != newest and reach <= newest:
             return False
         if lead is None:
-            self.drv.write(self.out, self.ahead, self.rot)
+            self.drv.write(self.out, self.ahead, self.rot, seq=bseq)
         else:
-            self.drv.write(self.out, self.ahead, self.rot, lead)
+            self.drv.write(self.out, self.ahead, self.rot, lead, seq=bseq)
         return True
 
     def telemetry(self, flags: int, t_wake: int, t0: int, t1: int, t2: int) -> None:
@@ -595,7 +590,6 @@ class _HardLoop:
                 continue
             t_wake = mono()
             newest = int(block[n - 1, S.SEQ])
-            self.newest = newest
             newp = self.parameters()
             for i in range(n):
                 t0 = mono()

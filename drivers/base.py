@@ -53,7 +53,7 @@ class Driver:
 
     kind = "base"
 
-    def __init__(self, *, watchdog_ms: float = 5.0):
+    def __init__(self, *, watchdog_ms: float = 50.0):
         try:
             wd = float(watchdog_ms)
         except (TypeError, ValueError):
@@ -223,8 +223,10 @@ class Driver:
         self._last_seq = seq
         return True
 
-    def write(self, cmd: np.ndarray, ahead: np.ndarray | None = None, rot=None) -> None:
-        """Send the four correction volts ``cmd`` (float64[4]), echoing the last sample's sequence,
+    def write(self, cmd: np.ndarray, ahead: np.ndarray | None = None, rot=None, *,
+              seq: int | None = None) -> None:
+        """Send the four correction volts ``cmd`` (float64[4]) answering sample ``seq`` (default:
+        the newest sample read; a loop working through a backlog names the sample it answers),
         with the look-ahead ``ahead``: float64[AHEAD, 4] (``drivers.sample.new_ahead()``), row j
         the predicted correction for the period starting at sample seq + 1 + j, NaN = no
         prediction for that axis and row; None = no prediction at all (the board holds ``cmd``
@@ -261,8 +263,9 @@ class Driver:
                 v = -lim
                 self._clamped += 1
             c[i] = v
+        echo = self._echo_seq() if seq is None else int(seq) & _M32
         if ahead is None:
-            self._send_counted(c, 0, self._no_ahead, r)
+            self._send_counted(c, 0, self._no_ahead, r, echo)
             return
         if getattr(ahead, "shape", None) != (S.AHEAD, S.N_AXES):
             raise ValueError(f"{self.kind} driver: write(ahead) of shape "
@@ -272,7 +275,7 @@ class Driver:
             raise ValueError(f"{self.kind} driver: write(ahead) of dtype {ahead.dtype}: expected "
                              "float64 (drivers.sample.new_ahead())")
         P.ahead_clean_into(ahead, self._ahead, self._ahead_counts)
-        self._send_counted(c, 0, self._ahead, r)
+        self._send_counted(c, 0, self._ahead, r, echo)
 
     def _clean_rot(self, rot) -> float:
         """``write``'s rot as a float: NaN (unknown) or in [-1, 1].  RT-safe."""
@@ -317,8 +320,8 @@ class Driver:
     def _echo_seq(self) -> int:
         return self._last_seq if self._last_seq >= 0 else 0
 
-    def _send_counted(self, cmd, flags: int, ahead, rot: float) -> None:
-        if self._send(self._echo_seq(), cmd, flags, self._wd_us, ahead, rot):
+    def _send_counted(self, cmd, flags: int, ahead, rot: float, seq: int = -1) -> None:
+        if self._send(self._echo_seq() if seq < 0 else seq, cmd, flags, self._wd_us, ahead, rot):
             self._n_out += 1
         else:
             self._tx_errors += 1

@@ -32,7 +32,7 @@ class CanDriver(Driver):
     kind = "can"
 
     def __init__(self, *, bus_config: dict | None = None, can_id_base: int = P.CAN_ID_BASE_DEFAULT,
-                 watchdog_ms: float = 5.0, bus=None, **bus_kwargs):
+                 watchdog_ms: float = 50.0, bus=None, **bus_kwargs):
         super().__init__(watchdog_ms=watchdog_ms)
         cfg = dict(bus_config or {})
         cfg.update(bus_kwargs)

@@ -84,7 +84,7 @@ AHEAD_LSB_V = 0.0005            # look-ahead: 0.5 mV per int16 step (range +-16.
 AHEAD_NONE = -32768             # look-ahead raw value "no prediction" (the board holds)
 AHEAD_RAW_LIMIT = 20000         # |raw| <= 20000 (= the +-10 V corr rule); beyond: frame rejected
 ROT_LIMIT = 1.0                 # |rot| <= 1 (a cosine) or NaN (unknown); beyond: frame rejected
-WATCHDOG_DEFAULT_S = 0.005      # board default when a command carries wd_us == 0
+WATCHDOG_DEFAULT_S = 0.050      # board default when a command carries wd_us == 0
 TRIP_FADE_DEFAULT_S = 0.020     # a watchdog trip fades the outputs to zero over this long
 WATCHDOG_MAX_US = 0xFFFF
 

@@ -37,7 +37,7 @@ class SerialDriver(Driver):
 
     def __init__(self, *, url: str | None = None, baudrate: int = 3_000_000,
                  exclusive: bool = True, low_latency: bool = True, rx_buffer: int = 8192,
-                 reconnect_s: float = 0.1, watchdog_ms: float = 5.0, port=None):
+                 reconnect_s: float = 0.1, watchdog_ms: float = 50.0, port=None):
         super().__init__(watchdog_ms=watchdog_ms)
         if port is None and (not isinstance(url, str) or not url):
             raise DriverConfigError(f"url={url!r}: expected a pyserial URL or device path "
