@@ -272,6 +272,7 @@ class Supervisor:
         self._identifying = False
         self._loop_cfg = cfg                     # the config the loop (and its probe) runs with
         self.path_file = None                    # the table the bank runs with (None: shipped)
+        self._path_mismatch = None               # why the LMS may not be enabled (path fs)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -857,6 +858,8 @@ class Supervisor:
                 raise ControlError(f"{'enable' if on else 'disable'}: a secondary-path "
                                    "identification is running (the balancer is faded out until "
                                    "it is done); try again after its reply")
+            if on and self._path_mismatch:
+                raise ControlError(f"enable: {self._path_mismatch}")
             if on:
                 # the runout the attenuation is measured against: just before switching on
                 window = self._hist.last(int(RUNOUT_WINDOW_S * self.cfg.fs))
@@ -912,6 +915,17 @@ class Supervisor:
             except Exception as exc:  # noqa: BLE001 - a bad state file must not stop the daemon
                 log.error("secondary_path_unusable", path=pf, reason=str(exc),
                           using="the shipped lms_core/secondary_path.json")
+        if self.path_file is None:
+            shipped = SecondaryPath.default()
+            if shipped.fs_hz is not None and abs(shipped.fs_hz - cfg.fs) > 1e-9 * cfg.fs:
+                # the path's phase includes the ZOH delay at its own rate: the balancer would
+                # adapt against the wrong phase and diverge; refuse to switch it on
+                self._path_mismatch = (
+                    f"the shipped secondary-path table was identified at fs {shipped.fs_hz:g} Hz "
+                    f"and the loop runs at {cfg.fs:g} Hz; identify the path at this rate first "
+                    f"(`ambctl identify`, or `python -m lms_core.identify --fs {cfg.fs:g} --out "
+                    f"FILE` and lms.secondary_path_file: FILE)")
+                log.error("secondary_path_fs_mismatch", reason=self._path_mismatch)
         return out
 
     def identify(self, peer: dict | None = None) -> dict:
@@ -1034,6 +1048,7 @@ class Supervisor:
                                        "within 2 s (it loads it at the next start)")
                 time.sleep(0.001)
             self.path_file = path
+            self._path_mismatch = None           # identified at the loop's own rate
         finally:
             with self._lock:
                 self._enabled = was
