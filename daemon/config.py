@@ -109,9 +109,11 @@ class LoopConfig:
     mlockall: bool = opt(True, "Lock the loop's memory (`mlockall(MCL_CURRENT|MCL_FUTURE)`).")
     spin_us: float = opt(200.0, "Timer clocking: busy-wait the last this many µs before a "
                          "deadline.", lo=0.0, hi=5000.0)
-    stall_ms: float = opt(50.0, "The supervisor notices a loop that stopped within this time "
+    stall_ms: float = opt(250.0, "The supervisor notices a loop that stopped within this time "
                           "(it checks every 5 ms for stall_ms − 10 ms without a wake-up), stops "
-                          "feeding the systemd watchdog and reports `stalled`.", lo=5.0,
+                          "feeding the systemd watchdog and reports `stalled`.  Longer than the "
+                          "board watchdog and its fade (50 + 20 ms): a shorter stop of an "
+                          "ordinary host is bridged by the board and is not a stall.", lo=5.0,
                           hi=10000.0)
     horizon_ms: float = opt(20.0, "The board bridges a late PC for this long with the "
                             "predictions each command carries (protocol v3: the loop alternates "
