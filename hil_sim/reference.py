@@ -3,8 +3,9 @@
 ``make_rhs(params, rpm)`` returns ``(rhs, sensors)``: ``rhs(t, y)`` for
 ``scipy.integrate.solve_ivp`` over the plant's 28 states (``Plant.state_vector().ravel()``
 layout: per plane x0, theta, a1, a2, their rates, PID 1, PID 2, amplifier 1, 2), corrections
-zero, constant speed, the paper imbalance; ``sensors(y)`` maps solution columns to the four
-sensor voltages.  Written from the equations independently of ``hil_sim.model``'s matrices:
+zero, the paper imbalance, constant speed or (``rpm_ramp``, ``rpm_end``) a ramp from ``rpm`` at
+t = 0 that stops at ``rpm_end``; ``sensors(y)`` maps solution columns to the four sensor
+voltages.  Written from the equations independently of ``hil_sim.model``'s matrices:
 the test suite and ``bench/bench_plant.py`` integrate it with solve_ivp and compare with the
 plant.  Not real-time code (slow on purpose: the code a user would write).
 """
@@ -17,8 +18,15 @@ from drivers import sample as S
 from .model import PlaneGeometry, S_AMP1, S_PID1
 
 
-def make_rhs(p, rpm: float = 12000.0):
-    """The model's equations as a Python right-hand side for solve_ivp (28 states)."""
+def make_rhs(p, rpm: float = 12000.0, *, rpm_ramp: float = 0.0, rpm_end: float | None = None,
+             angle0: float = 0.0):
+    """The model's equations as a Python right-hand side for solve_ivp (28 states).
+
+    Speed ``rpm`` at t = 0 (rotor angle ``angle0``), ramped at ``rpm_ramp`` rpm/s until it
+    reaches ``rpm_end`` (then constant): ``w(t)`` linear then constant, ``angle(t)`` its exact
+    integral, and during the ramp the tangential imbalance force ``m e alpha`` beside
+    ``m e w^2``.
+    """
     g = PlaneGeometry(p)
     r, a, c, s, td = p.rotor, p.actuator, p.controller, p.sensor, p.touchdown
     M = np.array([r.mass_kg, r.inertia_kg_m2, g.modal_mass[0], g.modal_mass[1]])
@@ -33,7 +41,11 @@ def make_rhs(p, rpm: float = 12000.0):
     ki = 4 * k * i0 / g0 ** 2
     wa = 2 * np.pi * a.amp_bandwidth_hz
     me = p.imbalance.paper_mass_ecc_kg_m
-    om = rpm * 2 * np.pi / 60
+    om0 = rpm * 2 * np.pi / 60
+    alpha = rpm_ramp * 2 * np.pi / 60
+    t_end = 0.0 if alpha == 0.0 or rpm_end is None else (rpm_end - rpm) / rpm_ramp
+    if t_end < 0.0:
+        raise ValueError(f"rpm_end: got {rpm_end!r}; a ramp of {rpm_ramp!r} rpm/s from {rpm!r} rpm never reaches it")
     ph = p.imbalance.phase_rad
     grav = r.gravity_m_s2
     i_off = a.gravity_offset_fraction * r.mass_kg * grav / (2 * ki)
@@ -43,13 +55,26 @@ def make_rhs(p, rpm: float = 12000.0):
         g2 = max(g0 + x, a.gap_floor_m)
         return k * (i0 + i) ** 2 / g1 ** 2 - k * (i0 - i) ** 2 / g2 ** 2
 
+    def rotation(t):
+        """(angle, speed, acceleration) at t: exact for the piecewise-linear speed."""
+        if alpha == 0.0:
+            return angle0 + om0 * t, om0, 0.0
+        if rpm_end is None or t < t_end:
+            return angle0 + om0 * t + 0.5 * alpha * t * t, om0 + alpha * t, alpha
+        om1 = om0 + alpha * t_end
+        return angle0 + om0 * t_end + 0.5 * alpha * t_end * t_end + om1 * (t - t_end), om1, 0.0
+
     def rhs(t, y):
         dy = np.empty_like(y)
+        ang, om, al = rotation(t)
+        c_, s_ = np.cos(ang + ph), np.sin(ang + ph)
         for plane in range(2):
             o = 14 * plane
             q, dq = y[o:o + 4], y[o + 4:o + 8]
             Q = -Kd * q - Cd * dq
-            fimb = me * om * om * (np.cos(om * t + ph) if plane == 0 else np.sin(om * t + ph))
+            # m e w^2 along the imbalance, m e alpha tangential (the reaction to the mass's
+            # acceleration): X = w^2 cos + alpha sin, Y = w^2 sin - alpha cos
+            fimb = me * (om * om * c_ + al * s_ if plane == 0 else om * om * s_ - al * c_)
             Q = Q + ri * fimb
             if plane == 1:
                 Q[0] -= r.mass_kg * grav
