@@ -355,18 +355,24 @@ def _tick(xs, mats, geo, m, u, sample, noise, jit):
     m[M_CCFG] = -1.0       # u changed: the constant-input contributions are stale
     m[M_CCFG + 1] = -1.0
     t = m[M_T]
-    # rotating imbalance: midpoint angle of the first substep, then a rotation per substep
+    # rotating imbalance at constant speed: the midpoint angle's cos/sin, advanced by one
+    # rotation per substep.  The recurrence starts from the true angle at the first substep run
+    # at constant speed: the tick's first, or the one after a ramp ended inside the tick (issue
+    # 12: it used to go on from the ramp substep's midpoint value, one substep, w h = 0.52 rad
+    # at 40,000 rpm, behind: a 180 N force error for the rest of the tick).
     om = m[M_OMEGA]
-    cs = math.cos(m[M_PHI] + 0.5 * om * h + ph)
-    sn = math.sin(m[M_PHI] + 0.5 * om * h + ph)
-    crot = math.cos(om * h)
-    srot = math.sin(om * h)
+    om_tick = om
     # the held midpoint value of a rotating force, scaled so its impulse over the step is the
     # true one: the mean of cos over the step is sinc(w h / 2) times its midpoint value
     hw = 0.5 * om * h
     sinc_c = 1.0 if hw < 1e-8 else math.sin(hw) / hw
     hwm = hw / nmic
     sinc_m = 1.0 if hwm < 1e-8 else math.sin(hwm) / hwm
+    restart = True
+    cs = 0.0
+    sn = 0.0
+    crot = 1.0
+    srot = 0.0
     for _s in range(nsub):
         om = m[M_OMEGA]
         al = m[M_ALPHA]
@@ -382,9 +388,21 @@ def _tick(xs, mats, geo, m, u, sample, noise, jit):
             phim = phi + 0.5 * om * h + 0.125 * al_eff * h * h + ph
             cs = math.cos(phim)
             sn = math.sin(phim)
+            restart = True
         else:
             om_new = om
             al_eff = 0.0
+            if restart:
+                cs = math.cos(phi + 0.5 * om * h + ph)
+                sn = math.sin(phi + 0.5 * om * h + ph)
+                crot = math.cos(om * h)
+                srot = math.sin(om * h)
+                if om != om_tick:          # the ramp ended inside this tick
+                    hw = 0.5 * om * h
+                    sinc_c = 1.0 if hw < 1e-8 else math.sin(hw) / hw
+                    hwm = hw / nmic
+                    sinc_m = 1.0 if hwm < 1e-8 else math.sin(hwm) / hwm
+                restart = False
         omm = om + 0.5 * al_eff * h
         w0[IN_IMB] = me * (omm * omm * cs + al_eff * sn) * sinc_c
         w1[IN_IMB] = me * (omm * omm * sn - al_eff * cs) * sinc_c

@@ -13,7 +13,8 @@ from hil_sim import frf, simulate
 from hil_sim.model import (IN_RES_V1, S_PID1, beam_mode_shape, discretise, expm, linear_frf,
                            pid_response, plane_matrices)
 from hil_sim.params import load_params
-from hil_sim.plant import AUX_CONTACT, AUX_CURRENT, AUX_DISP, AUX_FORCE, AUX_LEN, AUX_XB, Plant, _eq10
+from hil_sim.plant import (AUX_CONTACT, AUX_CURRENT, AUX_DISP, AUX_FORCE, AUX_LEN, AUX_RPM, AUX_XB, Plant,
+                           _eq10)
 from lms_core.measure import sensor_volts_to_metres, sync_amplitude
 
 P = load_params()
@@ -414,6 +415,73 @@ def test_speed_ramp_angle_and_flags():
         pl.set_speed(-1)
     with pytest.raises(ValueError, match="end"):
         pl.set_speed(1000, ramp=100, end=500)
+
+
+# A speed ramp that stops (issue 12): the end speeds span the rig's range, across both rigid
+# modes (45.7/74.3 Hz = 2,740/4,460 rpm) up to the 45,000 rpm where m e w^2 is largest; the
+# end falls in each of the four substeps of a tick (mid-substep) and on a tick boundary (where
+# float rounding of the ramp moves it into the next tick's first substep, the issue's case).
+RAMP_RPM_S = 1000.0
+RAMP_END_RPM = (1000, 3000, 12000, 20000, 30000, 39000, 39500, 40000, 41000, 45000)
+RAMP_END_IN_TICK = (0.0, 0.125, 0.375, 0.625, 0.875)   # fraction of a tick after a tick boundary
+
+
+def _orbit_across_ramp_end(pl, end_rpm, direction, end_in_tick):
+    """From the settled orbit at the start speed, a 0.3 s (+ ``end_in_tick`` of a tick) ramp
+    at 1000 rpm/s that ends at ``end_rpm``; the peak |true sensor displacement| per axis in
+    the 0.1 s before the end, the 0.1 s after it, and 0.3-0.4 s after it (settled)."""
+    pl.set_speed(end_rpm - direction * RAMP_RPM_S * (0.3 + end_in_tick / FS))
+    _run(pl, np.zeros((800, 4)))           # 0.4 s: > 10 time constants of the slower rigid mode
+    pl.set_speed(None, ramp=direction * RAMP_RPM_S, end=end_rpm)
+    _, aux = _run(pl, np.zeros((1400, 4)))
+    disp = np.abs(aux[:, AUX_DISP:AUX_DISP + 4])
+    k = int(np.argmax(np.abs(aux[:, AUX_RPM] - end_rpm) < 1e-6))   # the tick the ramp ends in
+    assert 590 <= k <= 601 and pl.rpm == pytest.approx(end_rpm, rel=1e-12)
+    return disp[k - 200:k].max(0), disp[k:k + 200].max(0), disp[k + 600:k + 800].max(0)
+
+
+@pytest.mark.parametrize("direction", (1, -1), ids=("up", "down"))
+def test_a_speed_ramp_that_stops_changes_the_orbit_only_by_its_slow_trend(direction):
+    """The peak displacement in the 0.1 s after a ramp ends is within 1.2x of the larger of the
+    0.1 s before and the settled value: the orbit follows the speed, which moves 100 rpm in
+    the window, and the tangential m e alpha (1 % of m e w^2 at 1000 rpm, less above) switches
+    off; a model measured up to 1.014x here.  The defect of issue 12 (the constant-speed
+    rotation recurrence went on from a stale angle when the ramp ended inside a tick: up to
+    0.6 rad of forcing phase for the rest of the tick) gave 1.7x at 20,000 rpm, 3.3x at
+    30,000 and up to 8.1x from 39,000 rpm up (a touchdown); at 12,000 rpm and below its kick
+    was under 1.07x, which the solve_ivp comparison below catches instead."""
+    pl = Plant(noise=False)
+    for end in RAMP_END_RPM:
+        for frac in RAMP_END_IN_TICK:
+            before, after, settled = _orbit_across_ramp_end(pl, end, direction, frac)
+            ratio = after / np.maximum(before, settled)
+            assert ratio.max() <= 1.2, (end, frac, after * 1e6, before * 1e6, settled * 1e6)
+
+
+@pytest.mark.parametrize("direction", (1, -1), ids=("up", "down"))
+def test_a_ramp_end_inside_a_tick_matches_solve_ivp(direction):
+    """Across a ramp end (12,000 rpm, in the first substep of a tick) the plant follows the
+    equations integrated by solve_ivp (hil_sim.reference with the ramp, its exact angle and
+    the m e alpha term switched off at the end) as closely as at constant speed (0.5 % of
+    the peak; 0.30 % measured).  With the stale rotation of issue 12: 11 %."""
+    from scipy.integrate import solve_ivp
+
+    from hil_sim.reference import make_rhs
+
+    end = 12000.0
+    pl = Plant(noise=False, rpm=end - direction * RAMP_RPM_S * (0.004 + 0.125 / FS),
+               rpm_ramp=direction * RAMP_RPM_S, rpm_end=end)
+    y0 = pl.state_vector().ravel().copy()
+    rhs, sensors = make_rhs(P, pl.rpm, rpm_ramp=direction * RAMP_RPM_S, rpm_end=end, angle0=pl.angle)
+    n = 24                                    # 4 ms of ramp, 8 ms at the end speed
+    smp, aux = _run(pl, np.zeros((n, 4)))
+    # the ramp is on until 4.06 ms (row 7 is the sample at 4 ms), then holds the end speed
+    assert abs(aux[7, AUX_RPM] - end) > 0.05 and aux[8, AUX_RPM] == pytest.approx(end, rel=1e-12)
+    t_eval = np.arange(1, n + 1) / FS
+    sol = solve_ivp(rhs, (0.0, t_eval[-1]), y0, method="RK45", t_eval=t_eval, rtol=1e-8, atol=1e-12)
+    assert sol.success
+    v = sensors(sol.y)
+    assert np.abs(v - smp[:, S.SENSOR:S.SENSOR + 4]).max() < 5e-3 * np.abs(v).max()
 
 
 def test_set_imbalance_mass_shed_changes_runout_and_phase():
