@@ -1,14 +1,21 @@
-"""Real-time benchmark: ambd's 2 kHz loop through the real serial bytes vs. the OS's own limit.
+"""Real-time benchmark: the balancer in real time on this host, against lockstep and against the
+OS's own limit, at 2, 10 and 20 kHz.
 
-`ambd --driver serial` runs against `amb-hil serve --transport serial` on a pty, in real time,
-for the same duration as `cyclictest` (Debian's rt-tests) at the same period and SCHED_FIFO
-priority, one after the other in this run.  Reported: deadline misses, wake-latency percentiles
-(p50/p99/p99.9/max) of both, and their ratio; then the same at 10 kHz and 20 kHz for headroom.
+For each sample rate: the secondary path is identified at that rate (``python -m
+lms_core.identify --fs``; the shipped table is for 2 kHz, and a path identified at another rate
+adapts against the wrong phase), μ is scaled as 0.01 × 2000 / fs (μ is per sample: the same
+adaptation per second), and the same settings run
 
-cyclictest measures the scheduler's wake-up latency of a sleeping RT thread — the floor for any
-process on this kernel.  ambd's wake latency is the sample's arrival jitter on the host clock as
-the loop sees it (the bench's pacing, the pty and the loop's own wake-up together), so the
-ratio says how much the whole path adds to what the OS allows.
+* ``ambd --sim`` in real time and ``ambd --sim --lockstep`` (the embedded rig; lockstep has no
+  clock: the ratio of the two is what host timing costs),
+* ``ambd --driver serial`` against ``amb-hil serve --transport serial`` on a pty (and at 2 kHz
+  ``--driver can`` against ``--transport can`` on python-can's udp_multicast),
+* ``cyclictest -m -p80 --policy=fifo -i <period>`` for the same duration (Debian's rt-tests):
+  the scheduler's wake-up latency, the floor for any process on this kernel.
+
+Reported: the attenuation at the end (the smallest of the four axes, and all four), the samples
+the board sent / the loop processed / lost, the periods the board bridged (``commands_late``)
+and could not (``periods_unbridged``), the loop's wake-latency percentiles and cyclictest's.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -29,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 PRIORITY = 80
 BENCH_PRIORITY = 70
+CACHE = ROOT / ".bench-cache"
 
 
 def _ensure_cyclictest() -> str | None:
@@ -58,95 +67,173 @@ def _cyclictest(exe: str, period_us: int, seconds: float) -> dict:
         elif line and not line.startswith("#"):
             parts = line.split()
             if len(parts) >= 2 and parts[0].isdigit():
-                counts[int(parts[0])] += int(parts[1])
-    total = counts.sum() + overflow
-    cdf = np.cumsum(counts) / max(total, 1)
+                counts[int(parts[0])] += float(parts[1])
+    n = counts.sum() + overflow
+    if n == 0:
+        return {}
+    c = np.cumsum(counts)
+    out_d = {}
+    for k, q in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
+        i = int(np.searchsorted(c, q * n))
+        out_d[k] = float(i) if i <= 5000 else float(maxlat or 5000)
+    out_d["max"] = float(maxlat) if maxlat is not None else float(np.nonzero(counts)[0][-1])
+    return out_d
 
-    def pct(q):
-        i = int(np.searchsorted(cdf, q))
-        return float(i) if i <= 5000 else float("inf")
 
-    return {"samples": int(total), "p50": pct(0.5), "p99": pct(0.99), "p999": pct(0.999),
-            "max": maxlat if maxlat is not None else float("nan")}
+def _path_for(fs: float) -> Path:
+    """The secondary path identified at ``fs`` (cached in .bench-cache/)."""
+    if fs == 2000.0:
+        return ROOT / "lms_core" / "secondary_path.json"
+    CACHE.mkdir(exist_ok=True)
+    p = CACHE / f"secondary_path_{int(fs)}.json"
+    if not p.exists():
+        subprocess.run([sys.executable, "-m", "lms_core.identify", "--fs", str(fs), "--out", str(p)],
+                       cwd=ROOT, check=True, capture_output=True, timeout=900)
+    return p
 
 
-def _ambd_over_pty(fs: float, seconds: float) -> dict:
+def _config(tmp: Path, fs: float) -> Path:
+    cfg = tmp / f"ambd-{int(fs)}.yaml"
+    cfg.write_text(f"fs: {fs}\nlms:\n  secondary_path_file: {_path_for(fs)}\n"
+                   f"axes:\n  default:\n    mu: {0.01 * 2000.0 / fs:.6g}\n")
+    return cfg
+
+
+def _ambd(cfg: Path, seconds: float, *args: str) -> dict:
+    res = subprocess.run(
+        [str(BIN / "ambd"), "--config", str(cfg), "--seconds", str(seconds), "--enable-at", "1",
+         "--priority", str(PRIORITY), "--no-control", "--summary-json", "--log-format", "json",
+         *args],
+        capture_output=True, text=True, timeout=seconds + 300, cwd=ROOT,
+    )
+    if res.returncode != 0:
+        tail = res.stderr.strip().splitlines()[-1][-300:] if res.stderr.strip() else ""
+        raise RuntimeError(f"ambd exited {res.returncode}: {tail}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _with_bench(cfg: Path, fs: float, seconds: float, transport: str) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="ambbench-"))
     link = tmp / "board"
-    env = dict(os.environ, AMBD_FS=str(fs))
+    chan = f"239.74.{os.getpid() % 200 + 20}.{int(fs) % 250 + 1}"
+    if transport == "serial":
+        where = ["--transport", "serial", "--link", str(link)]
+        drv = ["--driver", "serial", "--url", str(link)]
+    else:
+        where = ["--transport", "can", "--can-interface", "udp_multicast", "--can-channel", chan]
+        drv = ["--driver", "can", "--can-interface", "udp_multicast", "--can-channel", chan]
     bench = subprocess.Popen(
-        [str(BIN / "amb-hil"), "serve", "--transport", "serial", "--link", str(link), "--fs", str(fs),
-         "--rt-priority", str(BENCH_PRIORITY), "--seconds", str(seconds + 30)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
-    )
+        [str(BIN / "amb-hil"), "serve", *where, "--fs", str(fs), "--rt-priority", str(BENCH_PRIORITY),
+         "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, text=True)
+    ready = threading.Event()
+    err: list[str] = []
+
+    def _watch():
+        for line in bench.stderr:
+            err.append(line)
+            if "ready" in line:
+                ready.set()
+    th = threading.Thread(target=_watch, daemon=True)
+    th.start()
     try:
-        t0 = time.monotonic()
-        while not link.exists():
-            if bench.poll() is not None or time.monotonic() - t0 > 60:
-                raise RuntimeError(f"amb-hil serve did not come up: {bench.stderr.read().decode()[-500:]}")
-            time.sleep(0.05)
-        res = subprocess.run(
-            [str(BIN / "ambd"), "--driver", "serial", "--url", str(link), "--seconds", str(seconds),
-             "--enable-at", "0.5", "--priority", str(PRIORITY), "--no-control", "--summary-json"],
-            capture_output=True, text=True, timeout=seconds + 120, env=env,
-        )
-        if res.returncode != 0:
-            bench_state = "running" if bench.poll() is None else f"exited {bench.returncode}"
-            raise RuntimeError(f"ambd exited {res.returncode} (bench {bench_state}): "
-                               f"{res.stderr.strip().splitlines()[-1][-300:] if res.stderr.strip() else ''}")
-        return json.loads(res.stdout.strip().splitlines()[-1])
+        if not ready.wait(180):
+            raise RuntimeError(f"amb-hil serve did not come up: {''.join(err)[-300:]}")
+        s = _ambd(cfg, seconds, *drv)
     finally:
         bench.send_signal(signal.SIGTERM)
         try:
-            bench.wait(10)
+            out = bench.stdout.read() if bench.wait(20) is not None else ""
         except subprocess.TimeoutExpired:
             bench.kill()
+            bench.wait()
+            out = ""
         shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        s["bench"] = json.loads(out.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        s["bench"] = {}
+    return s
+
+
+def _att(s: dict) -> tuple[float | None, str]:
+    vals = [a.get("attenuation") for a in s["axes"].values()]
+    if any(v is None for v in vals):
+        return None, " / ".join("—" if v is None else f"{v:.0f}" for v in vals)
+    return min(vals), " / ".join(f"{v:.0f}" for v in vals)
+
+
+def _row(fs, secs, what, s, cy) -> str:
+    lp = s["loop"]
+    w = lp["wake_latency_us"]
+    mn, all4 = _att(s)
+    faults = sorted({a["fault"] for a in s["axes"].values() if a.get("fault")})
+    dl = "—" if lp.get("deadline_misses") is None else str(lp["deadline_misses"])
+    cys = f"{cy['p50']:.0f} / {cy['p99']:.0f} / {cy['p999']:.0f} / {cy['max']:.0f}" if cy else "—"
+    return (f"| {fs:.0f} | {what} | {secs:.0f} | {'—' if mn is None else f'{mn:.0f}×'} | {all4} | "
+            f"{', '.join(faults) or 'none'} | {lp['samples_sent']} | {lp['samples_processed']} | "
+            f"{lp['samples_lost']} | {lp['commands_late']} | {lp['periods_unbridged']} | {dl} | "
+            f"{w['p50']:.0f} / {w['p99']:.0f} / {w['p999']:.0f} / {w['max']:.0f} | {cys} |")
 
 
 def run(quick: bool = False) -> str:
     exe = _ensure_cyclictest()
-    plan = [(2000.0, 10.0 if quick else 60.0), (10000.0, 5.0 if quick else 20.0),
-            (20000.0, 5.0 if quick else 20.0)]
+    long_s = 10.0 if quick else 60.0
+    short_s = 5.0 if quick else 15.0
+    plan = [(2000.0, [("sim real time", short_s, ("--sim",)), ("sim lockstep", short_s, ("--sim", "--lockstep")),
+                      ("serial (pty)", long_s, "serial"), ("CAN (udp_multicast)", long_s, "can")]),
+            (10000.0, [("sim real time", short_s, ("--sim",)), ("sim lockstep", short_s, ("--sim", "--lockstep")),
+                       ("serial (pty)", short_s, "serial")]),
+            (20000.0, [("sim real time", short_s, ("--sim",)), ("serial (pty)", short_s, "serial")])]
     lines = [
-        "## Real time: ambd over the pty bench vs. cyclictest",
+        "## Real time: the balancer on this host vs. lockstep and vs. cyclictest",
         "",
-        f"`ambd --driver serial` against `amb-hil serve --transport serial` (real time, pty), loop at "
-        f"SCHED_FIFO {PRIORITY}, bench at {BENCH_PRIORITY}; then `cyclictest -m -p{PRIORITY} --policy=fifo "
-        "-i <period>` for the same duration. Latencies in µs. Reproduce: "
-        "`python -m bench.run --only bench_realtime`.",
+        f"Loop at SCHED_FIFO {PRIORITY}, `amb-hil serve` at {BENCH_PRIORITY}; LMS (sync) on all four "
+        "axes at 1 s; the secondary path identified at each rate and μ = 0.01 × 2000 / fs. "
+        "Attenuation = 1× runout before / at the end (min of the four axes, then 1x / 1y / 2x / 2y). "
+        "Samples: sent by the board (in the span the daemon saw), processed by the loop, lost (never "
+        "arrived); late = periods the board bridged with a prediction; unbridged = periods with "
+        "neither a fresh command nor a prediction. Wake latency (µs): the loop's, against "
+        f"`cyclictest -m -p{PRIORITY} --policy=fifo -i <period>` run for the same time right after "
+        "(lockstep has no deadline: —). Reproduce: `python -m bench.run --only bench_realtime`.",
         "",
-        "| fs | s | ambd ticks | rate Hz | deadline misses | seq gaps | ambd wake p50 / p99 / p99.9 / max "
-        "| cyclictest p50 / p99 / p99.9 / max | ratio p99 | ratio p99.9 | ratio max | 1x attenuation |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| fs | run | s | attenuation (min) | 1x / 1y / 2x / 2y | faults | sent | processed | lost "
+        "| late | unbridged | deadline misses | wake p50 / p99 / p99.9 / max | cyclictest p50 / p99 / "
+        "p99.9 / max |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     if exe is None:
-        lines.append("| — | — | cyclictest (rt-tests) not available: no comparison | | | | | | | | | |")
-    for fs, secs in plan:
-        period = int(round(1e6 / fs))
-        try:
-            s = _ambd_over_pty(fs, secs)
-        except Exception as exc:  # noqa: BLE001 - report, keep going
-            lines.append(f"| {fs:.0f} | {secs:.0f} | FAILED: {str(exc).splitlines()[0][:200]} |||||||||")
-            continue
-        lp = s["loop"]
-        w = lp["wake_latency_us"]
-        c = _cyclictest(exe, period, secs) if exe else None
-
-        def ratio(k):
-            if not c or not c[k]:
-                return "—"
-            return f"{w[k] / c[k]:.1f}×"
-
-        cy = f"{c['p50']:.0f} / {c['p99']:.0f} / {c['p999']:.0f} / {c['max']:.0f}" if c else "—"
-        att = s["axes"]["1x"].get("attenuation")
-        lines.append(
-            f"| {fs:.0f} | {secs:.0f} | {lp['ticks']} | {lp['rate_hz']:.1f} | {lp['deadline_misses']} | "
-            f"{s['driver']['seq_gaps']} | {w['p50']:.1f} / {w['p99']:.1f} / {w['p999']:.1f} / {w['max']:.1f} | "
-            f"{cy} | {ratio('p99')} | {ratio('p999')} | {ratio('max')} | "
-            f"{att if att is None else f'{att:.0f}×'} |"
-        )
-    return "\n".join(lines) + "\n"
+        lines.insert(4, "cyclictest (rt-tests) is not available here: no OS reference column.\n")
+    summary = []
+    tmp = Path(tempfile.mkdtemp(prefix="ambbench-cfg-"))
+    try:
+        for fs, runs in plan:
+            try:
+                cfg = _config(tmp, fs)
+            except Exception as exc:  # noqa: BLE001
+                lines.append(f"| {fs:.0f} | identification FAILED: {str(exc)[:200]} |||||||||||||")
+                continue
+            period = int(round(1e6 / fs))
+            got = {}
+            for what, secs, how in runs:
+                try:
+                    if isinstance(how, tuple):
+                        s = _ambd(cfg, secs, *how)
+                    else:
+                        s = _with_bench(cfg, fs, secs, how)
+                except Exception as exc:  # noqa: BLE001 - report, keep going
+                    lines.append(f"| {fs:.0f} | {what} | {secs:.0f} | FAILED: "
+                                 f"{str(exc).splitlines()[0][:200]} |||||||||||")
+                    continue
+                cy = _cyclictest(exe, period, secs) if (exe and "lockstep" not in what) else None
+                lines.append(_row(fs, secs, what, s, cy))
+                got[what] = _att(s)[0]
+            rt, ls = got.get("sim real time"), got.get("sim lockstep")
+            if rt and ls:
+                summary.append(f"- {fs:.0f} Hz: `ambd --sim` real time / lockstep = "
+                               f"{rt:.0f}× / {ls:.0f}× = {20 * np.log10(rt / ls):+.1f} dB")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return "\n".join(lines + [""] + summary) + "\n"
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ LAT_BIN_S = 10e-6
 LAT_BINS = 10000            # 0 .. 100 ms in 10 µs bins (last bin: beyond)
 FIFO_S_DEFAULT = 1.0        # the sample FIFO holds this much time (at least FIFO_MIN samples)
 FIFO_MIN = 64
+LISTEN_S = 1.0              # no valid command for this long: nobody is listening on the link
 
 
 class SampleFifo:
@@ -129,6 +130,8 @@ class Board:
         self.sent_seq = -1          # the newest sample handed to the link / reader ...
         self.sent_at = 0.0          # ... and the wall time it went
         self.samples_sent = 0       # samples that left the FIFO (sent on the link / read)
+        self.unheard = 0            # samples dropped while nobody listened (no PC on the link)
+        self.last_cmd_at = -1.0     # wall time of the newest valid command (-1: none yet)
         self.answered = False       # a plain command answering the newest sample arrived
         self.answers = 0
         self.cmds_in = 0
@@ -176,6 +179,10 @@ class Board:
             self.fifo.push(s)
         return s
 
+    def listening(self) -> bool:
+        """Whether a PC is on the link: a valid command came within :data:`LISTEN_S`."""
+        return self.last_cmd_at >= 0.0 and time.monotonic() - self.last_cmd_at < LISTEN_S
+
     def mark_sent(self, sample) -> None:
         """Bookkeeping when ``sample`` leaves the FIFO (the command latency is timed from the
         newest sample sent)."""
@@ -190,6 +197,7 @@ class Board:
             return
         r = self.rec
         self.cmds_in += 1
+        self.last_cmd_at = time.monotonic()
         seq = int(r[P.CMD_SEQ])
         flags = int(r[P.CMD_FLAGS])
         if flags & P.CMD_ARM:

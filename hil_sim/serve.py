@@ -97,6 +97,13 @@ class PtyLink:
                 self.tx_dropped += 1
         return not self._pending
 
+    def discard_pending(self) -> bool:
+        """Forget the unwritten rest of a frame (nobody is reading: it would only arrive, cut,
+        at a PC that connects later).  True when there was a rest to forget."""
+        had = bool(self._pending)
+        self._pending = b""
+        return had
+
     def send(self, data) -> bool:
         """Write one frame to the master (call after :meth:`ready`).  What the pty does not
         take now is kept and written first by the next :meth:`ready`; a frame is never dropped
@@ -186,6 +193,9 @@ class CanLink:
     def ready(self) -> bool:
         return True
 
+    def discard_pending(self) -> bool:
+        return False
+
     def send(self, data) -> bool:
         msg = self.msg
         n = len(data)
@@ -262,6 +272,17 @@ class Bench:
         b, link = self.board, self.link
         fifo = b.fifo
         inj = b.injector
+        if not b.listening():
+            # nobody has answered for a while (no PC yet, or it died): as on a real wire the
+            # frames the link cannot take now are lost, not queued for a PC that is not there
+            # (one that connects later gets fresh samples, not a second of stale ones)
+            if link.discard_pending():
+                b.unheard += 1
+                b.samples_sent -= 1
+            if not link.ready():
+                b.unheard += fifo.count
+                fifo.clear()
+                return
         while fifo.count and link.ready():
             s = fifo.oldest()
             n = P.encode_sample_into(self.frames, s, sync=self._sync)
@@ -367,6 +388,7 @@ class Bench:
             "bench_late": {"wakeups": self.late_wakeups, "periods_caught_up": self.overruns,
                            "max_ms": round(self.max_late_s * 1e3, 3)},
             "samples": {"made": b.n, "sent": b.samples_sent, "queued": b.fifo.count,
+                        "unheard": b.unheard,
                         "fifo_overflow": b.fifo.overflow, "fifo_high_water": b.fifo.high_water,
                         "fifo_capacity": b.fifo.capacity},
             "resends": self.resends,

@@ -48,6 +48,9 @@ class ListLink:
     def ready(self):
         return self.open
 
+    def discard_pending(self):
+        return False
+
     def send(self, data):
         self.frames.append(bytes(data))
         self.frames_out += 1

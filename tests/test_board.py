@@ -3,6 +3,8 @@ in its FIFO until sent, a late bench catches up and sends every sample, in order
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -81,6 +83,7 @@ def test_a_link_that_does_not_take_frames_leaves_them_in_the_fifo():
     when the link takes them again."""
     link = ListLink()
     board = B.Board(FakePlant(), 2000.0)
+    board.last_cmd_at = time.monotonic()         # a PC is on the link (it just sent a command)
     bench = serve.Bench(board, link)
     for _ in range(5):
         board.tick()
@@ -93,3 +96,25 @@ def test_a_link_that_does_not_take_frames_leaves_them_in_the_fifo():
     link.open = True
     bench._flush()
     assert _seqs(link.frames) == list(range(1, 13)) and len(board.fifo) == 0
+
+
+def test_nobody_listening_drops_what_the_link_cannot_take():
+    """No PC on the link (no command for LISTEN_S): a full link loses the frames, as a wire
+    nobody reads does, instead of keeping a second of stale samples for a PC that connects
+    later; once commands come, samples queue again."""
+    link = ListLink()
+    board = B.Board(FakePlant(), 2000.0)
+    bench = serve.Bench(board, link)
+    link.open = False
+    for _ in range(9):
+        board.tick()
+    bench._flush()
+    assert len(board.fifo) == 0 and board.unheard == 9
+    board.last_cmd_at = time.monotonic()
+    for _ in range(3):
+        board.tick()
+    bench._flush()
+    assert len(board.fifo) == 3 and board.unheard == 9
+    link.open = True
+    bench._flush()
+    assert _seqs(link.frames) == [10, 11, 12]
