@@ -85,11 +85,13 @@ def test_sim_lockstep_arm_write_and_watchdog():
         assert drv.read(sample, 0.0) and sample[S.SEQ] == 3
         np.testing.assert_array_equal(plant.u_log[-1], cmd)
         assert int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_ARMED and int(sample[S.FLAGS]) & S.FLAG_PID_OFF_1X
-        # stop writing: reads advance with the held correction until 5 ms of plant time pass,
-        # then the trip (flags at once) fades it out over 20 ms = 40 periods (rot unknown: held)
+        # stop writing: reads advance with the held correction until the default 50 ms of plant
+        # time pass, then the trip (flags at once) fades it out over 20 ms = 40 periods (rot
+        # unknown: held)
+        assert drv.watchdog_ms == P.WATCHDOG_DEFAULT_S * 1e3 == 50.0
         trip_at = None
         fade = []
-        for _ in range(70):
+        for _ in range(170):
             drv.read(sample, 0.0)
             if int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED:
                 if trip_at is None:
@@ -98,7 +100,7 @@ def test_sim_lockstep_arm_write_and_watchdog():
             assert not (int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED
                         and int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_ARMED)
         assert trip_at is not None
-        assert 0.005 < trip_at - 3 / 2000.0 <= 0.005 + 2 / 2000.0
+        assert 0.050 < trip_at - 3 / 2000.0 <= 0.050 + 2 / 2000.0
         g = np.array([f[0] / cmd[0] for f in fade])
         np.testing.assert_allclose(g[:40], (40 - np.arange(1, 41)) / 40, rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.array(fade) / cmd, np.outer(g, np.ones(4)), atol=1e-12)

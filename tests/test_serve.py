@@ -247,7 +247,9 @@ def test_serial_pty_realtime_watchdog_and_bench_killed(tmp_path):
             print(f"bench watchdog: output zeroed {delay} ms after the last valid command "
                   f"(timeout {summ['watchdog']['timeout_ms']} ms, checked every tick); "
                   f"command latency {summ['command_latency']}")
-            assert 5.0 < delay <= 5.0 + 2 * 0.5 + 1.0
+            wd_ms = P.WATCHDOG_DEFAULT_S * 1e3    # the driver's default, sent with its ARM
+            assert summ["watchdog"]["timeout_ms"] == wd_ms == 50.0
+            assert wd_ms < delay <= wd_ms + 2 * 0.5 + 1.0
             assert not os.path.lexists(link)
             t0 = time.monotonic()
             while drv.read(sample, 0.01):   # whatever was still in flight
