@@ -10,11 +10,12 @@ command sanitising; a backend (``sim``, ``serial``, ``can``) fills only the priv
                                     "only what is already buffered, do not wait or produce");
                                     count damaged frames with ``self._bad(code)``; return False
                                     on timeout
-    _send(seq, cmd, flags, wd_us, ahead, rot)
+    _send(seq, cmd, flags, wd_us, ahead, rot, lead)
                                     send one command frame (``cmd``: float64[4], already clean;
                                     ``ahead``: float64[AHEAD, 4] look-ahead volts, already
                                     clean, NaN = no prediction; ``rot``: a float, NaN or in
-                                    [-1, 1], already clean)
+                                    [-1, 1], already clean; ``lead``: an int 1 .. 252, row j
+                                    of ``ahead`` is for the period starting at seq + lead + j)
     _close()                        release the transport
 
 A driver never imports ``lms_core`` or ``daemon``.
@@ -104,7 +105,7 @@ class Driver:
         if self._is_open:
             try:
                 self._send(self._echo_seq(), self._zero_cmd, P.CMD_DISARM, self._wd_us,
-                           self._no_ahead, math.nan)
+                           self._no_ahead, math.nan, 1)
             except Exception:
                 pass
             self._is_open = False
@@ -223,21 +224,27 @@ class Driver:
         self._last_seq = seq
         return True
 
-    def write(self, cmd: np.ndarray, ahead: np.ndarray | None = None, rot=None, *,
+    def write(self, cmd: np.ndarray, ahead: np.ndarray | None = None, rot=None, lead=1, *,
               seq: int | None = None) -> None:
         """Send the four correction volts ``cmd`` (float64[4]) answering sample ``seq`` (default:
         the newest sample read; a loop working through a backlog names the sample it answers),
         with the look-ahead ``ahead``: float64[AHEAD, 4] (``drivers.sample.new_ahead()``), row j
-        the predicted correction for the period starting at sample seq + 1 + j, NaN = no
-        prediction for that axis and row; None = no prediction at all (the board holds ``cmd``
-        over late periods, as with protocol version 1), and ``rot`` = cos(2 pi f_rot / fs),
+        the predicted correction for the period starting at sample seq + ``lead`` + j, NaN = no
+        prediction for that axis and row; None = no prediction at all (the board keeps what it
+        queued before, else continues ``cmd`` over late periods), ``rot`` = cos(2 pi f_rot / fs),
         the rotation of the 1x tone over one period, with which the board continues the
-        correction past the look-ahead and fades it out on a watchdog trip: a float, or a
-        1-element float64 array (``rot[0]`` is read: pass a view such as ``bank.rot``, nothing
-        is allocated); None or NaN = unknown (the board holds past the look-ahead).  A
+        correction where it holds no prediction and fades it out on a watchdog trip, and
+        ``lead`` (protocol v3), the first period the rows are for, 1 .. ``protocol.MAX_LEAD``
+        (252).
+
+        ``rot``: a float, or a 1-element float64 array (``rot[0]`` is read: pass a view such as
+        ``bank.rot``, nothing is allocated); None or NaN = unknown (the board holds).  A
         non-finite ``rot`` (+-inf) is sent as NaN (counted ``cmd_nonfinite``), a finite one
         outside [-1, 1] as NaN (counted ``cmd_rot_invalid``); a ``rot`` that is neither a
-        number nor a 1-element array raises ValueError naming it.
+        number nor a 1-element array raises ValueError naming it.  ``lead``: an int or a
+        1-element float64 array (``bank.lead``, read the same way); one that is not an integer
+        in 1 .. 252 raises ValueError naming it (a wrong lead files the rows under the wrong
+        periods: a bug, not a value to clean).
 
         Bad values never go out: a non-finite correction is sent as 0 V (counted
         ``cmd_nonfinite``), one beyond +-10 V is clamped (counted ``cmd_clamped``).  In the
@@ -249,6 +256,7 @@ class Driver:
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: write() on a closed driver")
         r = self._clean_rot(rot)
+        ld = self._clean_lead(lead)
         c = self._cmd
         lim = P.COMMAND_VOLT_LIMIT
         for i in range(S.N_AXES):
@@ -265,7 +273,7 @@ class Driver:
             c[i] = v
         echo = self._echo_seq() if seq is None else int(seq) & _M32
         if ahead is None:
-            self._send_counted(c, 0, self._no_ahead, r, echo)
+            self._send_counted(c, 0, self._no_ahead, r, ld, echo)
             return
         if getattr(ahead, "shape", None) != (S.AHEAD, S.N_AXES):
             raise ValueError(f"{self.kind} driver: write(ahead) of shape "
@@ -275,7 +283,32 @@ class Driver:
             raise ValueError(f"{self.kind} driver: write(ahead) of dtype {ahead.dtype}: expected "
                              "float64 (drivers.sample.new_ahead())")
         P.ahead_clean_into(ahead, self._ahead, self._ahead_counts)
-        self._send_counted(c, 0, self._ahead, r, echo)
+        self._send_counted(c, 0, self._ahead, r, ld, echo)
+
+    def _clean_lead(self, lead) -> int:
+        """``write``'s lead as an int 1 .. MAX_LEAD, or ValueError.  RT-safe (small ints are
+        cached objects)."""
+        if type(lead) is int:
+            if 1 <= lead <= P.MAX_LEAD:
+                return lead
+            v = lead
+        else:
+            if isinstance(lead, np.ndarray):
+                if lead.size != 1:
+                    raise ValueError(f"{self.kind} driver: write(lead) of shape {lead.shape}: "
+                                     "expected an int or a 1-element float64 array (e.g. bank.lead)")
+                x = lead.flat[0] if lead.ndim != 1 else lead[0]
+            else:
+                x = lead
+            try:
+                v = float(x)
+            except (TypeError, ValueError):
+                raise ValueError(f"{self.kind} driver: write(lead={lead!r}): expected an integer "
+                                 f"1 .. {P.MAX_LEAD} (an int or a 1-element float64 array)") from None
+            if 1.0 <= v <= P.MAX_LEAD and v == int(v):
+                return int(v)
+        raise ValueError(f"{self.kind} driver: write(lead={v!r}): expected an integer "
+                         f"1 .. {P.MAX_LEAD} (row j is for the period starting at seq + lead + j)")
 
     def _clean_rot(self, rot) -> float:
         """``write``'s rot as a float: NaN (unknown) or in [-1, 1].  RT-safe."""
@@ -309,19 +342,20 @@ class Driver:
         and drop to zero again if no valid command arrives within the timeout.  RT-safe."""
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: arm() on a closed driver")
-        self._send_counted(self._zero_cmd, P.CMD_ARM, self._no_ahead, math.nan)
+        self._send_counted(self._zero_cmd, P.CMD_ARM, self._no_ahead, math.nan, 1)
 
     def disarm(self) -> None:
         """Disarm the board watchdog: outputs to zero now.  RT-safe."""
         if not self._is_open:
             raise DriverError(f"{self.kind} driver: disarm() on a closed driver")
-        self._send_counted(self._zero_cmd, P.CMD_DISARM, self._no_ahead, math.nan)
+        self._send_counted(self._zero_cmd, P.CMD_DISARM, self._no_ahead, math.nan, 1)
 
     def _echo_seq(self) -> int:
         return self._last_seq if self._last_seq >= 0 else 0
 
-    def _send_counted(self, cmd, flags: int, ahead, rot: float, seq: int = -1) -> None:
-        if self._send(self._echo_seq() if seq < 0 else seq, cmd, flags, self._wd_us, ahead, rot):
+    def _send_counted(self, cmd, flags: int, ahead, rot: float, lead: int, seq: int = -1) -> None:
+        if self._send(self._echo_seq() if seq < 0 else seq, cmd, flags, self._wd_us, ahead, rot,
+                      lead):
             self._n_out += 1
         else:
             self._tx_errors += 1
@@ -387,7 +421,7 @@ class Driver:
         raise NotImplementedError
 
     def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray,
-              rot: float) -> bool:
+              rot: float, lead: int) -> bool:
         raise NotImplementedError
 
     def _close(self) -> None:

@@ -109,11 +109,11 @@ class CanDriver(Driver):
             self._bad(st)
 
     def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray,
-              rot: float) -> bool:
+              rot: float, lead: int) -> bool:
         msg = self._msg
         P.ahead_to_raw_into(ahead, self._ahead_raw)
         P.encode_command_into(msg.data, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us,
-                              sync=False, ahead_raw=self._ahead_raw, rot=rot)
+                              sync=False, ahead_raw=self._ahead_raw, rot=rot, lead=lead)
         try:
             self._bus.send(msg, timeout=0.001)
             return True

@@ -9,23 +9,27 @@ Frames (all little-endian, fixed size)::
     sample  board -> PC, one per tick   62 bytes  sync A5 5A | ver | 'S' | seq u32 | t_ns u64 |
                                                   sensor f32 x4 | control f32 x4 | tach f32 |
                                                   edge_age f32 | edges u16 | flags u16 | crc u16
-    command PC -> board, one per sample 66 bytes  sync A5 5A | ver 2 | 'C' | seq u32 |
-                                                  correction f32 x4 | flags u16 | wd_us u16 |
-                                                  ahead i16 x (4 rows x 4 axes) | rot f32 | crc u16
+    command PC -> board, one per sample 66 bytes  sync A5 5A | ver 3 | 'C' | seq u32 |
+                                                  correction f32 x4 | flags u8 | lead-1 u8 |
+                                                  wd_us u16 | ahead i16 x (4 rows x 4 axes) |
+                                                  rot f32 | crc u16
 
-Command frames are version 2 (the look-ahead block: predicted corrections for the next
-:data:`drivers.sample.AHEAD` periods, int16 at 0.5 mV per LSB, -32768 = no prediction, which
-the board applies when the next command is late; see :meth:`BoardWatchdog.output_for`), and
-``rot`` = cos(2 pi f_rot / fs), the rotation of the 1x tone over one period (NaN = unknown),
-with which the board continues the correction past the look-ahead and fades it out on a trip.
-Decoders also accept version-1 command frames (30 bytes, no look-ahead: all "no prediction",
-rot NaN);
-encoders send version 2 unless asked otherwise.  Sample frames are version 1.
+Command frames are version 3: the look-ahead block holds :data:`drivers.sample.AHEAD` rows of
+predicted corrections (int16 at 0.5 mV per LSB, -32768 = no prediction), row ``j`` for the
+period that starts at sample ``seq + lead + j``; ``lead`` (1 .. :data:`MAX_LEAD`) travels as
+``lead - 1`` in the high byte of the u16 ``flags`` field.  The board files the rows in its
+prediction queue (:data:`QLEN` periods keyed by sample index) and applies the queued value over
+a period whose command is late; ``rot`` = cos(2 pi f_rot / fs), the rotation of the 1x tone
+over one period (NaN = unknown), continues the correction where nothing is queued and fades it
+out on a trip (see :class:`BoardWatchdog`).  Version 2 has the same layout with the high byte
+of ``flags`` reserved (0): it decodes as ``lead`` 1.  Version 1 (30 bytes, no look-ahead, rot
+NaN) is still decoded.  Encoders send version 3 unless asked otherwise.  Sample frames are
+version 1.
 
 The CRC is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor; check
 value 0x29B1 over ``b"123456789"``) over every byte after the sync word up to the CRC.  On CAN
 (FD) the frame is sent without its sync word and zero-padded to the next CAN FD length
-(sample: 60 -> 64 bytes, command v2: 64 bytes as it is, command v1: 28 -> 32 bytes).
+(sample: 60 -> 64 bytes, command v3/v2: 64 bytes as it is, command v1: 28 -> 32 bytes).
 
 Real-time notes: the ``*_into`` / ``encode_*`` functions and :class:`StreamParser` work on
 preallocated ``bytearray``/``memoryview`` buffers with ``struct.Struct.pack_into`` /
@@ -50,17 +54,18 @@ from drivers import sample as S
 SYNC = b"\xa5\x5a"              # on the wire in this order
 SYNC_U16 = 0x5AA5               # the same two bytes read as little-endian uint16
 SAMPLE_VERSION = 1
-COMMAND_VERSION = 2             # what the encoders send (with the look-ahead block)
+COMMAND_VERSION = 3             # what the encoders send (look-ahead block with a lead)
+COMMAND_VERSION_V2 = 2          # still decoded: the v3 layout, lead fixed at 1
 COMMAND_VERSION_V1 = 1          # still decoded: no look-ahead
 VERSION = SAMPLE_VERSION        # the sample frame's version (kept name)
 TYPE_SAMPLE = 0x53              # 'S'
 TYPE_COMMAND = 0x43             # 'C'
 
 SAMPLE_STRUCT = struct.Struct("<HBBIQ4f4fffHHH")
-COMMAND_STRUCT = struct.Struct(f"<HBBI4fHH{S.AHEAD * S.N_AXES}hfH")  # version 2
+COMMAND_STRUCT = struct.Struct(f"<HBBI4fHH{S.AHEAD * S.N_AXES}hfH")  # versions 3 and 2
 COMMAND_V1_STRUCT = struct.Struct("<HBBI4fHHH")                      # version 1
 SAMPLE_FRAME_LEN = SAMPLE_STRUCT.size           # 62
-COMMAND_FRAME_LEN = COMMAND_STRUCT.size         # 66 (version 2)
+COMMAND_FRAME_LEN = COMMAND_STRUCT.size         # 66 (versions 3 and 2)
 COMMAND_V1_FRAME_LEN = COMMAND_V1_STRUCT.size   # 30 (version 1)
 _CRC_STRUCT = struct.Struct("<H")
 _CMD_HEAD = struct.Struct("<HBBI4fHH")          # serial command up to the look-ahead block
@@ -71,9 +76,12 @@ _AHEAD_OFF = _CMD_HEAD.size                     # 28: look-ahead block offset in
 _F32_STRUCT = struct.Struct("<f")
 _ROT_OFF = _AHEAD_OFF + 2 * N_AHEAD             # 60: rot (f32) offset in the serial frame
 
-# command flags (u16)
+# command flags: the low byte of the u16 field (its high byte carries lead - 1 in version 3)
 CMD_ARM = 0x0001                # arm / re-arm the board watchdog (clears TRIPPED)
 CMD_DISARM = 0x0002             # disarm: outputs to zero, watchdog off
+CMD_FLAGS_MASK = 0x00FF         # the flag bits; version 3: (lead - 1) << 8 above them
+MAX_LEAD = 252                  # lead 1..252: the last row (lead + 3) stays within QLEN - 1
+QLEN = 256                      # the board's prediction queue: periods, keyed by sample index
 
 # sample flags (u16) are the drivers.sample FLAG_* bits
 # value ranges: anything outside is not a measurement and the frame is rejected as bad
@@ -93,7 +101,7 @@ CAN_ID_BASE_DEFAULT = 0x100
 CAN_ID_COMMAND_OFFSET = 0       # PC -> board, the higher priority of the two
 CAN_ID_SAMPLE_OFFSET = 1        # board -> PC
 CAN_SAMPLE_DLEN = 64            # CAN FD data length (DLC 15)
-CAN_COMMAND_DLEN = 64           # CAN FD data length (DLC 15), command version 2 (no padding)
+CAN_COMMAND_DLEN = 64           # CAN FD data length (DLC 15), command versions 3/2 (no padding)
 CAN_COMMAND_V1_DLEN = 32        # CAN FD data length (DLC 13) of a version-1 command (still decoded)
 
 # decode status codes (0 = a good frame); the drivers count each kind
@@ -113,12 +121,13 @@ BAD_CODES = (BAD_SYNC, BAD_VERSION, BAD_TYPE, BAD_CRC, BAD_VALUE, BAD_LENGTH)
 # command record layout (float64[COMMAND_REC_LEN]) produced by decode_command_into
 CMD_SEQ = 0
 CMD_CORR = 1                    # 1..4
-CMD_FLAGS = 5
+CMD_FLAGS = 5                   # the flag bits (the field's low byte; the lead is CMD_LEAD)
 CMD_WD_US = 6
-CMD_VERSION = 7                 # the frame's version (1: no look-ahead, 2)
+CMD_VERSION = 7                 # the frame's version (1: no look-ahead, 2, 3)
 CMD_AHEAD = 8                   # 8..23: look-ahead volts, row-major [row j][axis], NaN = no prediction
 CMD_ROT = CMD_AHEAD + N_AHEAD   # 24: cos(2 pi f_rot / fs), NaN = unknown (and in version 1)
-COMMAND_REC_LEN = CMD_ROT + 1   # 25
+CMD_LEAD = CMD_ROT + 1          # 25: row j is for the period starting at seq + lead + j (v1, v2: 1)
+COMMAND_REC_LEN = CMD_LEAD + 1  # 26
 
 
 # --- CRC-16/CCITT-FALSE --------------------------------------------------------------------
@@ -298,9 +307,9 @@ def _ahead_raws(ahead):
 def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: float,
                         flags: int = 0, wd_us: int = 0, offset: int = 0, *,
                         sync: bool = True, ahead=None, version: int = COMMAND_VERSION,
-                        ahead_raw=None, rot: float = math.nan) -> int:
+                        ahead_raw=None, rot: float = math.nan, lead: int = 1) -> int:
     """Pack a command frame (echoed ``seq``, four correction volts, flags, watchdog µs, and in
-    version 2 the look-ahead block).
+    versions 3 and 2 the look-ahead block and ``rot``).
 
     ``ahead``: the predictions, ``float64[AHEAD, N_AXES]`` volts (or a flat sequence of 16,
     row-major), NaN = no prediction; None = no prediction at all.  Each value goes through
@@ -308,16 +317,34 @@ def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: floa
     16 wire values already converted (``int16[16]`` from :func:`ahead_to_raw_into`; the drivers'
     hot path), copied as they are.  ``rot``: cos(2 pi f_rot / fs), NaN = unknown, written as
     float32 as it is (the caller sanitises: a finite value outside [-1, 1] makes a frame the
-    board rejects).  The caller passes
-    corrections already checked (the drivers clamp and zero non-finite values; see
-    :meth:`drivers.base.Driver.write`).  ``version=1`` writes the old 30-byte frame without
-    look-ahead (for tests and old boards; ``ahead`` must then be None; ``rot`` is not sent).
-    Returns bytes written (66, or 64 without sync; version 1: 30 / 28).  RT-safe (no buffer allocation; a small
+    board rejects).  ``lead`` (version 3): row j of ``ahead`` is the prediction for the period
+    that starts at sample ``seq + lead + j``; an int 1 .. :data:`MAX_LEAD`, sent as ``lead - 1``
+    in the high byte of the flags field, so ``flags`` must fit in its low byte (0 .. 255).
+    The caller passes corrections already checked (the drivers clamp and zero non-finite
+    values; see :meth:`drivers.base.Driver.write`).
+
+    ``version=2`` writes the same 66-byte layout with version byte 2 (lead must be 1; ``flags``
+    goes out as the whole u16, so a test can send a version-2 frame with a non-zero high byte,
+    which boards reject); ``version=1`` the old 30-byte frame without look-ahead (``ahead`` must
+    be None, lead 1; ``rot`` is not sent).  For tests and old boards.  Returns bytes written
+    (66, or 64 without sync; version 1: 30 / 28).  RT-safe (no buffer allocation; a small
     transient tuple of the 16 raw values).
     """
     seq &= 0xFFFFFFFF
-    flags &= 0xFFFF
     wd_us &= 0xFFFF
+    if version == COMMAND_VERSION:
+        if not 1 <= lead <= MAX_LEAD or lead != int(lead):
+            raise ValueError(f"encode_command_into(lead={lead!r}): expected an integer "
+                             f"1 .. {MAX_LEAD}")
+        if not 0 <= flags <= CMD_FLAGS_MASK:
+            raise ValueError(f"encode_command_into(flags={flags!r}): expected 0 .. 255 (in "
+                             "version 3 the field's high byte carries lead - 1)")
+        flags = flags | ((int(lead) - 1) << 8)
+    elif lead != 1:
+        raise ValueError(f"encode_command_into(version={version!r}, lead={lead!r}): only "
+                         "version 3 carries a lead (versions 1 and 2: lead 1)")
+    else:
+        flags &= 0xFFFF
     if version == COMMAND_VERSION_V1:
         if ahead is not None:
             raise ValueError("encode_command_into(version=1): a version-1 frame has no look-ahead "
@@ -333,8 +360,8 @@ def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: floa
         crc = crc16_fast(buf, offset, offset + COMMAND_V1_FRAME_LEN - 4)
         _CRC_STRUCT.pack_into(buf, offset + COMMAND_V1_FRAME_LEN - 4, crc)
         return COMMAND_V1_FRAME_LEN - 2
-    if version != COMMAND_VERSION:
-        raise ValueError(f"encode_command_into(version={version!r}): expected 1 or 2")
+    if version != COMMAND_VERSION and version != COMMAND_VERSION_V2:
+        raise ValueError(f"encode_command_into(version={version!r}): expected 1, 2 or 3")
     a0 = offset + (_AHEAD_OFF if sync else _AHEAD_OFF - 2)
     if ahead_raw is not None:
         if len(ahead_raw) != N_AHEAD or getattr(ahead_raw, "dtype", None) != _I16:
@@ -345,12 +372,12 @@ def encode_command_into(buf, seq: int, c0: float, c1: float, c2: float, c3: floa
         _AHEAD_STRUCT.pack_into(buf, a0, *_ahead_raws(ahead))
     _F32_STRUCT.pack_into(buf, a0 + 2 * N_AHEAD, _f32(rot))
     if sync:
-        _CMD_HEAD.pack_into(buf, offset, SYNC_U16, COMMAND_VERSION, TYPE_COMMAND, seq,
+        _CMD_HEAD.pack_into(buf, offset, SYNC_U16, version, TYPE_COMMAND, seq,
                             c0, c1, c2, c3, flags, wd_us)
         crc = crc16_fast(buf, offset + 2, offset + COMMAND_FRAME_LEN - 2)
         _CRC_STRUCT.pack_into(buf, offset + COMMAND_FRAME_LEN - 2, crc)
         return COMMAND_FRAME_LEN
-    _CMD_HEAD_NOSYNC.pack_into(buf, offset, COMMAND_VERSION, TYPE_COMMAND, seq,
+    _CMD_HEAD_NOSYNC.pack_into(buf, offset, version, TYPE_COMMAND, seq,
                                c0, c1, c2, c3, flags, wd_us)
     crc = crc16_fast(buf, offset, offset + COMMAND_FRAME_LEN - 4)
     _CRC_STRUCT.pack_into(buf, offset + COMMAND_FRAME_LEN - 4, crc)
@@ -401,11 +428,19 @@ _NAN = math.nan
 
 def _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out,
                    rot: float = _NAN) -> int:
-    """Range-check and store one command; ``raws`` = the 16 look-ahead int16 values or None
-    (version 1); ``rot`` NaN or in [-1, 1].  Nothing is written unless the whole frame is good."""
+    """Range-check and store one command; ``flags`` = the whole u16 field (version 3: lead - 1
+    in its high byte, at most MAX_LEAD - 1; versions 1 and 2: the high byte is reserved and must
+    be 0); ``raws`` = the 16 look-ahead int16 values or None (version 1); ``rot`` NaN or in
+    [-1, 1].  Nothing is written unless the whole frame is good."""
     if not (-_C <= c0 <= _C and -_C <= c1 <= _C and -_C <= c2 <= _C and -_C <= c3 <= _C):
         return BAD_VALUE
     if rot == rot and not (-ROT_LIMIT <= rot <= ROT_LIMIT):
+        return BAD_VALUE
+    hi = flags >> 8
+    if version == COMMAND_VERSION:
+        if hi >= MAX_LEAD:
+            return BAD_VALUE
+    elif hi:
         return BAD_VALUE
     if raws is not None:
         for r in raws:
@@ -416,7 +451,7 @@ def _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out,
     out[CMD_CORR + 1] = c1
     out[CMD_CORR + 2] = c2
     out[CMD_CORR + 3] = c3
-    out[CMD_FLAGS] = flags
+    out[CMD_FLAGS] = flags & CMD_FLAGS_MASK
     out[CMD_WD_US] = wd_us
     out[CMD_VERSION] = version
     if raws is None:
@@ -428,15 +463,16 @@ def _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out,
             out[i] = _NAN if r == AHEAD_NONE else r * AHEAD_LSB_V
             i += 1
     out[CMD_ROT] = rot
+    out[CMD_LEAD] = hi + 1
     return OK
 
 
 def _decode_command_at(buf, p: int, out) -> int:
-    """Version-2 serial command frame at ``p`` (CRC checked)."""
-    (_, _, _, seq, c0, c1, c2, c3, flags, wd_us) = _CMD_HEAD.unpack_from(buf, p)
+    """Version-3 or version-2 serial command frame at ``p`` (CRC checked)."""
+    (_, version, _, seq, c0, c1, c2, c3, flags, wd_us) = _CMD_HEAD.unpack_from(buf, p)
     raws = _AHEAD_STRUCT.unpack_from(buf, p + _AHEAD_OFF)
     rot = _F32_STRUCT.unpack_from(buf, p + _ROT_OFF)[0]
-    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, COMMAND_VERSION, raws, out, rot)
+    return _store_command(seq, c0, c1, c2, c3, flags, wd_us, version, raws, out, rot)
 
 
 def _decode_command_v1_at(buf, p: int, out) -> int:
@@ -458,16 +494,17 @@ def decode_sample_frame(buf, out, offset: int = 0) -> int:
 
 def decode_command_frame(buf, out, offset: int = 0) -> int:
     """Check and decode one complete serial command frame at ``buf[offset:]`` into ``out``
-    (float64[COMMAND_REC_LEN]): version 2 (66 bytes, with look-ahead and rot) or version 1 (30
-    bytes, look-ahead and rot stored as NaN = no prediction / unknown).  The version byte fixes the length; fewer bytes
-    than that is BAD_LENGTH.  ``out`` is written only on :data:`OK`.  RT-safe."""
+    (float64[COMMAND_REC_LEN]): version 3 or 2 (66 bytes, with look-ahead and rot; version 2
+    stores lead 1) or version 1 (30 bytes, look-ahead and rot stored as NaN = no prediction /
+    unknown, lead 1).  The version byte fixes the length; fewer bytes than that is BAD_LENGTH.
+    ``out`` is written only on :data:`OK`.  RT-safe."""
     avail = len(buf) - offset
     if avail < COMMAND_V1_FRAME_LEN:
         return BAD_LENGTH
     if buf[offset] != 0xA5 or buf[offset + 1] != 0x5A:
         return BAD_SYNC
     v = buf[offset + 2]
-    if v == COMMAND_VERSION:
+    if v == COMMAND_VERSION or v == COMMAND_VERSION_V2:
         n, decoder = COMMAND_FRAME_LEN, _decode_command_at
     elif v == COMMAND_VERSION_V1:
         n, decoder = COMMAND_V1_FRAME_LEN, _decode_command_v1_at
@@ -507,14 +544,15 @@ def decode_sample_can(data, out) -> int:
 
 
 def decode_command_can(data, out) -> int:
-    """Check and decode the data field of a CAN FD command frame: version 2 in 64 bytes, or
-    version 1 in 32 bytes (look-ahead and rot stored as NaN); any other length, or a version whose
-    length does not match, is BAD_LENGTH.  RT-safe."""
+    """Check and decode the data field of a CAN FD command frame: version 3 or 2 in 64 bytes,
+    or version 1 in 32 bytes (look-ahead and rot stored as NaN); any other length, or a version
+    whose length does not match, is BAD_LENGTH.  RT-safe."""
     n = len(data)
     if n != CAN_COMMAND_DLEN and n != CAN_COMMAND_V1_DLEN:
         return BAD_LENGTH
     v = data[0]
-    if v == COMMAND_VERSION:
+    full = v == COMMAND_VERSION or v == COMMAND_VERSION_V2
+    if full:
         if n != CAN_COMMAND_DLEN:
             return BAD_LENGTH
         m = COMMAND_FRAME_LEN - 4
@@ -528,7 +566,7 @@ def decode_command_can(data, out) -> int:
         return BAD_TYPE
     if crc16_fast(data, 0, m) != _CRC_STRUCT.unpack_from(data, m)[0]:
         return BAD_CRC
-    if v == COMMAND_VERSION:
+    if full:
         (_, _, seq, c0, c1, c2, c3, flags, wd_us) = _CMD_HEAD_NOSYNC.unpack_from(data, 0)
         raws = _AHEAD_STRUCT.unpack_from(data, _AHEAD_OFF - 2)
         rot = _F32_STRUCT.unpack_from(data, _ROT_OFF - 2)[0]
@@ -542,7 +580,7 @@ class StreamParser:
     """Finds, checks and decodes fixed-size frames in a byte stream, resynchronising on the sync word.
 
     ``kind`` is ``"sample"`` (the PC side) or ``"command"`` (the board/bench side; command frames
-    of version 2 and version 1 are both decoded, the version byte fixing the length, and
+    of versions 3, 2 and 1 are all decoded, the version byte fixing the length, and
     :attr:`frame_len` is the longer one).  Bytes go
     into a preallocated buffer: either :meth:`writable` + :meth:`commit` (zero-copy, e.g.
     ``os.readv(fd, [parser.writable()])``) or :meth:`feed` (copies).  :meth:`next_into`
@@ -564,6 +602,7 @@ class StreamParser:
         elif kind == "command":
             self._type = TYPE_COMMAND
             self._versions = {COMMAND_VERSION: (COMMAND_FRAME_LEN, _decode_command_at),
+                              COMMAND_VERSION_V2: (COMMAND_FRAME_LEN, _decode_command_at),
                               COMMAND_VERSION_V1: (COMMAND_V1_FRAME_LEN, _decode_command_v1_at)}
         else:
             raise ValueError(f"StreamParser kind {kind!r}: expected 'sample' or 'command'")
@@ -703,48 +742,70 @@ class StreamParser:
 # --- the board-side watchdog (shared by drivers.sim and the HIL bench) -----------------------
 _AHEAD = S.AHEAD
 _NAX = S.N_AXES
+_M32 = 0xFFFFFFFF
+_QMASK = QLEN - 1
+_FRESH, _BRIDGED, _UNBRIDGED = 1, 2, 3          # how an armed period was served (0: not counted)
 
 
 class BoardWatchdog:
-    """The board's end of the arm/watchdog contract, the look-ahead rule and the continuation
-    past it (docs/protocol.md, "The board watchdog" and "Look-ahead").
+    """The board's end of the arm/watchdog contract, its prediction queue and the continuation
+    where the queue is empty (docs/protocol.md, "The board watchdog" and "Look-ahead").
 
     Outputs are zero unless armed (or fading out after a trip, below).  A valid command with
     ``CMD_ARM`` arms (or re-arms, clearing TRIPPED) with the timeout it carries (``wd_us``,
-    0 = 5 ms default); ``CMD_DISARM`` disarms and zeroes the outputs at once.  While armed,
-    every valid command feeds the watchdog; when none arrives for longer than the timeout,
-    :meth:`check` trips it: ARMED cleared and TRIPPED set at once, until an explicit re-arm.
-    Times are in seconds on the board's clock.
+    0 = :data:`WATCHDOG_DEFAULT_S`, 50 ms); ``CMD_DISARM`` disarms and zeroes the outputs at
+    once.  ARM and DISARM both empty the prediction queue.  While armed, every valid command
+    feeds the watchdog; when none arrives for longer than the timeout, :meth:`check` trips it:
+    ARMED cleared and TRIPPED set at once, until an explicit re-arm.  Times are in seconds on
+    the board's clock.
 
-    Look-ahead: the newest valid command answers sample ``s`` and carries ``corr``,
-    ``ahead[j]`` (the predicted correction for the period starting at sample ``s + 1 + j``) and
-    ``rot`` = cos(2 pi f_rot / fs) (NaN = unknown).  :meth:`output_for` ``(n)`` is the
-    correction to apply over the period that starts at sample ``n`` (the newest sample sent),
-    with ``d = n - s``: ``corr`` when ``d == 0`` (or ``s`` is ahead of ``n`` or unknown);
-    ``ahead[d - 1]`` when ``1 <= d <= AHEAD``, per axis falling back to the newest available
-    earlier value (an earlier row, else ``corr``) where a row is "no prediction" (NaN); past
-    the horizon (``d > AHEAD``) the 1x sinusoid is continued per axis with
-    ``v(d) = 2 rot v(d-1) - v(d-2)`` from ``v(3)``, ``v(4)`` (the values for d = 3, 4 by the
-    rule above), each value clamped to +-10 V; with ``rot`` NaN the last value ``v(4)`` is
-    held (the version-1 behaviour).
+    Prediction queue: :data:`QLEN` (256) entries keyed by the absolute sample index (mod 2**32;
+    each entry stores its index, so a slot left from 256 periods ago is recognised as stale),
+    four axes each, NaN = no value.  A valid armed command answering sample ``s`` with lead
+    ``L`` files its row ``j`` under index ``s + L + j`` (j = 0..3); a NaN element leaves that
+    entry as it is, a value overwrites what an earlier command filed there (the newest command
+    received wins).  Only indices from the period evaluated last to QLEN periods after it are
+    filed (a stale command's rows for past periods must not evict predictions still to come).
 
-    Trip fade: on a trip the outputs do not drop to zero at once; they follow the same
-    continuation multiplied by a linear ramp over ``fade_n = round(fade_s * fs)`` periods
-    (period k = 1, 2, ... of the fade gets ``(fade_n - k) / fade_n``, so period ``fade_n`` and
-    everything after it is exactly zero).  ``fade_s = 0``: zero at once (the old behaviour).
-    A command without ARM does not bring the outputs back; an ARM ends the fade (outputs =
-    its corr); a DISARM zeroes at once.  The continuation and the ramp advance in periods of
-    the board's sample clock: call :meth:`output_for` once per period (``n`` + 1 each call;
-    a jump of ``n`` is stepped through, at most :data:`EXTRAP_MAX_STEPS` steps per call).
+    :meth:`output_for` ``(n)``: the correction over the period that starts at sample ``n``,
+    per axis:
 
-    Counters: ``lookahead_used`` (armed periods where at least one axis took a predicted
-    value, within the horizon), ``lookahead_exhausted`` (armed periods past the horizon),
-    ``extrapolated`` (those of them continued with a known ``rot``), ``late_periods`` (every
-    armed period with ``n != s``), ``trips``, ``trip_fades`` (trips that started a fade).
+    (a) the newest command answers ``n`` (or its ``seq`` is ahead of ``n`` or unknown): its
+        ``corr`` (the period is *fresh*);
+    (b) else the queue holds a value for ``n``: that value (*bridged*: a prediction);
+    (c) else the continuation of the 1x sinusoid from the last two values this axis applied
+        (before any fade ramp): ``v(n) = 2 rot v(n-1) - v(n-2)``, clamped to +-10 V, with the
+        newest command's ``rot``; ``rot`` NaN: hold ``v(n-1)`` (*unbridged*).
+
+    An armed period is fresh, bridged (every axis from the queue) or unbridged (any axis on the
+    continuation); :meth:`flags` reports ``FLAG_BRIDGED`` / ``FLAG_UNBRIDGED`` for the period
+    last evaluated, and every period of a trip fade is unbridged.  Zero outputs by rule
+    (disarmed, or tripped once the fade is over) set neither bit.
+
+    Trip fade: on a trip the outputs do not drop to zero at once; they follow the rule above
+    (with no new commands: the queue, then the continuation) multiplied by a linear ramp over
+    ``fade_n = round(fade_s * fs)`` periods (period k = 1, 2, ... of the fade gets
+    ``(fade_n - k) / fade_n``, so period ``fade_n`` and everything after it is exactly zero).
+    ``fade_s = 0``: zero at once.  A command without ARM does not bring the outputs back; an
+    ARM ends the fade (outputs = its corr); a DISARM zeroes at once.
+
+    Call :meth:`output_for` once per period of the board's sample clock (``n`` + 1 each call).
+    A call for the same ``n`` again re-evaluates that period (a real board does on a command
+    that arrives inside it) without advancing the continuation, the fade or the counters; a
+    jump of ``n`` steps through the periods in between (each a full period: counters, fade),
+    at most :data:`EXTRAP_MAX_STEPS`; a longer jump, or ``n`` going backwards, restarts there
+    (the last two applied values taken as the two before ``n``).
+
+    Counters (armed periods): ``periods_fresh``, ``periods_bridged``, ``periods_unbridged``,
+    ``extrapolated`` (unbridged periods continued with a known ``rot``), ``late_periods``
+    (= bridged + unbridged), ``trips``, ``trip_fades`` (trips that started a fade).  Kept as
+    aliases for older callers: ``lookahead_used`` (= ``periods_bridged``) and
+    ``lookahead_exhausted`` (= ``periods_unbridged``).
 
     ``out`` (a list of 4) is the correction being applied: set to ``corr`` by a command, to the
     chosen value by :meth:`output_for`, to zero by a disarm (and by a trip with ``fade_s = 0``).
-    Not RT-safe to construct; every method RT-safe (no allocation).
+    Not RT-safe to construct; every method RT-safe (no allocation beyond CPython's transient
+    floats).
     """
 
     EXTRAP_MAX_STEPS = 1 << 16     # a longer jump of n in one call restarts the continuation
@@ -770,41 +831,58 @@ class BoardWatchdog:
         self.trip_time = math.nan
         self.out = [0.0, 0.0, 0.0, 0.0]       # the correction volts actually applied
         self.corr = [0.0, 0.0, 0.0, 0.0]      # the newest valid command's corr
-        self.ahead = [math.nan] * N_AHEAD     # ... and its look-ahead (row-major), NaN = none
         self.rot = math.nan                   # ... and its rot, NaN = unknown
         self.cmd_seq = -1                     # ... and the sample it answers (-1: unknown)
-        self._x0 = [0.0, 0.0, 0.0, 0.0]       # continuation: v(d-1) ...
-        self._x1 = [0.0, 0.0, 0.0, 0.0]       # ... and v(d), per axis
-        self._xd = 0                          # d of _x1 (0: not started for this command)
+        self.lead = 1                         # ... and its lead (0: invalid, rows dropped)
+        self._qkey = [-1] * QLEN              # the queue: index held by each slot (-1: none)
+        self._qval = [math.nan] * (QLEN * _NAX)   # ... and its values [slot * 4 + axis]
+        self._n = -1                          # the period output_for evaluated last (-1: none)
+        self._v = [0.0, 0.0, 0.0, 0.0]        # v(_n): applied over it, before the fade ramp
+        self._v1 = [0.0, 0.0, 0.0, 0.0]       # v(_n - 1)
+        self._v2 = [0.0, 0.0, 0.0, 0.0]       # v(_n - 2)
+        self._cls = 0                         # how period _n was counted (_FRESH, ...; 0: not)
+        self._ext = False                     # ... and whether it counted in extrapolated
+        self._pflags = 0                      # FLAG_BRIDGED / FLAG_UNBRIDGED of period _n
         self._fade_k = 0                      # periods of the fade done
         self.fading = False
-        self.lookahead_used = 0
-        self.lookahead_exhausted = 0
+        self.periods_fresh = 0
+        self.periods_bridged = 0
+        self.periods_unbridged = 0
         self.extrapolated = 0
-        self.late_periods = 0
 
-    def command(self, c0: float, c1: float, c2: float, c3: float, flags: int, wd_us: int,
-                now: float, seq: int = -1, ahead=None, rot=math.nan) -> None:
-        """Apply one valid command frame received at ``now`` (board seconds).
+    # the counters older callers read
+    @property
+    def late_periods(self) -> int:
+        return self.periods_bridged + self.periods_unbridged
 
-        ``seq``: the sample it answers (-1 = unknown: its corr applies whatever the period);
-        ``ahead``: its 16 look-ahead volts (a flat row-major sequence, e.g. the decoded record's
-        ``rec[CMD_AHEAD:]``, or float64[AHEAD, N_AXES]), NaN = no prediction, None = none at
-        all (a version-1 command); ``rot``: cos(2 pi f_rot / fs), NaN = unknown (a value that
-        is not finite or outside [-1, 1] is taken as unknown).  RT-safe."""
+    @property
+    def lookahead_used(self) -> int:
+        return self.periods_bridged
+
+    @property
+    def lookahead_exhausted(self) -> int:
+        return self.periods_unbridged
+
+    def _take(self, c0: float, c1: float, c2: float, c3: float, flags: int, wd_us: int,
+              now: float, seq: int, rot, lead) -> bool:
+        """The command's effect except its rows; True when they are to be filed."""
         if flags & CMD_DISARM:
             self.armed = False
             self.tripped = False
             self.fading = False
             self._zero()
-            return
+            self._clear_queue()
+            self._pflags = 0
+            return False
         if flags & CMD_ARM:
             self.armed = True
             self.tripped = False
             self.fading = False
             self.timeout_s = wd_us * 1e-6 if wd_us else self.default_timeout_s
+            self._clear_queue()
+            self._pflags = 0
         if not self.armed:
-            return
+            return False
         self.last_feed = now
         o = self.out
         c = self.corr
@@ -812,110 +890,190 @@ class BoardWatchdog:
         c[1] = o[1] = c1
         c[2] = o[2] = c2
         c[3] = o[3] = c3
-        self.cmd_seq = int(seq) & 0xFFFFFFFF if seq >= 0 else -1
+        self.cmd_seq = int(seq) & _M32 if seq >= 0 else -1
         r = float(rot)
         self.rot = r if -ROT_LIMIT <= r <= ROT_LIMIT else math.nan
-        self._xd = 0
-        a = self.ahead
-        if ahead is None:
-            for i in range(N_AHEAD):
-                a[i] = math.nan
-        elif getattr(ahead, "ndim", 1) == 2:
+        ld = lead
+        self.lead = int(ld) if 1 <= ld <= MAX_LEAD and ld == int(ld) else 0
+        return self.cmd_seq >= 0 and self.lead > 0
+
+    def command(self, c0: float, c1: float, c2: float, c3: float, flags: int, wd_us: int,
+                now: float, seq: int = -1, ahead=None, rot=math.nan, lead=1) -> None:
+        """Apply one valid command frame received at ``now`` (board seconds).
+
+        ``seq``: the sample it answers (-1 = unknown: its corr applies whatever the period, and
+        its rows cannot be filed); ``ahead``: its 16 look-ahead volts (a flat row-major sequence,
+        or float64[AHEAD, N_AXES]), NaN = no prediction, None = none at all (a version-1
+        command); ``rot``: cos(2 pi f_rot / fs), NaN = unknown (a value that is not finite or
+        outside [-1, 1] is taken as unknown); ``lead``: row j predicts the period starting at
+        ``seq + lead + j`` (1 .. MAX_LEAD; anything else: the rows are dropped).  RT-safe."""
+        if not self._take(c0, c1, c2, c3, flags, wd_us, now, seq, rot, lead) or ahead is None:
+            return
+        if getattr(ahead, "ndim", 1) == 2:
             for j in range(_AHEAD):
-                for k in range(_NAX):
-                    a[j * _NAX + k] = float(ahead[j, k])
+                slot = self._slot(self.cmd_seq + self.lead + j)
+                if slot >= 0:
+                    q = self._qval
+                    b = slot * _NAX
+                    for k in range(_NAX):
+                        x = float(ahead[j, k])
+                        if x == x:
+                            q[b + k] = x
         else:
-            for i in range(N_AHEAD):
-                a[i] = float(ahead[i])
+            self._file(ahead, 0)
 
     def command_rec(self, rec, now: float) -> None:
         """:meth:`command` from a decoded command record (float64[COMMAND_REC_LEN]).  RT-safe."""
-        self.command(rec[CMD_CORR], rec[CMD_CORR + 1], rec[CMD_CORR + 2], rec[CMD_CORR + 3],
-                     int(rec[CMD_FLAGS]), int(rec[CMD_WD_US]), now, int(rec[CMD_SEQ]), None,
-                     rec[CMD_ROT])
-        if self.armed:
-            a = self.ahead
-            for i in range(N_AHEAD):
-                a[i] = rec[CMD_AHEAD + i]
+        if self._take(rec[CMD_CORR], rec[CMD_CORR + 1], rec[CMD_CORR + 2], rec[CMD_CORR + 3],
+                      int(rec[CMD_FLAGS]), int(rec[CMD_WD_US]), now, int(rec[CMD_SEQ]),
+                      rec[CMD_ROT], rec[CMD_LEAD]):
+            self._file(rec, CMD_AHEAD)
 
-    def _row_value(self, k: int, d: int) -> tuple:
-        """Axis k's value for 1 <= d <= AHEAD: row d-1, else the newest earlier row, else corr;
-        and whether it was a prediction."""
-        a = self.ahead
-        for j in range(d - 1, -1, -1):
-            r = a[j * _NAX + k]
-            if r == r:
-                return r, True
-        return self.corr[k], False
+    def _file(self, src, off: int) -> None:
+        """File the 16 row-major look-ahead values ``src[off:off + 16]`` of the command just
+        taken into the queue."""
+        q = self._qval
+        for j in range(_AHEAD):
+            slot = self._slot(self.cmd_seq + self.lead + j)
+            if slot < 0:
+                continue
+            b = slot * _NAX
+            i = off + j * _NAX
+            for k in range(_NAX):
+                x = float(src[i + k])
+                if x == x:
+                    q[b + k] = x
+
+    def _slot(self, index: int) -> int:
+        """The queue slot for sample ``index`` (claimed for it, emptied if it held another
+        index), or -1 when the index is before the period evaluated last (``_n``; on a board the
+        running one) or more than QLEN after it.  (``_n + QLEN`` shares ``_n``'s slot: the
+        models evaluate a period before its command can arrive, so ``_n`` is over by then, and
+        a board's command answers a sample at most ``_n``, so its rows end at ``_n + 255``.)"""
+        key = index & _M32
+        if self._n >= 0 and ((key - self._n) & _M32) > QLEN:
+            return -1
+        slot = key & _QMASK
+        if self._qkey[slot] != key:
+            self._qkey[slot] = key
+            q = self._qval
+            b = slot * _NAX
+            q[b] = q[b + 1] = q[b + 2] = q[b + 3] = math.nan
+        return slot
+
+    def _clear_queue(self) -> None:
+        k = self._qkey
+        for i in range(QLEN):
+            k[i] = -1
+
+    def queued(self, n: int, axis: int) -> float:
+        """The queue's value for the period starting at sample ``n`` on ``axis`` (NaN: none).
+        For tests and diagnostics.  RT-safe."""
+        key = int(n) & _M32
+        slot = key & _QMASK
+        if self._qkey[slot] != key:
+            return math.nan
+        return self._qval[slot * _NAX + axis]
 
     def output_for(self, n: int) -> list:
         """The correction to apply over the period that starts at sample ``n`` (the newest
         sample the board sent), written into and returned as :attr:`out` (zero unless armed or
         fading).  Call once per period, after :meth:`check`.  RT-safe."""
+        n = int(n)
+        last = self._n
+        if n == last:
+            self._period(n, False)
+        else:
+            if last >= 0 and 1 < n - last <= self.EXTRAP_MAX_STEPS:
+                for m in range(last + 1, n):     # periods the caller skipped: stepped through
+                    self._period(m, True)
+            self._period(n, True)
+        return self.out
+
+    def _period(self, n: int, advance: bool) -> None:
+        """Evaluate period ``n``: a new one (``advance``: the history moves on, the fade
+        advances, the counters count it) or ``_n`` again."""
+        if advance:
+            self._v2, self._v1, self._v = self._v1, self._v, self._v2
+            self._n = n
+            self._cls = 0
+            self._ext = False
+        elif self._cls:                          # re-evaluation: undo the period's count
+            self._count(self._cls, self._ext, -1)
+            self._cls = 0
+            self._ext = False
+        v = self._v
         o = self.out
         armed = self.armed
         if not armed and not self.fading:
+            v[0] = v[1] = v[2] = v[3] = 0.0
             o[0] = o[1] = o[2] = o[3] = 0.0
-            return o
-        c = self.corr
+            self._pflags = 0
+            return
         s = self.cmd_seq
-        d = (int(n) - s) & 0xFFFFFFFF if s >= 0 else 0
-        if d == 0 or d >= 0x80000000:       # answered (or the command is ahead / unknown)
-            o[0], o[1], o[2], o[3] = c[0], c[1], c[2], c[3]
-        elif d <= _AHEAD:
-            used = False
-            for k in range(_NAX):
-                v, p = self._row_value(k, d)
-                o[k] = v
-                used = used or p
-            if armed:
-                self.late_periods += 1
-                if used:
-                    self.lookahead_used += 1
-        else:                                # past the horizon: continue the 1x sinusoid
-            x0, x1 = self._x0, self._x1
-            if self._xd == 0 or d < self._xd or d - self._xd > self.EXTRAP_MAX_STEPS:
-                for k in range(_NAX):
-                    x0[k] = self._row_value(k, _AHEAD - 1)[0]
-                    x1[k] = self._row_value(k, _AHEAD)[0]
-                self._xd = _AHEAD
-                if d - self._xd > self.EXTRAP_MAX_STEPS:
-                    self._xd = d             # a jump no board makes: restart the phase here
+        key = n & _M32
+        d = (key - s) & _M32 if s >= 0 else 0
+        ext = False
+        if d == 0 or d >= 0x80000000:            # answered (or the command is ahead / unknown)
+            c = self.corr
+            v[0], v[1], v[2], v[3] = c[0], c[1], c[2], c[3]
+            cls = _FRESH
+        else:
+            slot = key & _QMASK
+            hit = self._qkey[slot] == key
+            b = slot * _NAX
+            q = self._qval
+            v1, v2 = self._v1, self._v2
             rot = self.rot
-            if rot == rot:
-                c2 = 2.0 * rot
-                lim = COMMAND_VOLT_LIMIT
-                while self._xd < d:
-                    for k in range(_NAX):
-                        v = c2 * x1[k] - x0[k]
-                        if v > lim:
-                            v = lim
-                        elif v < -lim:
-                            v = -lim
-                        x0[k] = x1[k]
-                        x1[k] = v
-                    self._xd += 1
-            else:
-                self._xd = d                 # rot unknown: hold v(4)
-            o[0], o[1], o[2], o[3] = x1[0], x1[1], x1[2], x1[3]
-            if armed:
-                self.late_periods += 1
-                self.lookahead_exhausted += 1
-                if rot == rot:
-                    self.extrapolated += 1
-        if not armed:                        # fading after a trip
+            cont = False
+            for k in range(_NAX):
+                x = q[b + k] if hit else math.nan
+                if x != x:                       # nothing queued: the continuation
+                    cont = True
+                    if rot == rot:
+                        x = 2.0 * rot * v1[k] - v2[k]
+                        if x > COMMAND_VOLT_LIMIT:
+                            x = COMMAND_VOLT_LIMIT
+                        elif x < -COMMAND_VOLT_LIMIT:
+                            x = -COMMAND_VOLT_LIMIT
+                        ext = True
+                    else:
+                        x = v1[k]
+                v[k] = x
+            cls = _UNBRIDGED if cont else _BRIDGED
+        o[0], o[1], o[2], o[3] = v[0], v[1], v[2], v[3]
+        if armed:
+            self._pflags = (0 if cls == _FRESH else
+                            S.FLAG_BRIDGED if cls == _BRIDGED else S.FLAG_UNBRIDGED)
+            ext = ext and cls == _UNBRIDGED
+            self._count(cls, ext, 1)
+            self._cls = cls
+            self._ext = ext
+            return
+        # fading after a trip (no counters: the board is not armed)
+        self._pflags = S.FLAG_UNBRIDGED
+        if advance:
             self._fade_k += 1
-            m = self.fade_n - self._fade_k
-            if m <= 0:
-                self.fading = False
-                o[0] = o[1] = o[2] = o[3] = 0.0
-            else:
-                g = m / self.fade_n
-                o[0] *= g
-                o[1] *= g
-                o[2] *= g
-                o[3] *= g
-        return o
+        m = self.fade_n - self._fade_k
+        if m <= 0:
+            self.fading = False
+            o[0] = o[1] = o[2] = o[3] = 0.0
+        else:
+            g = m / self.fade_n
+            o[0] *= g
+            o[1] *= g
+            o[2] *= g
+            o[3] *= g
+
+    def _count(self, cls: int, ext: bool, k: int) -> None:
+        if cls == _FRESH:
+            self.periods_fresh += k
+        elif cls == _BRIDGED:
+            self.periods_bridged += k
+        else:
+            self.periods_unbridged += k
+            if ext:
+                self.extrapolated += k
 
     def check(self, now: float) -> bool:
         """Trip if armed and starved past the timeout; True when it tripped on this call.  The
@@ -936,8 +1094,11 @@ class BoardWatchdog:
         return False
 
     def flags(self) -> int:
-        """The ARMED/TRIPPED bits for the sample flags.  RT-safe."""
-        return (S.FLAG_WATCHDOG_ARMED if self.armed else 0) | (S.FLAG_WATCHDOG_TRIPPED if self.tripped else 0)
+        """The sample flags the board sets: ARMED/TRIPPED now, and BRIDGED/UNBRIDGED for the
+        period :meth:`output_for` evaluated last (the period that ends at the next sample).
+        RT-safe."""
+        return ((S.FLAG_WATCHDOG_ARMED if self.armed else 0)
+                | (S.FLAG_WATCHDOG_TRIPPED if self.tripped else 0) | self._pflags)
 
     def _zero(self) -> None:
         o = self.out

@@ -18,7 +18,7 @@ import numpy as np
 AXES: tuple[str, ...] = ("1x", "1y", "2x", "2y")
 N_AXES = 4
 
-# --- look-ahead (command frame version 2, docs/protocol.md) ----------------------------------
+# --- look-ahead (command frame version 3, docs/protocol.md) ----------------------------------
 AHEAD = 4          # rows of predicted corrections a command carries besides the answer itself
 
 # --- sample layout (float64[SAMPLE_LEN]) ---------------------------------------------------
@@ -34,10 +34,11 @@ FLAGS = 13         # bit field, see FLAG_*
 SAMPLE_LEN = 16    # 14, 15 reserved (zero)
 
 FLAG_WATCHDOG_ARMED = 1     # board: correction outputs are live (watchdog armed)
-FLAG_WATCHDOG_TRIPPED = 2   # board: watchdog fired since the last re-arm; outputs are zero
-FLAG_BRIDGED = 4            # board: the period ending at this sample had no fresh command; a
-                            # prediction an earlier command carried for it was applied
-FLAG_UNBRIDGED = 8          # board: that period had neither (continuation, or the trip fade)
+FLAG_WATCHDOG_TRIPPED = 2   # board: watchdog fired since the last re-arm; outputs fade to zero
+FLAG_BRIDGED = 4            # board: the period that ended at this sample had no fresh command;
+                            # the board applied a prediction it held for it (every axis)
+FLAG_UNBRIDGED = 8          # board: that period had no fresh command and no prediction (on some
+                            # axis): the board continued the 1x sinusoid, or faded out after a trip
 FLAG_PID_OFF_1X = 16        # bits 4..7: that axis's analog PID is switched off (front panel)
 
 TACH_HIGH_V = 5.0
@@ -75,6 +76,8 @@ def new_command() -> np.ndarray:
 def new_ahead() -> np.ndarray:
     """A look-ahead buffer ``float64[AHEAD, N_AXES]``, all NaN = "no prediction" (allocates:
     set-up only).  Row ``j`` (0-based) is the predicted correction (V) for the period that
-    starts at sample ``seq + 1 + j``, where ``seq`` is the sample the command answers; NaN in
-    an element means no prediction for that axis and row (the board holds the last value)."""
+    starts at sample ``seq + lead + j``, where ``seq`` is the sample the command answers and
+    ``lead`` (1 .. 252, ``Driver.write(..., lead=)``) the first period the rows are for; NaN in
+    an element means no prediction for that axis and row (the board keeps what it queued for
+    that period before, else continues the correction)."""
     return np.full((AHEAD, N_AXES), np.nan, dtype=np.float64)

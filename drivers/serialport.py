@@ -210,12 +210,12 @@ class SerialDriver(Driver):
                 return False
 
     def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray,
-              rot: float) -> bool:
+              rot: float, lead: int) -> bool:
         if self._hangup or self._ser is None:
             return False
         P.ahead_to_raw_into(ahead, self._ahead_raw)
         P.encode_command_into(self._tx, seq, cmd[0], cmd[1], cmd[2], cmd[3], flags, wd_us,
-                              ahead_raw=self._ahead_raw, rot=rot)
+                              ahead_raw=self._ahead_raw, rot=rot, lead=lead)
         try:
             if self._fd >= 0:
                 n = os.write(self._fd, self._txv)

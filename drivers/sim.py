@@ -164,7 +164,7 @@ class SimDriver(Driver):
         return self._pop(stage)
 
     def _send(self, seq: int, cmd: np.ndarray, flags: int, wd_us: int, ahead: np.ndarray,
-              rot: float) -> bool:
+              rot: float, lead: int) -> bool:
         b = self._board
         if self.realtime:
             now = time.monotonic()
@@ -173,7 +173,7 @@ class SimDriver(Driver):
         else:
             t = b.t
         self._wd.command(float(cmd[0]), float(cmd[1]), float(cmd[2]), float(cmd[3]),
-                         flags, wd_us, t, seq, ahead, rot)
+                         flags, wd_us, t, seq, ahead, rot, lead)
         if (not self.realtime and not (flags & (P.CMD_ARM | P.CMD_DISARM))
                 and not b.fifo.count):
             b.tick(b.t)                   # lockstep: the answer advances the plant one period

@@ -29,7 +29,8 @@ from drivers import protocol as P
 from drivers import sample as S
 
 _M32 = 0xFFFFFFFF
-_WD_BITS = S.FLAG_WATCHDOG_ARMED | S.FLAG_WATCHDOG_TRIPPED
+_WD_BITS = (S.FLAG_WATCHDOG_ARMED | S.FLAG_WATCHDOG_TRIPPED    # the bits BoardWatchdog.flags()
+            | S.FLAG_BRIDGED | S.FLAG_UNBRIDGED)         # sets; the plant owns the rest
 LAT_BIN_S = 10e-6
 LAT_BINS = 10000            # 0 .. 100 ms in 10 µs bins (last bin: beyond)
 FIFO_S_DEFAULT = 1.0        # the sample FIFO holds this much time (at least FIFO_MIN samples)

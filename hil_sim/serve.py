@@ -379,6 +379,8 @@ class Bench:
                          "trip_delay_ms": [round(d * 1e3, 3) for d in b.trip_delays if d == d]},
             "lookahead": {"used": wd.lookahead_used, "exhausted": wd.lookahead_exhausted,
                           "extrapolated": wd.extrapolated, "late_periods": wd.late_periods},
+            "periods": {"fresh": wd.periods_fresh, "bridged": wd.periods_bridged,
+                        "unbridged": wd.periods_unbridged},
             "command_latency": b.latency_percentiles(),
             "injected": dict(b.injector.counts) if b.injector else {},
         }

@@ -260,14 +260,14 @@ def gappy_driver(**kw):
                 return False
             return super().read(sample, timeout_s, latest)
 
-        def write(self, cmd, ahead=None, rot=None):
+        def write(self, cmd, ahead=None, rot=None, lead=1):
             if self.n_log < len(self.log):
                 row = self.log[self.n_log]
                 row[0] = time.monotonic()
                 row[1] = 1.0 if self.silent else 0.0
                 row[2:6] = cmd
                 self.n_log += 1
-            super().write(cmd, ahead, rot)
+            super().write(cmd, ahead, rot, lead)
 
         def close(self):
             np.save(os.environ["GAPPY_OUT"], self.log[:self.n_log])

@@ -120,7 +120,8 @@ def test_sim_lockstep_arm_write_and_watchdog():
 def test_sim_lockstep_withheld_command_gets_the_prediction():
     """A read with no write in between (the command for that period withheld): the plant steps
     with the look-ahead row for that period, then the hold of the last row past the horizon;
-    ahead=None keeps the version-1 hold of corr."""
+    ahead=None keeps the version-1 hold of corr.  The samples carry the board's report of each
+    period: BRIDGED where every axis had a prediction, UNBRIDGED where one was missing."""
     plant = FakePlant()
     sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
     with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0, watchdog_ms=50) as drv:
@@ -133,20 +134,25 @@ def test_sim_lockstep_withheld_command_gets_the_prediction():
         drv.write(cmd, ahead)
         assert drv.read(sample, 0.0)
         np.testing.assert_array_equal(plant.u_log[-1], cmd)          # the answered period
+        assert int(sample[S.FLAGS]) & (S.FLAG_BRIDGED | S.FLAG_UNBRIDGED) == 0      # fresh
+        reported = []
         for k in range(6):                         # withheld: 6 reads, no write
             assert drv.read(sample, 0.0)
             want = ahead[min(k, S.AHEAD - 1)].copy()
             if k >= 1:
                 want[3] = 2.0
             np.testing.assert_allclose(plant.u_log[-1], want, rtol=0, atol=2.5e-4)
+            reported.append(int(sample[S.FLAGS]) & (S.FLAG_BRIDGED | S.FLAG_UNBRIDGED))
+        b, u = S.FLAG_BRIDGED, S.FLAG_UNBRIDGED
+        assert reported == [b, u, b, b, u, u]       # row 1 lacks 2y: that period is unbridged
         h = drv.health()
-        assert h["lookahead_used"] == 4 and h["lookahead_exhausted"] == 2 and h["late_periods"] == 6
+        assert h["lookahead_used"] == 3 and h["lookahead_exhausted"] == 3 and h["late_periods"] == 6
         drv.write(cmd)                             # ahead=None: the old hold
         assert drv.read(sample, 0.0)
         np.testing.assert_array_equal(plant.u_log[-1], cmd)
         assert drv.read(sample, 0.0)
         np.testing.assert_array_equal(plant.u_log[-1], cmd)
-        assert drv.health()["lookahead_used"] == 4
+        assert drv.health()["lookahead_used"] == 3
 
 
 def test_sim_realtime_late_reader_steps_on_the_predictions():
@@ -166,6 +172,7 @@ def test_sim_realtime_late_reader_steps_on_the_predictions():
         assert drv.read(sample, 0.05)               # the next one, at its instant
         seq = int(sample[S.SEQ])
         n_before = len(plant.u_log)
+        h0 = drv.health()            # the periods between arm and this write were unbridged
         drv.write(cmd, ahead)
         time.sleep(0.004)                          # ~8 periods late
         n = drv.read_block(block, 0.05)
@@ -179,7 +186,7 @@ def test_sim_realtime_late_reader_steps_on_the_predictions():
             np.testing.assert_array_equal(u, ahead[k])
         h = drv.health()
         assert h["seq_gaps"] == 0 and h["fifo_overflow"] == 0
-        assert h["lookahead_used"] == S.AHEAD
+        assert h["lookahead_used"] - h0["lookahead_used"] == S.AHEAD
     finally:
         drv.close()
 
@@ -206,6 +213,7 @@ def test_sim_real_plant_one_withheld_command_predicted_vs_held():
                 seq = int(sample[S.SEQ])
                 if seq not in withhold:
                     cmd[0], cmd[1] = u(seq)
+                    ahead[:, 2:] = 0.0             # bearing 2: 0 V predicted (as the bank does)
                     for j in range(S.AHEAD):
                         ahead[j, 0], ahead[j, 1] = u(seq + 1 + j)
                     drv.write(cmd, ahead if predict else None)
@@ -420,7 +428,7 @@ def test_serial_write_sanitises_commands():
         drv.write(np.zeros(4), ahead)
         np.testing.assert_array_equal(ahead, keep)          # the caller's array is not touched
         parser.feed(port.read(port.in_waiting))
-        assert parser.next_into(rec) == P.OK and rec[P.CMD_VERSION] == 2
+        assert parser.next_into(rec) == P.OK and rec[P.CMD_VERSION] == 3 and rec[P.CMD_LEAD] == 1
         got = rec[P.CMD_AHEAD:P.CMD_AHEAD + P.N_AHEAD].reshape(S.AHEAD, S.N_AXES)
         want = S.new_ahead()
         want[0] = (0.5, -10.0, math.nan, math.nan)
@@ -493,6 +501,63 @@ def test_write_rot_float_array_none_and_bad_values():
         assert math.isnan(sent()) and rec[P.CMD_FLAGS] == P.CMD_DISARM
     finally:
         drv.close()
+
+
+def test_write_lead_int_or_array_and_bad_values():
+    """write(cmd, ahead, rot, lead): an int or a 1-element array (read in place, like bank.lead)
+    goes out in the frame's lead byte; anything but an integer 1..252 is a ValueError naming it
+    and nothing is sent; arm/disarm send lead 1; the sim board files the rows under it."""
+    import serial
+    port = serial.serial_for_url("loop://", timeout=0, do_not_open=True)
+    drv = drivers.open_driver("serial", url="loop://", port=port)
+    rec = np.zeros(P.COMMAND_REC_LEN)
+    parser = P.StreamParser("command")
+    bank_lead = np.array([37.0])
+
+    def sent():
+        parser.feed(port.read(port.in_waiting))
+        assert parser.next_into(rec) == P.OK
+        return rec[P.CMD_LEAD]
+
+    try:
+        ahead = S.new_ahead()
+        ahead[0] = 0.5
+        drv.write(np.zeros(4), ahead)
+        assert sent() == 1
+        drv.write(np.zeros(4), ahead, None, bank_lead)
+        assert sent() == 37 and rec[P.CMD_AHEAD] == 0.5
+        bank_lead[0] = 1.0                           # the view is read at each write
+        drv.write(np.zeros(4), ahead, None, bank_lead)
+        assert sent() == 1
+        for ok in (2, 252, np.int64(100), 12.0, np.array(5.0)):
+            drv.write(np.zeros(4), ahead, lead=ok)
+            assert sent() == int(ok)
+        drv.write(np.zeros(4), None, lead=9)         # no rows: the lead goes out all the same
+        assert sent() == 9
+        for bad, word in ((0, "lead=0"), (253, "lead=253"), (-1, "lead=-1"), (2.5, "lead=2.5"),
+                          (math.nan, "lead=nan"), (np.array([300.0]), "lead=300"),
+                          (np.zeros(2), r"lead\) of shape \(2,\)"), ("far", "lead='far'"),
+                          (None, "lead=None")):
+            with pytest.raises(ValueError, match=word):
+                drv.write(np.zeros(4), ahead, lead=bad)
+        assert port.in_waiting == 0                  # nothing went out for the bad calls
+        drv.arm()
+        assert sent() == 1 and rec[P.CMD_FLAGS] == P.CMD_ARM
+        drv.disarm()
+        assert sent() == 1 and rec[P.CMD_FLAGS] == P.CMD_DISARM
+    finally:
+        drv.close()
+    plant = FakePlant()
+    sample, cmd = S.new_sample(), S.new_command()
+    with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0) as sim:
+        assert sim.read(sample, 0.0)
+        sim.arm()
+        s0 = int(sample[S.SEQ])
+        far = np.full((S.AHEAD, S.N_AXES), 0.75)
+        sim.write(cmd, far, None, np.array([3.0]))    # rows for s0+3 .. s0+6
+        assert sim._wd.cmd_seq == s0 and sim._wd.lead == 3
+        assert sim._wd.queued(s0 + 3, 1) == sim._wd.queued(s0 + 6, 1) == 0.75
+        assert math.isnan(sim._wd.queued(s0 + 2, 1)) and math.isnan(sim._wd.queued(s0 + 7, 1))
 
 
 # --- serial over a real pty (in process: the test plays the board) ----------------------------
@@ -613,6 +678,7 @@ def test_serial_hot_path_keeps_no_allocations(tmp_path):
     sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
     ahead[:2] = 0.25                                # half the rows predicted, half "none"
     rot = np.array([math.cos(2 * math.pi * 200 / 2000)])   # as the daemon's bank.rot view
+    lead = np.array([1.0])                                  # ... and bank.lead
     seq = [1]
 
     def ticks(n=40):
@@ -621,7 +687,8 @@ def test_serial_hot_path_keeps_no_allocations(tmp_path):
         for i in range(n):
             assert drv.read(sample, 0.1)
             if i % 2:                               # with and without the look-ahead and rot
-                drv.write(cmd, ahead, rot)
+                lead[0] = 37.0 if i % 4 == 1 else 1.0   # the daemon's near / far alternation
+                drv.write(cmd, ahead, rot, lead)
             else:
                 drv.write(cmd, None)
         os.read(master, 65536)

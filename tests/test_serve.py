@@ -152,13 +152,22 @@ def test_board_withheld_command_steps_the_plant_on_its_prediction():
     wd = board.wd
     assert wd.lookahead_used == 3 and wd.lookahead_exhausted == 0 and wd.late_periods == 3
     assert board.cmds_bad == 0 and board.cmds_in == 1 + 8
-    # a version-1 answer: no predictions, the next (withheld) period holds its corr
+    # a version-1 answer: no predictions of its own; the withheld periods after it get what the
+    # queue holds for them (the v2 answer to 11 predicted 12..15), then the last value is held
+    # (v2 held the v1 corr at once: the queue keeps earlier predictions, by design)
     send(12, (0.375, 0.375, 0.375, 0.375), version=1)
     board.tick(board.t)
-    board.tick(board.t)
     np.testing.assert_array_equal(plant.u_log[-1], [0.375] * 4)
+    assert int(board.sample[S.FLAGS]) & (S.FLAG_BRIDGED | S.FLAG_UNBRIDGED) == 0
+    for n in (13, 14, 15, 16):
+        board.tick(board.t)
+        m = min(n, 15)
+        np.testing.assert_allclose(plant.u_log[-1], [m * 0.01, -m * 0.01, 0.5, 0.0], atol=2.5e-4)
+        want = S.FLAG_BRIDGED if n <= 15 else S.FLAG_UNBRIDGED      # the board's report
+        assert int(board.sample[S.FLAGS]) & (S.FLAG_BRIDGED | S.FLAG_UNBRIDGED) == want
     summ = serve.Bench(board, types_link()).summary()
-    assert summ["lookahead"] == {"used": 3, "exhausted": 0, "extrapolated": 0, "late_periods": 4}
+    assert summ["lookahead"] == {"used": 6, "exhausted": 1, "extrapolated": 0, "late_periods": 7}
+    assert summ["periods"] == {"fresh": 1 + 8 + 1, "bridged": 6, "unbridged": 1}
 
 
 def types_link():
