@@ -5,7 +5,8 @@ least 100,000 inputs to each target (``quick``: 10,000):
 
 * ``decode_sample_frame`` / ``decode_command_frame`` (serial, fixed size, at an offset) and
   ``decode_sample_can`` / ``decode_command_can`` (CAN FD data fields) of ``drivers.protocol``
-  (command frames: 90 % version 2 with a random look-ahead block and rot, 10 % version 1);
+  (command frames: 80 % version 3 with a random look-ahead block, rot and lead — edge leads 1,
+  2, 251, 252 often —, 10 % version 2, 10 % version 1);
 * ``StreamParser`` (the serial byte stream: good, corrupted, truncated, duplicated frames and
   garbage, arriving in arbitrary pieces through ``feed`` and ``writable``/``commit``);
 * ``daemon.control.parse_request`` (request lines: mutated valid requests, bad types, bad UTF-8,
@@ -17,9 +18,15 @@ Each input is checked against an oracle, not only for "did not raise":
 
 * a decoder returns ``OK`` or one BAD_* code, and never anything else or an exception;
 * 1-3 flipped bits or a burst of up to 16 bits inside the CRC-covered bytes is always rejected
-  (CRC-16/CCITT detects all of them): an ``OK`` there is an *undetected corruption* failure;
-* frames with a good CRC but random payload values ("resealed") are decoded exactly when every
-  value is within the documented limits (an independent check with ``struct``), and an ``OK``
+  (CRC-16/CCITT detects all of them): an ``OK`` there is an *undetected corruption* failure,
+  except the one case docs/protocol.md ("CRC") documents: on serial a version byte 3 or 2
+  turned into 1 is checked as the 30-byte version-1 frame at its head (passes 1 in 65,536),
+  counted as its own kind;
+* frames with a good CRC but random payload values ("resealed": volts, look-ahead, rot, and the
+  lead byte at random and edge values 0, 1, 250..255) are decoded exactly when every value is
+  within the documented limits (an independent check with ``struct``: version 3 lead byte
+  <= 251, versions 1 and 2 lead byte 0), an ``OK`` command record carries lead 1..252 (1 for
+  versions 1 and 2), and an ``OK``
   frame never carries NaN/inf or an out-of-range value into the sample buffer; a rejected frame
   leaves the buffer untouched;
 * the stream parser returns every good frame that was sent (none lost, none invented) whatever
@@ -205,16 +212,27 @@ def _rand_ahead(rng: random.Random) -> np.ndarray:
     return a
 
 
+def _rand_lead(rng: random.Random) -> int:
+    """A valid lead: the edges (1, 2, 251, 252), the daemon's far lead at 2 kHz (37), or any."""
+    r = rng.random()
+    return rng.choice([1, 2, 37, P.MAX_LEAD - 1, P.MAX_LEAD]) if r < 0.4 else rng.randint(1, P.MAX_LEAD)
+
+
 def good_command_frame(rng: random.Random, sync: bool = True) -> bytearray:
     buf = bytearray(P.COMMAND_FRAME_LEN)
     c = [rng.uniform(-10.0, 10.0) for _ in range(4)]
-    if rng.random() < 0.1:                  # a version-1 frame (no look-ahead), still accepted
+    r = rng.random()
+    if r < 0.1:                             # a version-1 frame (no look-ahead), still accepted
         n = P.encode_command_into(buf, rng.getrandbits(32), *c, flags=rng.getrandbits(2),
                                   wd_us=rng.getrandbits(16), sync=sync, version=1)
+    elif r < 0.2:                           # a version-2 frame (lead 1), still accepted
+        n = P.encode_command_into(buf, rng.getrandbits(32), *c, flags=rng.getrandbits(2),
+                                  wd_us=rng.getrandbits(16), sync=sync, ahead=_rand_ahead(rng),
+                                  rot=_rand_rot(rng), version=2)
     else:
         n = P.encode_command_into(buf, rng.getrandbits(32), *c, flags=rng.getrandbits(2),
                                   wd_us=rng.getrandbits(16), sync=sync, ahead=_rand_ahead(rng),
-                                  rot=_rand_rot(rng))
+                                  rot=_rand_rot(rng), lead=_rand_lead(rng))
     return buf[:n]
 
 
@@ -234,8 +252,10 @@ def _reseal(buf: bytearray, crc_start: int) -> None:
 _SAMPLE_VOLT_OFFS = [14 + 4 * i for i in range(9)]          # sensor x4, control x4, tach
 _SAMPLE_AGE_OFF = 14 + 36
 _COMMAND_VOLT_OFFS = [6 + 4 * i for i in range(4)]
-_COMMAND_AHEAD_OFFS = [26 + 2 * i for i in range(16)]       # version 2 only: int16, 0.5 mV
-_COMMAND_ROT_OFF = 58                                       # version 2 only: f32, NaN or |rot| <= 1
+_COMMAND_LEAD_OFF = 23                                      # u8 lead - 1 (v3: <= 251; v1, v2: 0)
+_COMMAND_AHEAD_OFFS = [26 + 2 * i for i in range(16)]       # versions 2, 3: int16, 0.5 mV
+_COMMAND_ROT_OFF = 58                                       # versions 2, 3: f32, NaN or |rot| <= 1
+_INTERESTING_LEAD_BYTE = [0, 1, 36, 250, 251, 252, 253, 254, 255]
 _INTERESTING_ROT = [1.0, -1.0, 1.0000001, -1.0000001, 0.0, 2.0, math.nan, math.inf, -math.inf]
 _I16 = struct.Struct("<h")
 _INTERESTING_I16 = [-32768, -32767, -20001, -20000, 0, 1, 20000, 20001, 32767]
@@ -260,7 +280,10 @@ def _expect_values_ok(buf, base: int, kind: str) -> bool:
         v = _F32.unpack_from(buf, base + off)[0]
         if not (-P.COMMAND_VOLT_LIMIT <= v <= P.COMMAND_VOLT_LIMIT):
             return False
-    if buf[base] == 2:                      # version 2: -32768 (no prediction) or |raw| <= 20000
+    lead_byte = buf[base + _COMMAND_LEAD_OFF]
+    if lead_byte > (P.MAX_LEAD - 1 if buf[base] == 3 else 0):
+        return False                        # v3: lead 1..252; v1, v2: the byte is reserved
+    if buf[base] in (2, 3):                 # -32768 (no prediction) or |raw| <= 20000
         for off in _COMMAND_AHEAD_OFFS:
             r = _I16.unpack_from(buf, base + off)[0]
             if r != -32768 and not (-20000 <= r <= 20000):
@@ -285,9 +308,12 @@ def _check_decoded_command(rec: np.ndarray) -> bool:
     rot = rec[P.CMD_ROT]
     ok_a = np.all(np.isnan(a) | (np.abs(a) <= P.COMMAND_VOLT_LIMIT))   # NaN = no prediction
     ok_r = bool(np.isnan(rot) or -1.0 <= rot <= 1.0)                   # NaN = unknown
+    v, lead = rec[P.CMD_VERSION], rec[P.CMD_LEAD]
+    ok_l = bool(lead == int(lead) and 1 <= lead <= P.MAX_LEAD and (v == 3 or lead == 1)
+                and 0 <= rec[P.CMD_FLAGS] <= 0xFF)
     return bool(np.all(np.isfinite(c)) and np.all(np.abs(c) <= P.COMMAND_VOLT_LIMIT) and ok_a
-                and ok_r and rec[P.CMD_VERSION] in (1, 2)
-                and (rec[P.CMD_VERSION] == 2 or (np.all(np.isnan(a)) and np.isnan(rot))))
+                and ok_r and ok_l and v in (1, 2, 3)
+                and (v != 1 or (np.all(np.isnan(a)) and np.isnan(rot))))
 
 
 MUTATIONS = ("random", "bitflip", "burst", "truncate", "extend", "resealed", "header", "good")
@@ -330,7 +356,11 @@ def _mutate(rng: random.Random, frame: bytearray, crc_start: int, kind: str,
         for off in offs:
             if rng.random() < 0.4:
                 buf[crc_start + off:crc_start + off + 4] = _rand_f32_bits(rng)
-        if kind == "command" and buf[crc_start] == 2:
+        if kind == "command" and rng.random() < 0.4:     # the lead byte (reserved in v1, v2)
+            o = crc_start + _COMMAND_LEAD_OFF
+            buf[o] = (rng.choice(_INTERESTING_LEAD_BYTE) if rng.random() < 0.6
+                      else rng.getrandbits(8))
+        if kind == "command" and buf[crc_start] in (2, 3):
             for off in _COMMAND_AHEAD_OFFS:
                 if rng.random() < 0.2:
                     buf[crc_start + off:crc_start + off + 2] = _rand_i16_bits(rng)
@@ -403,7 +433,11 @@ def _fixed_decoder_target(kind: str, transport: str):
             if not check(out):
                 res.fail("OK frame put a non-finite/out-of-range value in the buffer", bytes(buf))
             if how in ("bitflip", "burst"):
-                res.fail(f"undetected corruption ({how})", bytes(buf))
+                if (kind == "command" and sync and frame[crc_start] != 1
+                        and out[P.CMD_VERSION] == 1):
+                    res.kinds["documented: a v3/v2 frame read as its v1 head (1 in 65,536)"] += 1
+                else:
+                    res.fail(f"undetected corruption ({how})", bytes(buf))
         elif not np.array_equal(out, sentinel):
             res.fail(f"rejected frame ({P.STATUS_NAMES[st]}) wrote into the buffer", bytes(buf))
         if not aligned:
