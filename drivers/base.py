@@ -49,7 +49,8 @@ class Driver:
     """Base class of every driver.  Subclasses set :attr:`kind` and fill the private hooks.
 
     Config common to all drivers: ``watchdog_ms`` (board watchdog timeout sent with arm,
-    default 5.0 ms, 0.001..65.535 ms).  Not RT-safe to construct (allocates the buffers).
+    default 50.0 ms = ``protocol.WATCHDOG_DEFAULT_S``, 0.001..65.535 ms; docs/safety.md, "How
+    long may the board continue").  Not RT-safe to construct (allocates the buffers).
     """
 
     kind = "base"

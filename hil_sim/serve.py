@@ -421,7 +421,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lockstep: wall seconds without an answer before the sample is re-sent (no PC "
                         "yet) or the watchdog starves and the plant moves on (default 0.1)")
     p.add_argument("--watchdog-ms", type=float, default=50.0,
-                   help="board watchdog timeout used when an ARM carries 0 (default 5 ms)")
+                   help="board watchdog timeout used when an ARM carries 0 (default 50 ms)")
     p.add_argument("--trip-fade-ms", type=float, default=P.TRIP_FADE_DEFAULT_S * 1e3,
                    help="at a watchdog trip, fade the outputs to zero over this long along the "
                         "continued correction (default 20 ms; 0 = cut to zero at once)")
