@@ -401,6 +401,8 @@ class Bench:
                          "trip_delay_ms": [round(d * 1e3, 3) for d in b.trip_delays if d == d]},
             "lookahead": {"used": wd.lookahead_used, "exhausted": wd.lookahead_exhausted,
                           "extrapolated": wd.extrapolated, "late_periods": wd.late_periods},
+            "periods": {"fresh": wd.periods_fresh, "bridged": wd.periods_bridged,
+                        "unbridged": wd.periods_unbridged},
             "command_latency": b.latency_percentiles(),
             "injected": dict(b.injector.counts) if b.injector else {},
         }
@@ -441,7 +443,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lockstep: wall seconds without an answer before the sample is re-sent (no PC "
                         "yet) or the watchdog starves and the plant moves on (default 0.1)")
     p.add_argument("--watchdog-ms", type=float, default=50.0,
-                   help="board watchdog timeout used when an ARM carries 0 (default 5 ms)")
+                   help="board watchdog timeout used when an ARM carries 0 (default 50 ms)")
     p.add_argument("--trip-fade-ms", type=float, default=P.TRIP_FADE_DEFAULT_S * 1e3,
                    help="at a watchdog trip, fade the outputs to zero over this long along the "
                         "continued correction (default 20 ms; 0 = cut to zero at once)")
