@@ -135,6 +135,14 @@ HARMONIC_MAX_FRAC = 0.49
 #: (``Bank.ahead``); the daemon sends them with the command so that the board has the right
 #: correction for a period whose command is late (docs/protocol.md, "Look-ahead")
 AHEAD = 4                 # the prediction code (_ahead) is unrolled for exactly four rows
+#: the horizon (``Bank.set_horizon``): periods after this tick's that the rows of two
+#: consecutive ticks cover.  AHEAD (the default): every tick's rows are for n+1 .. n+4 (lead 1).
+#: Above AHEAD the lead alternates by tick parity: lead 1 on even ticks, lead H − 3 on odd ticks
+#: (rows for n+H−3 .. n+H), so that a board keeping the newest prediction per sample index has
+#: one for each of about the next H periods (docs/lms.md, "Horizon").  MAX_HORIZON: the wire's
+#: lead is 1..252 (protocol v3)
+MAX_HORIZON = 255
+MAX_LEAD = MAX_HORIZON - AHEAD + 1
 
 DEFAULT_SETTINGS = np.array([
     0.0,        # enable
@@ -277,12 +285,19 @@ G_PATHVER = TACH_LEN + 2       # incremented by load_path (invalidates the gain 
 G_HOLD = TACH_LEN + 3          # 1 while the daemon holds the link (fade out, weights frozen)
 G_LOOKAHEAD = TACH_LEN + 4     # 1: compute Bank.ahead every tick (the default); 0: rows stay NaN
 G_ROT = TACH_LEN + 5           # cos(ω·dt) while the tach is locked (look-ahead on), else NaN
+G_HORIZON = TACH_LEN + 6       # Bank.set_horizon (AHEAD .. MAX_HORIZON)
+G_LEAD = TACH_LEN + 7          # the lead of the rows now in G_AHEAD (row j = period n+lead+j)
 G_COS = TACH_LEN + 8          # cos(kθ), k = 1..MAX_HARMONICS, this tick
 G_SIN = G_COS + MAX_HARMONICS  # sin(kθ)
 G_RCOS = G_SIN + MAX_HARMONICS     # cos(k·ω·dt): the rotation of harmonic k over one period
 G_RSIN = G_RCOS + MAX_HARMONICS    # sin(k·ω·dt)
-G_AHEAD = G_RSIN + MAX_HARMONICS   # predicted outputs, row j = period n+1+j, column = axis (4)
-G_LEN = G_AHEAD + AHEAD * N_AXES
+G_AHEAD = G_RSIN + MAX_HARMONICS   # predicted outputs, row j = period n+lead+j, column = axis (4)
+G_LCOS = G_AHEAD + AHEAD * N_AXES  # lead > 1: cos(k·(θ + (lead−1)·ω·dt)), k = 1..MAX_HARMONICS
+G_LSIN = G_LCOS + MAX_HARMONICS    # and its sin
+G_XKEY = G_LSIN + MAX_HARMONICS    # what G_XS holds this tick (reference·256 + harmonics; −1 none)
+G_XS = G_XKEY + 1                  # lead > 1, FIR modes: the predicted reference x(n+q) for
+XS_LEN = MAX_LEAD + AHEAD - 1      #   q = q_lo .. lead+3 at G_XS + q − q_lo (scratch, one tick)
+G_LEN = G_XS + XS_LEN
 
 # --- one flat memory block: header, settings, per-axis state, g, path (fixed capacity) ------------
 MAX_PATH_FREQS = 512
@@ -473,12 +488,15 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
 
 
 @njit(cache=True)
-def _rotated4(m, G, k):
-    """cos/sin of k·(θ + j·ω·dt) for j = 1..4: this tick's kθ rotated by the per-period rotation."""
-    c = m[G + G_COS + k - 1]
-    sn = m[G + G_SIN + k - 1]
-    rc = m[G + G_RCOS + k - 1]
-    rs = m[G + G_RSIN + k - 1]
+def _rotated4(m, C, R, k):
+    """cos/sin of harmonic k rotated 1..4 periods on from the phase in the table at ``C``
+    (cos at ``m[C + k−1]``, sin at ``m[C + MAX_HARMONICS + k−1]``), by the per-period rotation
+    in the table at ``R`` (same layout): ``C`` = G + G_COS (this tick's kθ: periods n+1..n+4) or
+    G + G_LCOS (k(θ + (lead−1)·ω·dt): periods n+lead .. n+lead+3)."""
+    c = m[C + k - 1]
+    sn = m[C + MAX_HARMONICS + k - 1]
+    rc = m[R + k - 1]
+    rs = m[R + MAX_HARMONICS + k - 1]
     c0, s0 = c * rc - sn * rs, sn * rc + c * rs
     c1, s1 = c0 * rc - s0 * rs, s0 * rc + c0 * rs
     c2, s2 = c1 * rc - s1 * rs, s1 * rc + c1 * rs
@@ -487,16 +505,117 @@ def _rotated4(m, G, k):
 
 
 @njit(cache=True)
+def _lead_table(m, G, theta, omega, dt, lead):
+    """Lead > 1 (RT-safe): cos/sin of k·(θ + (lead−1)·ω·dt), k = 1..MAX_HARMONICS, into G_LCOS /
+    G_LSIN (once per tick for every axis: one cos and one sin, then the harmonics by the same
+    recurrence as this tick's table), and mark the predicted-reference scratch empty."""
+    ph = theta + (lead - 1) * (omega * dt)
+    c1 = math.cos(ph)
+    s1 = math.sin(ph)
+    ck = c1
+    sk = s1
+    for k in range(MAX_HARMONICS):
+        m[G + G_LCOS + k] = ck
+        m[G + G_LSIN + k] = sk
+        ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+    m[G + G_XKEY] = -1.0
+
+
+@njit(cache=True)
+def _future_reference(m, G, ref, hmask, qlo, qhi, lead, omega, dt):
+    """Lead > 1, FIR modes (RT-safe): the reference the bank will push at ticks n+q,
+    q = qlo .. qhi, into the scratch ``m[G + G_XS + q − qlo]``; kept for the other axes of this
+    tick with the same reference and harmonics (``G_XKEY``).  Sine: Σ_k sin(k(θ + q·ω·dt)),
+    walked back and forth from the lead table's phase (q = lead − 1) by the per-period
+    rotation; pulse references: 1 where the angle wraps between q−1 and q (less 1/samples per
+    revolution for the zero-mean pulse), as the L = 1 prediction does."""
+    pulse = ref == REF_PULSE or ref == REF_PULSE_ZERO_MEAN
+    key = ref * 256.0 + (0 if pulse else hmask)
+    if m[G + G_XKEY] == key:
+        return
+    xs = G + G_XS - qlo
+    if pulse:
+        two_pi = 2.0 * math.pi
+        wd = omega * dt
+        off = 0.0
+        if ref == REF_PULSE_ZERO_MEAN:
+            spr = two_pi / wd if wd > 0.0 else 0.0
+            off = 1.0 / spr if spr > 1.0 else 0.0
+        th = m[G + TS_ANGLE]
+        rp = math.floor((th + (qlo - 1) * wd) / two_pi)
+        for q in range(qlo, qhi + 1):
+            r = math.floor((th + q * wd) / two_pi)
+            m[xs + q] = (1.0 if r > rp else 0.0) - off
+            rp = r
+    else:
+        for q in range(qlo, qhi + 1):
+            m[xs + q] = 0.0
+        for k in range(1, MAX_HARMONICS + 1):
+            if not ((hmask >> (k - 1)) & 1):
+                continue
+            rc = m[G + G_RCOS + k - 1]
+            rs = m[G + G_RSIN + k - 1]
+            c = m[G + G_LCOS + k - 1]
+            sn = m[G + G_LSIN + k - 1]
+            for q in range(lead - 1, qlo - 1, -1):       # q = lead−1 down to qlo
+                m[xs + q] += sn
+                c, sn = c * rc + sn * rs, sn * rc - c * rs
+            c = m[G + G_LCOS + k - 1]
+            sn = m[G + G_LSIN + k - 1]
+            for q in range(lead, qhi + 1):               # q = lead .. lead+3
+                c, sn = c * rc - sn * rs, sn * rc + c * rs
+                m[xs + q] += sn
+    m[G + G_XKEY] = key
+
+
+@njit(cache=True)
+def _fir_far(m, S, A, G, hmask, taps, lead, omega, dt):
+    """Lead > 1, FIR modes (RT-safe): y(n+lead+j) = Σ_i w_i·x(n+lead+j−i), j = 0..3, with the
+    history x(n−r) = m[xb + r] where n+lead+j−i ≤ n and the predicted reference where it is
+    later (:func:`_future_reference`)."""
+    qlo = lead - taps + 1 if lead - taps + 1 > 1 else 1
+    _future_reference(m, G, int(m[S + SET_REFERENCE]), hmask, qlo, lead + AHEAD - 1, lead, omega, dt)
+    xs = G + G_XS - qlo
+    wo = A + _W0
+    xb = wo + taps + int(m[A + _POS])
+    y0 = 0.0
+    y1 = 0.0
+    y2 = 0.0
+    y3 = 0.0
+    # taps i < lead reach no further back than n+1 in any row: predicted reference only
+    nf = lead if lead < taps else taps
+    for i in range(nf):
+        w = m[wo + i]
+        q = xs + lead - i
+        y0 += w * m[q]
+        y1 += w * m[q + 1]
+        y2 += w * m[q + 2]
+        y3 += w * m[q + 3]
+    # taps i >= lead (lead < taps): row j reaches x(n+lead+j−i), the history where that is <= n
+    for i in range(nf, taps):
+        w = m[wo + i]
+        r = i - lead                 # row 0: x(n − r)
+        y0 += w * m[xb + r]
+        y1 += w * (m[xb + r - 1] if r >= 1 else m[xs + 1 - r])
+        y2 += w * (m[xb + r - 2] if r >= 2 else m[xs + 2 - r])
+        y3 += w * (m[xb + r - 3] if r >= 3 else m[xs + 3 - r])
+    return y0, y1, y2, y3
+
+
+@njit(cache=True)
 def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_step, o, omega, dt):
-    """Predict this axis's output for the next AHEAD (= 4) periods into
-    ``m[G + G_AHEAD + j*4 + a]``, j = 0..3 (RT-safe; unrolled for the four rows).
+    """Predict this axis's output for the AHEAD (= 4) periods n+L .. n+L+3 (L = the lead,
+    ``m[G + G_LEAD]``) into ``m[G + G_AHEAD + j*4 + a]``, j = 0..3 (RT-safe).
 
     The weights just updated are the ones the next ticks start from; the reference is carried
-    forward on the tach's rotor angle (``θ + j·ω·dt``): sin/cos of kθ rotated by the per-period
-    rotation (sync and sine references), the pulse train from where the angle wraps (pulse
-    references).  The fade continues as it is going (``on``), then clamp and slew as in the
-    output stage.  Exact for a constant speed and unchanged weights — what the board needs for a
-    period whose command is late (docs/protocol.md, "Look-ahead").
+    forward on the tach's rotor angle (``θ + q·ω·dt`` at period n+q): sin/cos of kθ rotated by
+    the per-period rotation (sync and sine references; from k(θ + (L−1)·ω·dt) when L > 1), the
+    pulse train from where the angle wraps (pulse references).  FIR modes sum the history where
+    the tap reaches back to sample n or before and the predicted reference after it.  The fade
+    continues as it is going (``on``) for L+j steps, then clamp and slew as in the output stage
+    (the first row may move L·slew from this tick's output, each next row one slew).  Exact for a
+    constant speed and unchanged weights — what the board needs for a period whose command is
+    late (docs/protocol.md, "Look-ahead").  L = 1 is the unrolled four-row form.
     """
     base = G + G_AHEAD + a
     if gain <= 0.0 and not on:
@@ -505,22 +624,26 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
         m[base + 2 * N_AXES] = 0.0
         m[base + 3 * N_AXES] = 0.0
         return
+    lead = int(m[G + G_LEAD])
     y0 = 0.0
     y1 = 0.0
     y2 = 0.0
     y3 = 0.0
     if algo == ALGO_SYNC:
         so = A + _W0 + 5 * taps + 2 * RH_N
+        cb = G + G_COS if lead <= 1 else G + G_LCOS
         for k in range(1, MAX_HARMONICS + 1):
             if not ((hmask >> (k - 1)) & 1):
                 continue
             wr = m[so + 2 * (k - 1)]
             wi = m[so + 2 * (k - 1) + 1]
-            c0, s0, c1, s1, c2, s2, c3, s3 = _rotated4(m, G, k)
+            c0, s0, c1, s1, c2, s2, c3, s3 = _rotated4(m, cb, G + G_RCOS, k)
             y0 += wr * c0 - wi * s0
             y1 += wr * c1 - wi * s1
             y2 += wr * c2 - wi * s2
             y3 += wr * c3 - wi * s3
+    elif lead > 1:
+        y0, y1, y2, y3 = _fir_far(m, S, A, G, hmask, taps, lead, omega, dt)
     else:
         # the predicted reference x(n+1) .. x(n+4)
         x0 = 0.0
@@ -548,7 +671,7 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
             for k in range(1, MAX_HARMONICS + 1):
                 if not ((hmask >> (k - 1)) & 1):
                     continue
-                c0, s0, c1, s1, c2, s2, c3, s3 = _rotated4(m, G, k)
+                c0, s0, c1, s1, c2, s2, c3, s3 = _rotated4(m, G + G_COS, G + G_RCOS, k)
                 x0 += s0
                 x1 += s1
                 x2 += s2
@@ -580,8 +703,14 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
         y1 += w0 * x1 + w1 * x0
         y2 += w0 * x2 + w1 * x1 + w2 * x0
         y3 += w0 * x3 + w1 * x2 + w2 * x1 + w3 * x0
+    # the fade L steps on (a ramp in progress; at 0 or 1 it stays), the first row's slew over L
     g = K.fade_gain(gain, on, fade_step)
-    p = K.output_stage(y0, o, g, clamp_v, slew_step) if math.isfinite(y0) else math.nan
+    if lead > 1:
+        for _ in range(lead - 1):
+            if (on and g >= 1.0) or (not on and g <= 0.0):
+                break
+            g = K.fade_gain(g, on, fade_step)
+    p = K.output_stage(y0, o, g, clamp_v, lead * slew_step) if math.isfinite(y0) else math.nan
     m[base] = p
     g = K.fade_gain(g, on, fade_step)
     p = K.output_stage(y1, p, g, clamp_v, slew_step) if math.isfinite(y1) else math.nan
@@ -939,6 +1068,14 @@ def _bank_tick(m, sample, out):
         m[G + G_RSIN + k] = qk
         ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
         rk, qk = rk * r1 - qk * q1, qk * r1 + rk * q1
+    if m[G + G_LOOKAHEAD] != 0.0:
+        # the lead of this tick's rows: 1, or with a horizon H > AHEAD H − 3 on odd ticks
+        hz = int(m[G + G_HORIZON])
+        lead = 1
+        if hz > AHEAD and (int(m[G + G_TICKS]) & 1) == 1:
+            lead = hz - AHEAD + 1
+            _lead_table(m, G, theta, omega, dt, lead)
+        m[G + G_LEAD] = lead
     for a in range(n):
         _axis_pre(m, O_S + a * N_SETTINGS, O_A + a * axl, sample[SENSOR + a], sample[CONTROL + a],
                   c1, s1, tach_ok, dt)
@@ -1049,10 +1186,17 @@ class Bank:
         #: float64[N_TACH_STATUS] view (read-only by convention)
         self.tach_status = self._g[:N_TACH_STATUS]
         #: float64[AHEAD, 4] view: row j = the output predicted for the period after this
-        #: tick's by j+1 periods (what ``tick`` would write then with the weights and speed of
-        #: now); NaN for axes the bank does not have.  Refreshed by every ``tick``; the daemon
-        #: sends it with the command (``Driver.write(out, ahead)``).  Read-only by convention.
+        #: tick's by lead+j periods (what ``tick`` would write then with the weights and speed
+        #: of now); NaN for axes the bank does not have.  Refreshed by every ``tick``; the
+        #: daemon sends it with the command (``Driver.write(out, ahead)``).  Read-only by
+        #: convention.
         self.ahead = self._g[G_AHEAD:G_AHEAD + AHEAD * N_AXES].reshape(AHEAD, N_AXES)
+        #: float64[1] view: the lead of the rows now in :attr:`ahead` (row j is for the period
+        #: that starts at sample n + lead + j): 1 with the default horizon; with
+        #: :meth:`set_horizon` (H > AHEAD) 1 on even ticks and H − 3 on odd ones.  Sent with the
+        #: command (protocol v3 ``lead``).  Read-only by convention.
+        self.lead = self._g[G_LEAD:G_LEAD + 1]
+        self._g[G_HORIZON] = AHEAD
         #: float64[1] view: cos(ω·dt), the 1× tone's rotation over one period, while the tach is
         #: locked (NaN otherwise or with the look-ahead off).  Sent with the command (``rot``)
         #: so the board can continue the correction past the look-ahead and fade it out along
@@ -1105,12 +1249,36 @@ class Bank:
         self._g[G_LOOKAHEAD] = 1.0 if on else 0.0
         self.ahead[:] = math.nan
         self.rot[0] = math.nan
+        self.lead[0] = 1.0
         if on:
             self.ahead[:, :self.n_axes] = 0.0
 
     @property
     def lookahead(self) -> bool:
         return bool(self._g[G_LOOKAHEAD] != 0.0)
+
+    def set_horizon(self, periods: int) -> None:
+        """Not RT (call before the loop starts): predict over ``periods`` = H periods, AHEAD (4,
+        the default) .. MAX_HORIZON (255).  H = 4: every tick's rows are for the periods
+        n+1 .. n+4 (lead 1, as before the horizon existed).  H > 4: the lead alternates with
+        the bank's tick count, 1 on even ticks and H − 3 on odd ticks (rows n+H−3 .. n+H), and
+        :attr:`lead` says which.  A board that keeps the newest prediction per sample index
+        then holds one for every period up to H − 1 (last command from an even tick) or H + 1
+        (odd) past the last command it got: n+1 .. n+4 from the near rows, the rest from the far
+        rows of the odd ticks before (made up to H ticks earlier).  Costs a cos and a sin per odd
+        tick and the far rows' sums (``make bench``).  Resets the rows as :meth:`set_lookahead`
+        does."""
+        if isinstance(periods, bool) or not isinstance(periods, (int, np.integer)) \
+                or not (AHEAD <= periods <= MAX_HORIZON):
+            raise ValueError(f"Bank.set_horizon: periods must be an integer in {AHEAD}..{MAX_HORIZON} "
+                             f"(sample periods the predictions cover), got {periods!r}")
+        self._g[G_HORIZON] = int(periods)
+        self.set_lookahead(self.lookahead)
+
+    @property
+    def horizon(self) -> int:
+        """The periods the predictions cover (:meth:`set_horizon`; AHEAD = 4 by default)."""
+        return int(self._g[G_HORIZON])
 
     def set_hold(self, on: bool) -> None:
         """RT-safe: hold every axis (``on``): adaptation frozen, the correction fading to zero
@@ -1156,6 +1324,11 @@ class Bank:
         """Not RT: compile and exercise every kernel path (all algorithms, references, error
         modes, MIMO, faults), then restore a fresh state with the current settings."""
         saved = self.settings.copy()
+        horizon = self.horizon
+        # both leads: 1 on even ticks, a far one on odd ticks (the far rows' code and scratch)
+        self._g[G_HORIZON] = horizon if horizon > AHEAD else 40
+        lookahead = self.lookahead
+        self._g[G_LOOKAHEAD] = 1.0
         fs = self.fs
         sample = new_sample()
         out = np.zeros(N_AXES)
@@ -1199,7 +1372,8 @@ class Bank:
         self.sample[:] = new_sample()
         self.out[:] = 0.0
         self.set_hold(False)
-        self.set_lookahead(self.lookahead)
+        self._g[G_HORIZON] = horizon
+        self.set_lookahead(lookahead)
         self.apply(saved)
 
 
