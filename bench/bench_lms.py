@@ -10,6 +10,7 @@ import math
 import time
 
 import numpy as np
+from numba import njit
 
 from drivers.sample import CONTROL, SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_command, new_sample
 from lms_core import bank as B
@@ -17,9 +18,10 @@ from drivers.sample import AXES
 from lms_core.offline import PaperLMS
 
 
-def _bank_for(algo: int, lookahead: bool = True) -> B.Bank:
+def _bank_for(algo: int, lookahead: bool = True, horizon: int = B.AHEAD) -> B.Bank:
     bank = B.Bank(fs=2000.0, taps=20)
     bank.set_lookahead(lookahead)
+    bank.set_horizon(horizon)
     s = bank.settings.copy()
     s[:, B.SET_ENABLE] = 1.0
     s[:, B.SET_ALGORITHM] = algo
@@ -30,12 +32,16 @@ def _bank_for(algo: int, lookahead: bool = True) -> B.Bank:
     return bank
 
 
-def _tick_cost_us(algo: int, n: int, lookahead: bool = True):
-    """Median and best per-tick cost of ``bank.tick(sample, out)`` and of ``bank.step()`` (the
-    hard loop's call on the bank's own buffers) called from Python, on alternate chunks.  A
-    first bank runs a toy closed loop (sensor = runout + 0.38·correction of the last tick) and
-    its input frames are recorded; a second, identical bank replays them, so it runs exactly
-    the converged closed-loop path while only the call is timed (minus the bare loop)."""
+def _tick_costs_us(algo: int, n: int, configs):
+    """Per-tick cost of ``bank.tick(sample, out)`` and of ``bank.step()`` (the hard loop's call
+    on the bank's own buffers) called from Python, for each ``(lookahead, horizon)`` in
+    ``configs``: median and best over chunks of 5,000 ticks.  A first bank runs a toy closed
+    loop (sensor = runout + 0.38·correction of the last tick) and its input frames are
+    recorded; one identical bank per configuration replays them, so each runs exactly the
+    converged closed-loop path while only the call is timed (minus the bare loop).  The banks
+    take turns chunk by chunk (tick on even chunks, step on odd ones), so the configurations
+    see the same machine load.  Returns ``[(tick median, tick best, step median, step best,
+    axis state)]`` in the order of ``configs``."""
     fs = 2000.0
     f = 12000.0 / 60.0
     warm = 4000
@@ -52,43 +58,68 @@ def _tick_cost_us(algo: int, n: int, lookahead: bool = True):
     for i in range(k.size):
         frames[i, SENSOR:SENSOR + 4] = p[i] + 0.38 * out
         rec.tick(frames[i], out)
-    bank = _bank_for(algo, lookahead)
-    bank.warmup()
-    tick = bank.tick
-    for i in range(warm):
-        tick(frames[i], out)
+    banks = []
+    for la, h in configs:
+        bank = _bank_for(algo, la, h)
+        bank.warmup()
+        for i in range(warm):
+            bank.tick(frames[i], out)
+        _replay(bank._mem, frames, 0, 0, out)      # compiled before anything is timed
+        banks.append(bank)
     rows = [frames[warm + i] for i in range(n)]
     chunk = 5000
-    reps = []
-    reps_step = []
-    step = bank.step
-    buf = bank.sample
+    reps = [[] for _ in banks]
+    reps_step = [[] for _ in banks]
+    kern = [[] for _ in banks]
     copy = np.copyto
     for c in range(0, n - chunk + 1, chunk):
         part = rows[c:c + chunk]
-        if (c // chunk) % 2 == 0:
-            t0 = time.perf_counter()
-            for r in part:
-                tick(r, out)
-            t1 = time.perf_counter()
-            for r in part:
-                pass
-            t2 = time.perf_counter()
-            reps.append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
-        else:
-            # the hard loop's call: the driver has read the sample into bank.sample; the copy
-            # that stands in for the driver here is timed alone and subtracted
-            t0 = time.perf_counter()
-            for r in part:
-                copy(buf, r)
-                step()
-            t1 = time.perf_counter()
-            for r in part:
-                copy(buf, r)
-            t2 = time.perf_counter()
-            reps_step.append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
-    return (float(np.median(reps)), float(np.min(reps)), float(np.median(reps_step)),
-            float(np.min(reps_step)), bank.state_name(0))
+        order = range(len(banks)) if (c // chunk) % 4 < 2 else range(len(banks) - 1, -1, -1)
+        if (c // chunk) % 8 == 7:
+            # the kernel alone, no dispatch: a jitted loop over this chunk's frames, which the
+            # calls below then replay once more (12,000 rpm at 2 kHz is 10 samples a turn and a
+            # chunk 500 turns: the tach and the loop see a continuous signal)
+            for b in order:
+                mem = banks[b]._mem
+                t0 = time.perf_counter()
+                _replay(mem, frames, warm + c, warm + c + chunk, out)
+                kern[b].append((time.perf_counter() - t0) / chunk * 1e6)
+        for b in order:
+            bank = banks[b]
+            if (c // chunk) % 2 == 0:
+                tick = bank.tick
+                t0 = time.perf_counter()
+                for r in part:
+                    tick(r, out)
+                t1 = time.perf_counter()
+                for r in part:
+                    pass
+                t2 = time.perf_counter()
+                reps[b].append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
+            else:
+                # the hard loop's call: the driver has read the sample into bank.sample; the copy
+                # that stands in for the driver here is timed alone and subtracted
+                step = bank.step
+                buf = bank.sample
+                t0 = time.perf_counter()
+                for r in part:
+                    copy(buf, r)
+                    step()
+                t1 = time.perf_counter()
+                for r in part:
+                    copy(buf, r)
+                t2 = time.perf_counter()
+                reps_step[b].append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
+    return [(float(np.median(reps[b])), float(np.min(reps[b])), float(np.median(reps_step[b])),
+             float(np.min(reps_step[b])), banks[b].state_name(0), np.asarray(reps_step[b]),
+             float(np.median(kern[b]))) for b in range(len(banks))]
+
+
+@njit(cache=True)
+def _replay(mem, frames, i0, i1, out):
+    """The bank's tick kernel over frames[i0:i1] from jitted code (no dispatch per tick)."""
+    for i in range(i0, i1):
+        B._bank_tick(mem, frames[i], out)
 
 
 def _padasip_comparison(n: int, taps: int = 20, mu: float = 0.01):
@@ -139,20 +170,35 @@ def run(quick: bool = False) -> str:
     lines.append("`step()` is the call the hard loop makes (the driver reads into `bank.sample`; one array "
                  "argument for the numba dispatcher instead of three, ~0.3 µs less); `tick(sample, out)` "
                  "is the general form, timed on alternate chunks of the same run. ")
-    lines.append("Each is timed twice: as the kernel alone (look-ahead off) and with the "
-                 "four-period look-ahead the daemon sends with every command over a real link "
-                 "(`Bank.ahead`, protocol v2; on by default).")
+    lines.append("Each is timed three times, the three banks taking turns chunk by chunk: as the "
+                 "kernel alone (look-ahead off), with the four-period look-ahead the daemon sends "
+                 "with every command over a real link (`Bank.ahead`, horizon 4: lead 1 every tick; "
+                 "on by default), and with horizon 40 (20 ms at 2 kHz: `Bank.set_horizon(40)`, the "
+                 "rows at lead 1 on even ticks and at lead 37 on odd ticks). The machine is shared "
+                 "(load varies within a run): medians, and differences taken chunk by chunk. "
+                 "*kernel µs*: the same tick from a jitted loop over a chunk (no dispatch, the "
+                 "computation alone; every 8th chunk). *40 − 4*: the horizon's extra cost over the "
+                 "four-period look-ahead, the median over chunks of the difference between the two "
+                 "banks' `step()` chunks timed back to back, and (kernel) the difference of the "
+                 "kernel medians; target ≤ 0.5 µs.")
     lines.append("")
     lines.append("| algorithm | look-ahead | `step()` µs (median) | `step()` µs (best) | "
-                 "`tick(sample, out)` µs (median) | target | axis state |")
-    lines.append("| --- | --- | --- | --- | --- | --- | --- |")
+                 "`tick(sample, out)` µs (median) | kernel µs (median) | target | axis state | "
+                 "40 − 4: `step()` µs | 40 − 4: kernel µs |")
+    lines.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    configs = ((False, B.AHEAD), (True, B.AHEAD), (True, 40))
+    names = ("off", "on, horizon 4", "on, horizon 40")
     for algo, label in ((B.ALGO_PAPER, "paper LMS, 20 taps, sine"),
                         (B.ALGO_FXLMS, "filtered-x, 20 taps, sine"),
                         (B.ALGO_SYNC, "sync canceller, 1x")):
-        for la in (False, True):
-            med, best, smed, sbest, st = _tick_cost_us(algo, n, la)
-            lines.append(f"| {label} | {'on' if la else 'off'} | {smed:.2f} | {sbest:.2f} | {med:.2f} "
-                         f"| < 2 | {st} |")
+        res = _tick_costs_us(algo, n, configs)
+        for i, (med, best, smed, sbest, st, steps, kmed) in enumerate(res):
+            extra = extra_k = ""
+            if i == 2:
+                extra = f"{float(np.median(steps - res[1][5])):+.2f}"
+                extra_k = f"{kmed - res[1][6]:+.2f}"
+            lines.append(f"| {label} | {names[i]} | {smed:.2f} | {sbest:.2f} | {med:.2f} | {kmed:.2f} "
+                         f"| < 2 | {st} | {extra} | {extra_k} |")
     lines.append("")
     m = 20000 if quick else 100000
     t_pa, t_ours, dw, dy, de = _padasip_comparison(m)
