@@ -118,7 +118,7 @@ class LoopConfig:
     horizon_ms: float = opt(20.0, "The board bridges a late PC for this long with the "
                             "predictions each command carries (protocol v3: the loop alternates "
                             "near rows and far rows reaching this far ahead); H = "
-                            "round(horizon_ms·fs/1000) periods, kept within 4..255.  Longer "
+                            "round(horizon_ms·fs/1000) periods, kept within 4..254.  Longer "
                             "stalls run on the board's continuation, then its watchdog fade.",
                             lo=1.0, hi=1000.0)
     deadlines: Literal["auto", "on", "off"] = opt(
@@ -128,7 +128,7 @@ class LoopConfig:
     probe_host_s: float = opt(2.0, "At start-up, measure the host's wake-up latency for this "
                               "long (as cyclictest does) and warn when the horizon does not "
                               "cover its p99.9; 0 = skip.", lo=0.0, hi=60.0)
-    ready_timeout_s: float = opt(120.0, "Longest wait for the loop to report ready (driver "
+    ready_timeout_s: float = opt(600.0, "Longest wait for the loop to report ready (driver "
                                  "open, kernels compiled, ticking); a cold numba cache is slow.",
                                  lo=1.0, hi=3600.0)
 

@@ -124,7 +124,7 @@ def _warm_post_tick(bank, ring, status, status_cols, tach_cols):
 
 def horizon_periods(cfg) -> int:
     """The prediction horizon in periods for ``loop.horizon_ms`` at ``fs`` (4 .. 255)."""
-    return max(S.AHEAD, min(255, int(round(cfg.loop.horizon_ms * 1e-3 * cfg.fs))))
+    return max(S.AHEAD, min(254, int(round(cfg.loop.horizon_ms * 1e-3 * cfg.fs))))
 
 
 def build_bank(cfg, path=None):
@@ -153,11 +153,11 @@ def loop_main(cfg, names: dict, conn) -> int:
         from lms_core import tach as T
 
         bank = build_bank(cfg, names.get("path_file"))
+        B_MAX_HORIZON = B.MAX_HORIZON
         horizon = horizon_periods(cfg)
-        if hasattr(bank, "set_horizon"):
-            bank.set_horizon(horizon)
-        else:
-            horizon = S.AHEAD
+        # the rows alternate between lead 1 and lead H-3 (rows up to n+H): after a near
+        # command a stall is covered for H-1 periods, so ask for one more than the horizon
+        bank.set_horizon(min(B_MAX_HORIZON, horizon + 1) if horizon > S.AHEAD else S.AHEAD)
         st[shm.S_HORIZON] = horizon
         bank.warmup()
         ident = None
@@ -287,7 +287,7 @@ class _HardLoop:
         self.zero = S.new_command()
         self.ahead = bank.ahead       # the predictions sent with every command (protocol v3) ...
         self.rot = bank.rot           # ... cos(ω·dt), for the board's continuation ...
-        self.lead = getattr(bank, "lead", None)   # ... and the lead of the ahead rows
+        self.lead = bank.lead         # ... and the lead of the ahead rows
         self.link = np.zeros(3, dtype=np.int64)   # driver link counts (frames in, bad, gaps)
         # settings
         fs = cfg.fs
@@ -501,13 +501,9 @@ class _HardLoop:
         it was written."""
         bseq = self.last_bseq
         lead = self.lead
-        reach = bseq + (int(lead[0]) if lead is not None else 1) + S.AHEAD - 1
-        if bseq != newest and reach <= newest:
+        if bseq != newest and bseq + int(lead[0]) + S.AHEAD - 1 <= newest:
             return False
-        if lead is None:
-            self.drv.write(self.out, self.ahead, self.rot, seq=bseq)
-        else:
-            self.drv.write(self.out, self.ahead, self.rot, lead, seq=bseq)
+        self.drv.write(self.out, self.ahead, self.rot, lead, seq=bseq)
         return True
 
     def telemetry(self, flags: int, t_wake: int, t0: int, t1: int, t2: int) -> None:
