@@ -3,12 +3,15 @@
     ambd --config FILE                       run per the config (examples in systemd/)
     ambd --sim [--rpm 12000] [--seconds N]   the embedded simulated rig, documented defaults
     ambd --sim --seconds 5 --enable-at 0.5 --axes 1x,1y,2x,2y --summary-json
+    ambd --probe-host [--probe-seconds 3] [--json]   the host's wake-up latency, then exit
 
 The command line overrides the environment (``AMBD_*``), which overrides the file, which
 overrides the defaults (docs/config.md).  ``--config`` may also come from ``$AMBD_CONFIG``.
 With ``--summary-json`` stdout carries exactly one JSON object at exit and the log goes to
 stderr; otherwise the log goes to stdout (JSON lines when it is not a terminal, for journald).
 The control socket's path is printed on stderr at start.
+``--probe-host`` measures the host's wake-up latency as ``cyclictest -m -p<loop.priority>
+-i<1/fs>`` does (daemon/hostprobe.py), prints p50/p99/p99.9/max in µs and exits 0.
 
 Exit status: 0 after a normal stop (SIGTERM, SIGINT, ``--seconds``), 1 when the loop could not
 start or failed while running, 2 for bad arguments or a bad configuration.
@@ -78,6 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="print one JSON summary object on stdout at exit (log to stderr)")
     ap.add_argument("--check-config", action="store_true",
                     help="validate the configuration, print it as JSON and exit")
+    ap.add_argument("--probe-host", action="store_true",
+                    help="measure the host's wake-up latency like cyclictest (a thread at "
+                         "loop.priority, absolute sleeps every 1/fs), print p50/p99/p99.9/max "
+                         "in µs and exit")
+    ap.add_argument("--probe-seconds", type=_positive, default=3.0, metavar="S",
+                    help="length of --probe-host (default 3 s)")
+    ap.add_argument("--json", action="store_true",
+                    help="with --probe-host: print the result as one JSON object")
     return ap
 
 
@@ -108,6 +119,16 @@ def overrides_from_args(args) -> list:
     return [o._replace(text=False) for o in ov]
 
 
+def _probe_host(cfg, args) -> int:
+    from daemon import hostprobe
+    res = hostprobe.probe(args.probe_seconds, 1.0 / cfg.fs, cfg.loop.priority,
+                          mlock=cfg.loop.mlockall)
+    for w in res["warnings"]:
+        print(f"ambd: warning: {w}", file=sys.stderr)
+    print(json.dumps(res) if args.json else f"ambd: {hostprobe.format_result(res)}", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -115,6 +136,8 @@ def main(argv=None) -> int:
         ap.error("argument --axes: needs --enable-at S")
     if args.rpm is not None and args.driver not in (None, "sim"):
         ap.error("argument --rpm: only for the sim driver")
+    if args.json and not args.probe_host:
+        ap.error("argument --json: only with --probe-host (the daemon's summary: --summary-json)")
     path = args.config or os.environ.get("AMBD_CONFIG") or None
     overrides = overrides_from_args(args)
     try:
@@ -125,6 +148,8 @@ def main(argv=None) -> int:
     if args.check_config:
         print(json.dumps(cfg.to_dict(), indent=1))
         return 0
+    if args.probe_host:
+        return _probe_host(cfg, args)
 
     from daemon import logsetup
     import structlog
