@@ -1,20 +1,72 @@
 """Helpers for the runs that start ``ambd`` and ``amb-hil serve`` as real processes.
 
 Shared by the end-to-end tests (``from _procs import ...``: pytest puts ``tests/`` on the path)
-and the soak (``from tests._procs import ...``: ``python -m bench.soak`` runs from the checkout).
-Nothing here imports pytest or our packages at import time (the soak needs neither pytest nor
-the daemon in its own process until it runs); not real-time code.
+and the soak and torture benches (``from tests._procs import ...``: ``python -m bench.soak``
+runs from the checkout).  Nothing here imports pytest or our packages at import time (the
+benches need neither pytest nor the daemon in their own process until they run); not
+real-time code.
+
+``busy_cores()``: the self-made noise of the real-time runs, one busy process per core at
+normal priority.  ``ServeProc`` / ``AmbdProc``: one ``amb-hil serve`` / ``ambd`` with its log
+in a file; ``mcast_group()``: a random udp_multicast group for a CAN run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import random
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+#: one busy process: a tight loop at normal priority (SCHED_OTHER, nice 0, whatever its parent
+#: ran at) that ends by itself after argv[1] s, or as soon as its parent (pid argv[2], given:
+#: the parent may die before this one has started) is gone: a SIGKILLed test run leaks nothing
+_BUSY = """
+import os, sys, time
+os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+os.setpriority(os.PRIO_PROCESS, 0, 0)
+end, parent = time.monotonic() + float(sys.argv[1]), int(sys.argv[2])
+while os.getppid() == parent and time.monotonic() < end:
+    for _ in range(20000):
+        pass
+"""
+
+
+@contextlib.contextmanager
+def busy_cores(n: int | None = None, seconds: float = 900.0):
+    """Run ``n`` (default: one per CPU this process may use) busy processes at normal priority
+    while the ``with`` body runs; yields their pids.  They stop at the end of the body (SIGKILL,
+    reaped), after ``seconds`` at the latest, or when this process dies."""
+    if n is None:
+        n = len(os.sched_getaffinity(0))
+    procs = []
+    try:
+        for _ in range(n):
+            procs.append(subprocess.Popen([PY, "-c", _BUSY, str(seconds), str(os.getpid())],
+                                          stdin=subprocess.DEVNULL,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          close_fds=True))
+        yield [p.pid for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        for p in procs:
+            p.wait(10)
+
+
+def mcast_group() -> tuple[str, int]:
+    """A random administratively scoped multicast group and port: parallel runs cannot collide."""
+    r = random.SystemRandom()
+    return f"239.74.{r.randint(1, 254)}.{r.randint(1, 254)}", r.randint(20000, 60000)
 
 
 def terminate(proc, timeout: float, kill_timeout: float | None = None) -> str:
@@ -136,3 +188,123 @@ class Poller(threading.Thread):
             time.sleep(0.005)
         raise _failed(f"timed out after {timeout} s waiting for {what}; last status: "
                       f"{json.dumps(self.latest())[:1500]}")
+
+
+class ServeProc:
+    """One ``amb-hil serve --json`` process in real time, stderr in ``tmp/<name>.err``: over a
+    pty at ``link`` (``transport="serial"``) or python-can udp_multicast on ``group``
+    (``"can"``), at SCHED_FIFO ``priority`` ("0": the default scheduler)."""
+
+    def __init__(self, tmp: Path, name: str, transport: str, link=None, group=None,
+                 priority: str = "0", args=(), error=_failed):
+        self.err_path = Path(tmp) / f"{name}.err"
+        self.err = open(self.err_path, "w")
+        self.error = error
+        cmd = [PY, "-m", "hil_sim.serve", "--transport", transport, "--json",
+               "--rt-priority", str(priority), *args]
+        if transport == "serial":
+            cmd += ["--link", str(link)]
+        else:
+            cmd += ["--can-interface", "udp_multicast", "--can-channel", group[0],
+                    "--can-opt", f"port={group[1]}"]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.err, text=True,
+                                     env=child_env(), cwd=ROOT)
+        self.summary = None
+
+    def wait_ready(self, timeout=120.0) -> float:
+        return wait_ready_line(self.proc, self.err_path, timeout, error=self.error)
+
+    def stop(self) -> dict | None:
+        """SIGTERM (clean stop, JSON summary on stdout); SIGKILL if it does not stop."""
+        if self.err.closed:
+            return self.summary
+        out = terminate(self.proc, 20, 10)
+        self.err.close()
+        if out and out.strip():
+            try:
+                self.summary = json.loads(out.strip().splitlines()[-1])
+            except json.JSONDecodeError:
+                pass
+        return self.summary
+
+
+class AmbdProc:
+    """``ambd`` with a control socket, the JSON log in ``tmp/<name>.log`` and the summary on
+    stdout: on the embedded rig (``driver="sim"``), over the pty ``link`` (``"serial"``) or
+    udp_multicast ``group`` (``"can"``); ``--seconds``, ``--enable-at`` for ``axes`` (a
+    comma list; None: all), the loop at ``priority``; ``config`` more YAML for its file."""
+
+    def __init__(self, tmp: Path, name: str, driver: str, link=None, group=None,
+                 seconds: float = 8.0, enable_at: float | None = 0.5, axes: str | None = None,
+                 priority: str = "0", config: str = "", error=_failed):
+        tmp = Path(tmp)
+        self.error = error
+        self.sock = str(tmp / f"{name}.sock")
+        self.log_path = tmp / f"{name}.log"
+        self.log = open(self.log_path, "w")
+        cfg = tmp / f"{name}.yaml"
+        text = f"telemetry: {{record_dir: '{tmp}'}}\n"
+        if driver == "sim":
+            text += "driver: {kind: sim}\n"
+        elif driver == "serial":
+            text += f"driver: {{kind: serial, serial: {{url: '{link}'}}}}\n"
+        else:       # the CLI has no port flag: the bus mapping goes to can.Bus(**bus) unchanged
+            text += (f"driver:\n  kind: can\n  can:\n    bus: {{interface: udp_multicast, "
+                     f"channel: '{group[0]}', port: {group[1]}, fd: true}}\n")
+        cfg.write_text(text + config)
+        cmd = [PY, "-m", "daemon.cli", "--config", str(cfg), "--socket", self.sock,
+               "--seconds", str(seconds), "--summary-json", "--log-format", "json",
+               "--priority", str(priority)]
+        if enable_at is not None:
+            cmd += ["--enable-at", str(enable_at)]
+            if axes:
+                cmd += ["--axes", axes]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True,
+                                     env=child_env(), cwd=ROOT)
+        self.poller = None
+
+    def wait_ready(self, timeout: float = 240.0, poll_period_s: float = 0.01):
+        """Until the control socket answers (a cold numba cache compiles for minutes); then
+        start polling ``status`` every ``poll_period_s`` (``self.poller``)."""
+        wait_control(self.proc, self.sock, timeout, poll_s=0.05, error=self.error,
+                     exited=lambda rc: f"ambd exited {rc}: {self.log_path.read_text()[-3000:]}").close()
+        self.poller = Poller(self.sock, period_s=poll_period_s)
+        self.poller.start()
+
+    def loop_pid(self) -> int | None:
+        """The hard loop's pid: ``status.loop.pid`` where the daemon reports it, else its
+        ``loop_starting`` log line."""
+        st = self.poller.latest() if self.poller is not None else {}
+        pid = st.get("loop", {}).get("pid")
+        if pid:
+            return int(pid)
+        return next((e["pid"] for e in self.events() if e.get("event") == "loop_starting"), None)
+
+    def finish(self, timeout=60.0) -> dict:
+        """Wait for --seconds to run out; the summary JSON (stdout is exactly one object)."""
+        try:
+            out, _ = self.proc.communicate(timeout=timeout)
+        finally:
+            self.close()
+        if self.proc.returncode != 0:
+            raise self.error(f"ambd exited {self.proc.returncode}: {self.log_path.read_text()[-3000:]}")
+        return json.loads(out)
+
+    def close(self):
+        if self.poller is not None:
+            self.poller.stop_evt.set()
+            self.poller.join(5)
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate()
+        self.log.close()
+
+    def events(self) -> list[dict]:
+        out = []
+        for ln in self.log_path.read_text().splitlines():
+            if ln.startswith("{"):
+                try:
+                    out.append(json.loads(ln))
+                except json.JSONDecodeError:
+                    pass      # a line still being written
+        return out

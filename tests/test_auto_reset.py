@@ -21,10 +21,7 @@ from daemon.errors import ConfigError
 AXES = ("1x", "1y", "2x", "2y")
 
 # tens of seconds of plant time in lockstep: seconds with the jitted plant and bank, far too long
-# interpreted
-jitted = pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1",
-                            reason="interpreted plant and bank: tens of seconds of plant time "
-                                   "take too long")
+# interpreted: @pytest.mark.needs_jit (conftest.py)
 
 
 # ------------------------------------------------------------------------------------------
@@ -125,7 +122,7 @@ def _run_until(sup, t_end, wall_s=90.0, every=None):
 
 
 @pytest.mark.slow
-@jitted
+@pytest.mark.needs_jit
 def test_displacement_fault_is_reset_automatically_then_the_budget_runs_out(monkeypatch):
     """Three 3 ms output drop-outs 6 s apart kick the balanced rotor past the displacement guard
     (a real latch, on bearing 1).  With max_resets 2: the first two latches are reset by the
@@ -184,7 +181,7 @@ def test_displacement_fault_is_reset_automatically_then_the_budget_runs_out(monk
 
 
 @pytest.mark.slow
-@jitted
+@pytest.mark.needs_jit
 def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
     """One kick; the operator disables 1x while its fault waits; the board then falls silent
     (samples_lost) for 0.5 s of wall time.  1x is never reset automatically; the other
@@ -226,7 +223,7 @@ def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
 
 
 @pytest.mark.slow
-@jitted
+@pytest.mark.needs_jit
 def test_attenuation_reference_when_enabled_before_the_demodulator_settled(monkeypatch):
     """Axes enabled from the first tick (the config's `enabled: true`; like `--enable-at 0.3`):
     the record's 1× runout was still ~0 then.  attenuation_db is nevertheless reported once
@@ -305,7 +302,7 @@ def _saturate(monkeypatch, safety, t_end):
 
 
 @pytest.mark.slow
-@jitted
+@pytest.mark.needs_jit
 def test_default_saturation_fault_latches_after_10s_at_the_clamp(monkeypatch):
     trace, sat, faults = _saturate(monkeypatch, None, 14.0)
     assert sat, "1x never saturated"
@@ -318,7 +315,7 @@ def test_default_saturation_fault_latches_after_10s_at_the_clamp(monkeypatch):
 
 
 @pytest.mark.slow
-@jitted
+@pytest.mark.needs_jit
 def test_saturation_fault_zero_is_never(monkeypatch):
     trace, sat, faults = _saturate(monkeypatch, {"saturation_fault_s": 0}, 14.0)
     assert sat and sat[-1] - sat[0] > 12.0

@@ -29,8 +29,7 @@ from hil_sim import serve
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(120)
 # the real plant steps in ~3 µs jitted but ~1.2 ms interpreted: 2 kHz real time needs the JIT
-realtime = pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1",
-                              reason="the plant cannot run 2 kHz real time with NUMBA_DISABLE_JIT=1")
+# (needs_jit, conftest.py); the real-time runs go with a busy process per core (cpu_noise)
 
 
 class FakePlant:
@@ -191,6 +190,17 @@ def bench_proc(*argv):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.fixture
+def as_the_loop():
+    """The test process plays ambd's hard loop against the bench: SCHED_FIFO 20 (above the
+    bench's 10) for the test where permitted, as the loop runs; the default scheduler after."""
+    from daemon import rt
+    warning = rt.set_fifo(20)
+    yield warning
+    if warning is None:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def run_loop(drv, seconds, sample, cmd, value=0.01, timeout=0.05, rearm=None, armed=None):
     """Answer every sample for ``seconds``; re-arm after a trip (as the daemon would; once per
     20 ms, the samples already in flight still say TRIPPED) and count those in ``rearm`` (a
@@ -212,8 +222,9 @@ def run_loop(drv, seconds, sample, cmd, value=0.01, timeout=0.05, rearm=None, ar
     return n
 
 
-@realtime
+@pytest.mark.needs_jit
 @pytest.mark.realtime
+@pytest.mark.usefixtures("cpu_noise", "as_the_loop")
 def test_serial_pty_realtime_watchdog_and_bench_killed(tmp_path):
     link = str(tmp_path / "board")
     proc = bench_proc("--transport", "serial", "--link", link, "--seconds", "30", "--rt-priority", "10")
@@ -314,8 +325,9 @@ def test_serial_lockstep_sigterm_removes_link_and_reports(tmp_path):
             proc.wait(5)
 
 
-@realtime
+@pytest.mark.needs_jit
 @pytest.mark.realtime
+@pytest.mark.usefixtures("cpu_noise", "as_the_loop")
 def test_can_udp_multicast_two_processes():
     pytest.importorskip("msgpack")
     port = str(random.Random(os.getpid()).randrange(43200, 44900))
@@ -349,8 +361,9 @@ def test_can_udp_multicast_two_processes():
             proc.wait(5)
 
 
-@realtime
+@pytest.mark.needs_jit
 @pytest.mark.realtime
+@pytest.mark.usefixtures("cpu_noise", "as_the_loop")
 def test_injected_faults_are_counted_and_never_reach_the_sample(tmp_path):
     link = str(tmp_path / "board")
     proc = bench_proc("--transport", "serial", "--link", link, "--seconds", "2.2", "--rt-priority", "10",

@@ -1,0 +1,59 @@
+"""Shared test set-up: the ``needs_jit`` marker and the self-made noise of the real-time runs.
+
+``@pytest.mark.needs_jit``: the test needs numba's JIT (a 2 kHz real-time loop, or tens of
+seconds of plant time in lockstep); skipped, with that reason, under ``NUMBA_DISABLE_JIT=1``
+(where the interpreted plant and bank take ~1 ms per step).  The one place this is decided.
+
+``cpu_noise`` (per test) and ``cpu_noise_module`` (per module, for module-scoped fixtures that
+run the daemon once for several tests): one busy process per core at normal priority for as long
+as the test (module) runs, so that a quiet CI machine tests the loaded case as well
+(``_procs.busy_cores``: killed and reaped afterwards, bounded in time, gone with this process).
+Set ``AMB_TEST_NOISE=0`` to run without them (e.g. to compare).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+from _procs import busy_cores
+
+JIT_OFF = os.environ.get("NUMBA_DISABLE_JIT") == "1"
+NEEDS_JIT_REASON = ("needs the numba JIT: with NUMBA_DISABLE_JIT=1 the interpreted plant and "
+                    "bank cannot keep a 2 kHz real-time loop (nor run tens of seconds of plant "
+                    "time in lockstep)")
+NOISE = os.environ.get("AMB_TEST_NOISE", "1") != "0"
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "needs_jit: skipped under NUMBA_DISABLE_JIT=1 "
+                                       "(conftest.py)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if not JIT_OFF:
+        return
+    skip = pytest.mark.skip(reason=NEEDS_JIT_REASON)
+    for item in items:
+        if item.get_closest_marker("needs_jit") is not None:
+            item.add_marker(skip)
+
+
+def _noise():
+    if not NOISE:
+        yield []
+        return
+    with busy_cores() as pids:
+        yield pids
+
+
+@pytest.fixture
+def cpu_noise():
+    """One busy process per core at normal priority for the test's duration; their pids."""
+    yield from _noise()
+
+
+@pytest.fixture(scope="module")
+def cpu_noise_module():
+    """As ``cpu_noise``, for a whole module (its module-scoped fixtures and tests)."""
+    yield from _noise()
