@@ -232,11 +232,12 @@ class AmbdProc:
     """``ambd`` with a control socket, the JSON log in ``tmp/<name>.log`` and the summary on
     stdout: on the embedded rig (``driver="sim"``), over the pty ``link`` (``"serial"``) or
     udp_multicast ``group`` (``"can"``); ``--seconds``, ``--enable-at`` for ``axes`` (a
-    comma list; None: all), the loop at ``priority``; ``config`` more YAML for its file."""
+    comma list; None: all), the loop at ``priority`` (None: ``loop.priority``, 80); ``config``
+    more YAML for its file."""
 
     def __init__(self, tmp: Path, name: str, driver: str, link=None, group=None,
                  seconds: float = 8.0, enable_at: float | None = 0.5, axes: str | None = None,
-                 priority: str = "0", config: str = "", error=_failed):
+                 priority: str | None = None, config: str = "", error=_failed):
         tmp = Path(tmp)
         self.error = error
         self.sock = str(tmp / f"{name}.sock")
@@ -253,8 +254,9 @@ class AmbdProc:
                      f"channel: '{group[0]}', port: {group[1]}, fd: true}}\n")
         cfg.write_text(text + config)
         cmd = [PY, "-m", "daemon.cli", "--config", str(cfg), "--socket", self.sock,
-               "--seconds", str(seconds), "--summary-json", "--log-format", "json",
-               "--priority", str(priority)]
+               "--seconds", str(seconds), "--summary-json", "--log-format", "json"]
+        if priority is not None:
+            cmd += ["--priority", str(priority)]
         if enable_at is not None:
             cmd += ["--enable-at", str(enable_at)]
             if axes:

@@ -180,7 +180,7 @@ def test_default_socket_path(tmp_path):
 
 
 def test_default_socket_path_agrees_with_the_daemon():
-    config = pytest.importorskip("daemon.config")
+    from daemon import config
     env = {"XDG_RUNTIME_DIR": "/run/user/7"}
     if not os.path.exists(ambctl.SYSTEM_SOCKET_PATH):
         assert ambctl.default_socket_path(env) == config.default_socket_path(env)
@@ -253,7 +253,7 @@ def test_plot_writes_png(tmp_path, capsys):
 
 
 def test_plot_reads_a_simulation_record_in_metres(tmp_path, capsys):
-    record = pytest.importorskip("hil_sim.record")
+    from hil_sim import record
     fs, rpm, n = 2000.0, 9000.0, 1500
     t = np.arange(n) / fs
     ang = (2 * np.pi * rpm / 60 * t) % (2 * np.pi)
@@ -309,8 +309,9 @@ def _time_to(ts, rs, level):
 
 @pytest.mark.slow
 @pytest.mark.realtime
-def test_live_daemon_mu_and_twenty_clients(tmp_path):
-    """On `ambd --sim`: `ambctl set mu` changes the convergence rate visibly in telemetry; an
+@pytest.mark.needs_jit
+def test_live_daemon_mu_and_twenty_clients(tmp_path, cpu_noise):
+    """On `ambd --sim`, beside a busy process on every core (conftest ``cpu_noise``): `ambctl set mu` changes the convergence rate visibly in telemetry; an
     out-of-range or non-finite mu is refused naming the range with the running value unchanged;
     20 clients at once (one sending garbage, one subscribing and never reading) get correct,
     timely replies and leave the loop's deadline misses where they were."""

@@ -1,7 +1,9 @@
 """ambd end to end: the real daemon in a subprocess on the embedded simulated rig, in real time.
 
 The supervisor and the spawn'd hard loop, the real plant, the real bank; we talk to it through
-its command line, its signals and its control socket, and read its --summary-json.
+its command line, its signals and its control socket, and read its --summary-json.  The
+real-time runs go with one busy process per core at normal priority (conftest ``cpu_noise``),
+and are judged on issue 10's targets (tests/_figures.py) whatever the machine's load.
 """
 
 from __future__ import annotations
@@ -16,15 +18,14 @@ import time
 from pathlib import Path
 
 import pytest
+from _figures import AXES, failures, figures
+from _procs import AmbdProc
 from _procs import child_env as _env
-
-realtime = pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1",
-                              reason="interpreted plant and bank cannot keep a 2 kHz real-time loop")
 
 ROOT = Path(__file__).resolve().parents[1]
 AMBD = [sys.executable, "-m", "daemon.cli"]
-MAX_MISSED = 2             # samples a "clean" real-time run may miss (see the skip below)
 READY_TIMEOUT = 240.0       # a cold numba cache compiles the plant, bank and loop kernels
+RUN_S = 8.0                 # the convergence run: 0.5 s uncontrolled, 7.5 s balancing
 
 
 def _request(path: str, obj: dict, timeout: float = 10.0) -> dict:
@@ -60,37 +61,36 @@ def _wait_socket(proc, path: str, timeout: float = READY_TIMEOUT) -> None:
 
 @pytest.mark.slow
 @pytest.mark.realtime
-@realtime
-def test_sim_run_converges_with_a_2khz_loop():
-    """The issue's main job: embedded rig, real time, LMS on all four axes after 0.5 s."""
-    r = subprocess.run(AMBD + ["--sim", "--seconds", "3", "--enable-at", "0.5", "--summary-json",
-                               "--no-control"],
-                       capture_output=True, text=True, timeout=READY_TIMEOUT + 60, env=_env(),
-                       cwd=ROOT)
-    assert r.returncode == 0, r.stderr[-3000:]
-    summary = json.loads(r.stdout)            # stdout is exactly one JSON object
+@pytest.mark.needs_jit
+def test_sim_run_converges_with_a_2khz_loop(tmp_path, cpu_noise):
+    """The issue's main job: embedded rig, real time, LMS on all four axes after 0.5 s, beside a
+    busy process on every core: >= 500x on every axis at the end, >= 99.99 % of the samples
+    processed, the runout after settling never above twice its settled value."""
+    d = AmbdProc(tmp_path, "ambd", "sim", seconds=RUN_S, enable_at=0.5)
+    try:
+        d.wait_ready(READY_TIMEOUT)
+        summary = d.finish(timeout=60)            # stdout is exactly one JSON object
+    finally:
+        d.close()
     loop = summary["loop"]
+    fig = figures(summary, d.poller.obs)
     print(json.dumps(summary, indent=1))
+    print(f"figures: {json.dumps(fig)}; busy processes {cpu_noise}")
     assert abs(loop["rate_hz"] - 2000.0) < 100.0
-    assert 5400 <= loop["ticks"] <= 6600          # ~3 s at 2 kHz
+    assert 0.9 * 2000 * RUN_S <= loop["ticks"] <= 1.1 * 2000 * RUN_S
     for key in ("wake_latency_us", "compute_us"):
         assert set(loop[key]) == {"p50", "p99", "p999", "max"}
         assert 0 < loop[key]["p50"] <= loop[key]["p99"] <= loop[key]["p999"] <= loop[key]["max"]
-    assert summary["driver"]["kind"] == "sim" and summary["driver"]["frames_in"] > 5000
-    if loop["overruns"] > MAX_MISSED:
-        # each sample the loop misses leaves the plant one period on a held command, which on
-        # this model is a tens-of-µm kick that can trip the bank's guards: the convergence
-        # figures below are only meaningful for a clean real-time run
-        pytest.skip(f"machine too loaded for a real-time run: the loop missed {loop['overruns']} "
-                    f"of {loop['ticks']} samples (more than {MAX_MISSED})")
-    for axis in ("1x", "1y", "2x", "2y"):
+    assert summary["driver"]["kind"] == "sim" and summary["driver"]["frames_in"] > 0.9 * 2000 * RUN_S
+    for axis in AXES:
         ax = summary["axes"][axis]
         # paper imbalance: tens of µm uncontrolled (75 µm at bearing 1)
-        assert ax["runout_um_before"] > 20.0, ax
+        assert ax["runout_um_before"] is not None and ax["runout_um_before"] > 20.0, ax
         # the measured attenuation, not a constant: before / after from the recorded volts
         assert ax["attenuation"] == pytest.approx(ax["runout_um_before"] / ax["runout_um"], rel=2e-2)
-        assert ax["attenuation"] > 10.0, ax
-        assert ax["state"] in ("converging", "locked")
+        assert ax["state"] in ("converging", "locked") and ax["fault"] is None, (axis, ax)
+    bad = failures(fig)
+    assert not bad, bad
 
 
 def test_bad_config_is_refused_with_the_key_and_range(tmp_path):
@@ -108,8 +108,8 @@ def test_bad_config_is_refused_with_the_key_and_range(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.realtime
-@realtime
-def test_control_reload_and_sigterm(tmp_path):
+@pytest.mark.needs_jit
+def test_control_reload_and_sigterm(tmp_path, cpu_noise):
     """Live set through the socket (validated, acked), SIGHUP with a bad file refused and the
     running config kept, SIGTERM: fade, stop, exit 0 quickly."""
     sock = str(tmp_path / "ambd.sock")
@@ -149,9 +149,7 @@ def test_control_reload_and_sigterm(tmp_path):
                 break
             time.sleep(0.1)
         assert all(st["axes"][a]["enabled"] for a in ("1x", "1y", "2x", "2y"))
-        loaded = st["loop"]["overruns"] > MAX_MISSED
-        if not loaded:       # a machine that made the loop miss samples may fault an axis
-            assert all(x is not None and x > 10 for x in att), (att, st["axes"])
+        assert all(x is not None and x > 10 for x in att), (att, st["axes"])
         # SIGHUP with a good file: applied (the file's mu for 1y replaces the running one)
         good = (ROOT / "systemd" / "ambd-sim.yaml").read_text().replace(
             "  1y: {}", "  1y: {mu: 0.03}").replace("  1x: {}", "  1x: {mu: 0.02}")
@@ -278,8 +276,8 @@ def gappy_driver(**kw):
 
 @pytest.mark.slow
 @pytest.mark.realtime
-@realtime
-def test_loss_of_samples_safe_state_and_recovery(tmp_path, monkeypatch):
+@pytest.mark.needs_jit
+def test_loss_of_samples_safe_state_and_recovery(tmp_path, monkeypatch, cpu_noise):
     import numpy as np
 
     from daemon import shm
@@ -305,7 +303,6 @@ def test_loss_of_samples_safe_state_and_recovery(tmp_path, monkeypatch):
             time.sleep(0.002)
         st = sup.status()
         axes_end = {a: (v["state"], v["fault"]) for a, v in st["axes"].items()}
-        missed = st["loop"]["overruns"]
         assert seen_safe, "the safe state was never reported"
         assert st["state"] == "running", st["state"]            # recovered
         assert sup.status_blk.get(shm.S_SAMPLE_LOSS) == 1
@@ -324,13 +321,12 @@ def test_loss_of_samples_safe_state_and_recovery(tmp_path, monkeypatch):
     assert np.all(log[silent, 2:6] == 0.0)
     assert log[i0, 0] - log[i0 - 1, 0] < 0.020
     # after it: the correction does not jump back, it fades in (the bank re-acquires the tach
-    # first) — unless an axis latched a fault of its own meanwhile (a loaded machine)
+    # first), and it is live again at the end on the axes without a fault
     after = log[~silent][i0:]
     assert np.abs(after[:2, 2:6]).max() < 0.5 * np.abs(log[i0 - 50:i0, 2:6]).max()
     live = [i for i, a in enumerate(("1x", "1y", "2x", "2y")) if axes_end[a][1] is None]
-    assert live or missed > MAX_MISSED, axes_end
-    if live:
-        assert np.abs(after[-200:, [2 + i for i in live]]).max() > 0.01, axes_end
+    assert live, axes_end
+    assert np.abs(after[-200:, [2 + i for i in live]]).max() > 0.01, axes_end
 
 
 # ------------------------------------------------------------------------------------------
@@ -386,8 +382,8 @@ def test_rt_setup_not_permitted_warns_once_each_and_goes_on():
 
 @pytest.mark.slow
 @pytest.mark.realtime
-@realtime
-def test_supervisor_notices_a_stopped_loop_within_50ms():
+@pytest.mark.needs_jit
+def test_supervisor_notices_a_stopped_loop_within_50ms(cpu_noise):
     from daemon.config import build_config
     from daemon.supervisor import Supervisor
 

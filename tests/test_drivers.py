@@ -187,7 +187,6 @@ def test_sim_real_plant_one_withheld_command_predicted_vs_held():
     size at 12,000 rpm; on a balanced rotor, so that only the correction's error moves it):
     a withheld command kicks sensor 1x when the board holds corr, and not measurably when it
     applies the command's prediction for that period."""
-    pytest.importorskip("hil_sim.plant")
 
     def u(m):
         ph = 2 * math.pi * 200 * m / 2000.0
@@ -236,7 +235,6 @@ def test_sim_real_plant_pc_silent_for_good_fade_vs_cut():
     to 0 V) against this one (4 predictions, the 1x continuation with rot, faded out over
     20 ms at the trip): the largest sensor deviation with the fade stays under the 0.8 V guard
     and is well below the cut's."""
-    pytest.importorskip("hil_sim.plant")
     fs, f = 2000.0, 200.0
     rot = np.array([math.cos(2 * math.pi * f / fs)])
 
@@ -527,7 +525,7 @@ def test_serial_pty_round_trip_and_timeout(tmp_path):
 
 # --- CAN over python-can's virtual bus --------------------------------------------------------
 def test_can_virtual_round_trip_and_bad_frames():
-    can = pytest.importorskip("can")
+    import can
     ch = f"amb-test-{os.getpid()}"
     board = can.Bus(interface="virtual", channel=ch)
     sample = S.new_sample()
@@ -580,7 +578,6 @@ def test_can_virtual_round_trip_and_bad_frames():
 
 
 def test_sim_with_the_real_plant_lockstep_correction_reaches_it():
-    pytest.importorskip("hil_sim.plant")
     runs = []
     for corr in (0.0, 0.5):
         sample, cmd = S.new_sample(), S.new_command()
@@ -696,7 +693,7 @@ def test_serial_socket_url_and_exclusive_pty(tmp_path):
 
 def test_can_udp_multicast_stray_datagram_is_counted_not_fatal():
     pytest.importorskip("msgpack")
-    can = pytest.importorskip("can")
+    import can
     import socket
     port = 44900 + os.getpid() % 90
     group = "239.74.163.2"

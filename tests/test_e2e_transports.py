@@ -1,4 +1,5 @@
-"""Issue 4 acceptance: two processes over each REAL transport, in real time at 12,000 rpm.
+"""Issues 4 and 10 acceptance: two processes over each REAL transport, in real time at 12,000 rpm,
+beside a busy process on every core.
 
 ``ambd`` (supervisor + SCHED_FIFO hard loop) against ``amb-hil serve`` (the bench playing the DSP
 board around the plant), talking only through the real bytes:
@@ -7,24 +8,20 @@ board around the plant), talking only through the real bytes:
 * CAN FD: python-can ``udp_multicast`` between the two processes, the ``can`` driver, on a random
   multicast group and port per run so parallel runs cannot collide.
 
-Asserted: the LMS on 1x converges through the link (>= 20 dB within 4 s of switching it on, in
-the daemon's status -- measured 1x runout against its baseline; at exit the summary's
-attenuation, runout before / after from the recorded volts, >= 10), every sample frame
-decoded (frames_bad 0, frames_in close to the ticks); SIGKILL of the bench: the daemon writes a
-zero correction within 20 ms of the last sample (measured on the CAN wire itself by a third
+Each convergence run (one per transport, 8 s, the LMS on all four axes after 0.5 s) goes with
+one busy process per core at normal priority (conftest ``cpu_noise_module``): a quiet machine
+tests the loaded case too, and no figure is excused by load.  Asserted (issue 10's targets,
+tests/_figures.py): at the end every axis attenuated >= 500x (the summary: runout before / after
+from the recorded volts); the loop processed >= 99.99 % of the samples the board sent; from 2 s
+after the enable to the stop the runout never above twice its settled value; no latched fault
+in the daemon's full-rate record; every axis >= 20 dB within 4 s of the enable; every frame
+decoded (frames_bad 0, frames_in close to the ticks).  SIGKILL of the bench: the daemon writes
+a zero correction within 20 ms of the last sample (measured on the CAN wire itself by a third
 listener, kernel receive timestamps), reports ``safe``/``samples_lost``, keeps running and
 converges again on a new bench on the same bus; SIGKILL of the daemon: its loop dies with it and
 the bench's board watchdog zeroes the correction within its timeout (+ one bench tick).
 
-Robustness on a loaded 2-core machine: generous bounded timeouts; a convergence run is repeated
-(at most 3 times) only when the operating system spoiled it -- the hard loop missed more than 2
-samples after 1x was switched on and 1x never reached 20 dB -- and skipped, naming the missed
-samples, if all three were spoiled; the physics bounds never move.  Why missed samples matter: on a
-late sample the board holds the last command for the missing periods, and this plant answers a
-0.5 V x 0.5 ms error on 1x with a ~52 um excursion (its rigid-body dynamics; hil_sim.plant, noise
-off), so with a converged ~1 V correction a few held samples latch the bank's 145 um displacement
-guard.  ``test_lms_stays_converged_to_the_end_of_the_run`` therefore xfails, naming the samples
-missing just before the latched fault, when that is what happened; with none missing it fails.
+Bounds on a loaded 2-core machine: generous bounded timeouts; the physics bounds never move.
 RT priorities 85 (loop) / 84 (bench), above the 80/70 of the other real-time runs on the shared
 machine (override: AMB_E2E_LOOP_PRIO / AMB_E2E_BENCH_PRIO).
 """
@@ -33,21 +30,17 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _procs import Poller, terminate, wait_control, wait_ready_line
-from _procs import child_env as _env
+from _figures import AXES, TARGET_ATTENUATION, failures, figures
+from _procs import AmbdProc, ServeProc, mcast_group
 
 ROOT = Path(__file__).resolve().parents[1]
-PY = sys.executable
 READY_TIMEOUT = 240.0          # a cold numba cache compiles the plant, bank and loop kernels
 ROOT_USER = os.geteuid() == 0
 LOOP_PRIO = os.environ.get("AMB_E2E_LOOP_PRIO", "85" if ROOT_USER else "0")
@@ -55,107 +48,30 @@ LOOP_PRIO = os.environ.get("AMB_E2E_LOOP_PRIO", "85" if ROOT_USER else "0")
 # the fault matrix): two RT processes of theirs on 2 cores would otherwise starve ours
 BENCH_PRIO = os.environ.get("AMB_E2E_BENCH_PRIO", "84" if ROOT_USER else "0")
 ENABLE_AT = 0.5                # s after the loop ticks
-CONVERGE_S = 4.0               # 1x must reach 20 dB within this long after it is enabled
-ATT_DB = 20.0                  # the acceptance figure: >= 20 dB on 1x
-MAX_MISSED = 2                 # missed samples after enable that still make a clean run
-ATTEMPTS = 3                   # runs spoiled by the OS (missed samples) are repeated this often
+RUN_S = 8.0                    # a convergence run: 0.5 s uncontrolled, 7.5 s balancing
+CONVERGE_S = 4.0               # every axis must reach 20 dB within this long after the enable
+ATT_DB = 20.0
 DETECT_S = 0.020               # loss of samples detected within 20 ms
 
 pytestmark = [
     pytest.mark.realtime,
-    pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1",
-                       reason="interpreted plant and bank cannot keep a 2 kHz real-time loop"),
+    pytest.mark.needs_jit,
     pytest.mark.timeout(900),
 ]
 
 
-def _group():
-    """A random administratively scoped multicast group and port for this run."""
-    r = random.SystemRandom()
-    return f"239.74.{r.randint(1, 254)}.{r.randint(1, 254)}", r.randint(20000, 60000)
+def Bench(tmp: Path, name: str, transport: str, link=None, group=None) -> ServeProc:
+    """``amb-hil serve`` in real time at this module's bench priority."""
+    return ServeProc(tmp, name, transport, link=link, group=group, priority=BENCH_PRIO)
 
 
-class Bench:
-    """One ``amb-hil serve --json`` process in real time (stderr in a file)."""
-
-    def __init__(self, tmp: Path, name: str, transport: str, link=None, group=None):
-        self.err_path = tmp / f"{name}.err"
-        self.err = open(self.err_path, "w")
-        cmd = [PY, "-m", "hil_sim.serve", "--transport", transport, "--json",
-               "--rt-priority", BENCH_PRIO]
-        if transport == "serial":
-            cmd += ["--link", link]
-        else:
-            cmd += ["--can-interface", "udp_multicast", "--can-channel", group[0],
-                    "--can-opt", f"port={group[1]}"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.err, text=True,
-                                     env=_env(), cwd=ROOT)
-        self.summary = None
-
-    def wait_ready(self, timeout=120.0):
-        wait_ready_line(self.proc, self.err_path, timeout)
-
-    def stop(self) -> dict | None:
-        """SIGTERM (clean stop, JSON summary on stdout); SIGKILL if it does not stop."""
-        out = terminate(self.proc, 20, 10)
-        self.err.close()
-        if out and out.strip():
-            self.summary = json.loads(out.strip().splitlines()[-1])
-        return self.summary
-
-
-class Daemon:
-    """``ambd`` with a control socket, the JSON log in a file and the summary on stdout."""
-
-    def __init__(self, tmp: Path, name: str, transport: str, link=None, group=None,
-                 seconds: float = 6.0, enable_at: float | None = ENABLE_AT):
-        self.tmp = tmp
-        self.sock = str(tmp / f"{name}.sock")
-        self.log_path = tmp / f"{name}.log"
-        self.log = open(self.log_path, "w")
-        cfg = tmp / f"{name}.yaml"
-        text = f"telemetry: {{record_dir: '{tmp}'}}\n"
-        if transport == "serial":
-            text += f"driver: {{kind: serial, serial: {{url: '{link}'}}}}\n"
-        else:       # the CLI has no port flag: the bus mapping goes to can.Bus(**bus) unchanged
-            text += (f"driver:\n  kind: can\n  can:\n    bus: {{interface: udp_multicast, "
-                     f"channel: '{group[0]}', port: {group[1]}, fd: true}}\n")
-        cfg.write_text(text)
-        cmd = [PY, "-m", "daemon.cli", "--config", str(cfg), "--socket", self.sock,
-               "--seconds", str(seconds), "--summary-json", "--log-format", "json",
-               "--priority", LOOP_PRIO]
-        if enable_at is not None:
-            cmd += ["--enable-at", str(enable_at), "--axes", "1x"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True,
-                                     env=_env(), cwd=ROOT)
-        self.poller = None
-
-    def wait_ready(self):
-        wait_control(self.proc, self.sock, READY_TIMEOUT, poll_s=0.05,
-                     exited=lambda rc: f"ambd exited {rc}: {self.log_path.read_text()[-3000:]}").close()
-        self.poller = Poller(self.sock)
-        self.poller.start()
-
-    def finish(self, timeout=60.0) -> dict:
-        """Wait for --seconds to run out; the summary JSON (stdout is exactly one object)."""
-        try:
-            out, _ = self.proc.communicate(timeout=timeout)
-        finally:
-            self.close()
-        assert self.proc.returncode == 0, self.log_path.read_text()[-3000:]
-        return json.loads(out)
-
-    def close(self):
-        if self.poller is not None:
-            self.poller.stop_evt.set()
-            self.poller.join(5)
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.communicate()
-        self.log.close()
-
-    def events(self) -> list[dict]:
-        return [json.loads(ln) for ln in self.log_path.read_text().splitlines() if ln.startswith("{")]
+def Daemon(tmp: Path, name: str, transport: str, link=None, group=None, seconds: float = 6.0,
+           enable_at: float | None = ENABLE_AT, axes: str | None = "1x") -> AmbdProc:
+    """``ambd`` over ``transport`` at this module's loop priority."""
+    d = AmbdProc(tmp, name, transport, link=link, group=group, seconds=seconds,
+                 enable_at=enable_at, axes=axes, priority=LOOP_PRIO)
+    d.wait_ready = lambda: AmbdProc.wait_ready(d, READY_TIMEOUT)
+    return d
 
 
 class Sniffer(threading.Thread):
@@ -196,13 +112,18 @@ def _att_1x(st) -> float:
     return (st.get("axes", {}).get("1x", {}).get("attenuation_db") or 0.0) if st else 0.0
 
 
-def _first_20db(obs, t_from):
-    """(seconds after t_from, status) of the first poll with 1x >= 20 dB and no fault, or None."""
+def _first_20db(obs, t_from, axes=AXES) -> dict:
+    """Per axis: seconds after ``t_from`` of the first poll with that axis >= 20 dB, no fault on
+    it and no daemon safe state (None if never)."""
+    out = {a: None for a in axes}
     for t, st in obs:
-        if t >= t_from and st.get("safety", {}).get("reason") is None and \
-                st["axes"]["1x"]["fault"] is None and _att_1x(st) >= ATT_DB:
-            return t - t_from, st
-    return None, None
+        if t < t_from or st.get("safety", {}).get("reason") is not None:
+            continue
+        for a in axes:
+            ax = st["axes"][a]
+            if out[a] is None and ax["fault"] is None and (ax["attenuation_db"] or 0.0) >= ATT_DB:
+                out[a] = t - t_from
+    return out
 
 
 def _record(ctl, path, seconds):
@@ -213,56 +134,67 @@ LATCHED = ("nonfinite_input", "nonfinite_state", "error_growth", "weight_limit",
            "saturation_timeout", "displacement_limit", "sensor_stuck")
 
 
-def _gap_before_fault(rec_path, axis="1x", window_s=0.05):
-    """From the daemon's full-rate record: (board t of the first fault on ``axis``, samples
-    missing in the ``window_s`` before it, the fault's name, the longest run of consecutive
-    missing samples in that window); (None, 0, None, 0) if no fault."""
+def _first_fault(rec_path, axes=AXES, window_s=0.05, kinds=None) -> dict | None:
+    """From the daemon's full-rate record, the first fault (of ``kinds``, names; None: any) on
+    any of ``axes``: its axis, name, board time, the samples missing in the ``window_s`` before
+    it and the longest run of them; None if there was none."""
     from hil_sim.record import read_record
     from lms_core.bank import FAULT_NAMES
     cols, _ = read_record(str(rec_path))
-    f = np.flatnonzero(cols[f"fault_{axis}"])
-    if not len(f):
-        return None, 0, None, 0
-    i = int(f[0])
+    codes = None if kinds is None else [FAULT_NAMES.index(k) for k in kinds]
+    first = None
+    for a in axes:
+        fa = cols[f"fault_{a}"]
+        f = np.flatnonzero(fa if codes is None else np.isin(fa, codes))
+        if len(f) and (first is None or f[0] < first[1]):
+            first = (a, int(f[0]))
+    if first is None:
+        return None
+    a, i = first
     t = cols["t"]
     w = (t >= t[i] - window_s) & (t <= t[i])
     seq = cols["seq"][w]
     d = np.diff(seq) - 1 if len(seq) > 1 else np.zeros(1)
-    return float(t[i]), int(np.sum(d)), FAULT_NAMES[int(cols[f"fault_{axis}"][i])], int(d.max())
+    return {"axis": a, "fault": FAULT_NAMES[int(cols[f"fault_{a}"][i])], "t": float(t[i]),
+            "missing_before": int(np.sum(d)), "longest_gap_before": int(d.max())}
 
 
-def _run_once(tmp: Path, transport: str, n: int) -> dict:
-    """One 6 s real-time run: bench up, ambd with 1x on after 0.5 s, a full-rate record of the
-    whole run, status polled every ~10 ms."""
-    group = _group() if transport == "can" else None
-    link = str(tmp / f"board{n}") if transport == "serial" else None
-    bench = Bench(tmp, f"bench{n}", transport, link=link, group=group)
+@pytest.fixture(scope="module", params=["serial", "can"])
+def converged(request, tmp_path_factory, cpu_noise_module):
+    """One run per transport beside the busy processes: bench up, ambd with all four axes on
+    after 0.5 s for 8 s, a full-rate record of the run, status polled every ~10 ms."""
+    transport = request.param
+    tmp = tmp_path_factory.mktemp(f"conv_{transport}")
+    group = mcast_group() if transport == "can" else None
+    link = str(tmp / "board") if transport == "serial" else None
+    bench = Bench(tmp, "bench", transport, link=link, group=group)
     d = None
     try:
         bench.wait_ready()
-        d = Daemon(tmp, f"ambd{n}", transport, link=link, group=group, seconds=6.0)
+        d = Daemon(tmp, "ambd", transport, link=link, group=group, seconds=RUN_S, axes=None)
         d.wait_ready()
         from daemon.ambctl import Client
-        ctl = Client(d.sock, timeout=5.0)
-        _record(ctl, tmp / f"run{n}.csv", 5.0)
-        ctl.close()
-        t_on, _ = d.poller.wait_for(lambda s: s["axes"]["1x"]["enabled"], 10, "1x enabled", d.proc)
+        with Client(d.sock, timeout=5.0) as ctl:
+            _record(ctl, tmp / "run.csv", RUN_S)
+        t_on, _ = d.poller.wait_for(lambda s: all(s["axes"][a]["enabled"] for a in AXES), 10,
+                                    "all axes enabled", d.proc)
         summary = d.finish(timeout=60)
-        t20, st20 = _first_20db(d.poller.obs, t_on)
-        on = [st["loop"]["overruns"] for _, st in d.poller.obs if st["axes"]["1x"]["enabled"]]
-        fault_t, gap_before, fault_name, gap_run = _gap_before_fault(tmp / f"run{n}.csv")
-        res = {"transport": transport, "summary": summary, "t20": t20, "st20": st20,
-               "missed_after_on": on[-1] - on[0] if on else None, "bench": bench.stop(),
-               "fault_t": fault_t, "gap_before_fault": gap_before, "fault": fault_name,
-               "gap_run_before_fault": gap_run, "events": d.events()}
+        b = bench.stop()
+        fig = figures(summary, d.poller.obs, b)
+        res = {"transport": transport, "summary": summary, "bench": b, "figures": fig,
+               "t20": _first_20db(d.poller.obs, t_on), "fault": _first_fault(tmp / "run.csv"),
+               "latched": _first_fault(tmp / "run.csv", kinds=LATCHED),
+               "events": d.events(), "noise_pids": cpu_noise_module}
         s = summary
-        print(f"\n{transport} run {n}: 1x {s['axes']['1x']}; 20 dB after {t20} s "
-              f"({st20 and st20['axes']['1x']['attenuation_db']} dB); loop ticks {s['loop']['ticks']} "
-              f"overruns {s['loop']['overruns']} (after 1x on {res['missed_after_on']}); driver "
-              f"{s['driver']}; bench frames_out {res['bench']['frames_out']} overruns "
-              f"{res['bench']['overruns']} commands {res['bench']['commands']} watchdog trips "
-              f"{res['bench']['watchdog']['trips']}; first latched fault at t={fault_t} with "
-              f"{gap_before} samples missing in the 50 ms before")
+        print(f"\n{transport}: attenuation {fig['attenuation']}; runout after settling "
+              f"{ {a: (round(r['worst_um'] or 0, 3), round(r['settled_um'], 3)) for a, r in fig['runout'].items()} } "
+              f"(worst, settled um); samples {fig['samples']}; 20 dB after {res['t20']} s; "
+              f"loop ticks {s['loop']['ticks']} overruns {s['loop']['overruns']} wake "
+              f"{s['loop']['wake_latency_us']}; driver {s['driver']}; bench frames_out "
+              f"{b['frames_out']} overruns {b['overruns']} commands {b['commands']} lookahead "
+              f"{b['lookahead']} watchdog trips {b['watchdog']['trips']}; first fault {res['fault']}, "
+              f"first latched fault {res['latched']}; "
+              f"busy processes {cpu_noise_module}")
         return res
     finally:
         if d is not None:
@@ -270,79 +202,54 @@ def _run_once(tmp: Path, transport: str, n: int) -> dict:
         bench.stop()
 
 
-@pytest.fixture(scope="module", params=["serial", "can"])
-def converged(request, tmp_path_factory):
-    """A run per transport; repeated (at most ATTEMPTS) only when the OS spoiled it: 1x latched a
-    guard fault right after samples went missing, before it could reach 20 dB."""
-    transport = request.param
-    tmp = tmp_path_factory.mktemp(f"conv_{transport}")
-    runs = []
-    for n in range(ATTEMPTS):
-        r = _run_once(tmp, transport, n)
-        runs.append(r)
-        if r["t20"] is not None or r["missed_after_on"] <= MAX_MISSED:
-            break          # reached 20 dB, or a run the OS did not spoil: judge this one
-    else:
-        pytest.skip(f"machine too loaded: in all {ATTEMPTS} {transport} runs the loop missed more "
-                    f"than {MAX_MISSED} samples after 1x was on "
-                    f"({[x['missed_after_on'] for x in runs]}) and 1x did not reach 20 dB")
-    r["attempts"] = len(runs)
-    return r
-
-
 @pytest.mark.slow
 def test_lms_converges_through_the_real_bytes(converged):
-    """>= 20 dB on 1x at 12,000 rpm within 4 s of switching it on, every frame decoded."""
+    """Every axis >= 20 dB within 4 s of the enable and >= 500x at the end of the run, every
+    frame decoded, the board's samples processed."""
     r = converged
     s = r["summary"]
-    ax, loop, drv = s["axes"]["1x"], s["loop"], s["driver"]
+    loop, drv = s["loop"], s["driver"]
     assert drv["kind"] == r["transport"]
     # the data flowed at the board's rate and every frame was good
     assert drv["frames_bad"] == 0, drv
-    assert loop["ticks"] > 0.8 * 2000 * 6.0, loop
+    assert loop["ticks"] > 0.8 * 2000 * RUN_S, loop
     # each tick consumed one decoded frame; frames read but not ticked are stale ones skipped
     # after a late wake-up (latest=True), which the loop counts as sequence gaps
     assert loop["ticks"] <= drv["frames_in"] <= loop["ticks"] + drv["seq_gaps"] + 2, (loop, drv)
     b = r["bench"]
     assert b["commands"]["bad"] == 0 and b["commands"]["valid"] >= loop["ticks"] * 0.99, b["commands"]
-    # the physics: the paper imbalance uncontrolled, then >= 20 dB through the link
-    assert ax["runout_um_before"] > 20.0, ax
-    assert r["t20"] is not None, f"1x never reached {ATT_DB} dB without a fault: {ax}"
-    assert r["t20"] <= CONVERGE_S, r["t20"]
-    assert r["st20"]["axes"]["1x"]["state"] in ("converging", "locked")
-    # the other axes stayed off (--axes 1x)
-    assert all(s["axes"][a]["state"] == "idle" for a in ("1y", "2x", "2y"))
+    # the physics: the paper imbalance uncontrolled, then >= 20 dB through the link, soon
+    for a in AXES:
+        ax = s["axes"][a]
+        assert ax["runout_um_before"] is not None and ax["runout_um_before"] > 20.0, (a, ax)
+        assert ax["attenuation"] == pytest.approx(ax["runout_um_before"] / ax["runout_um"],
+                                                  rel=2e-2), (a, ax)
+    late = {a: t for a, t in r["t20"].items() if t is None or t > CONVERGE_S}
+    assert not late, f"axes not at {ATT_DB} dB within {CONVERGE_S} s of the enable: {late}"
+    fig = r["figures"]
+    bad = failures(fig, ("attenuation", "samples"))
+    assert not bad, bad
 
 
 @pytest.mark.slow
 def test_lms_stays_converged_to_the_end_of_the_run(converged):
-    """No latched fault on 1x in the whole record, and at exit: attenuation (runout before /
-    after, from the record) >= 10.
-
-    Late and skipped samples (the loop's, or on the pty the kernel's delivery work) do not
-    matter any more: every command carries the bank's predictions for the next four periods,
-    which the board applies over a period whose command is late (protocol v2).  Before that, a
-    held command over a missing period kicked the rotor (~50 um per period) and bursts latched
-    displacement_limit here.  What the board cannot bridge is a stall longer than the look-ahead
-    (more than four consecutive periods without a command: counted by the bench as
-    ``lookahead.exhausted``, or a watchdog trip) — only that is an expected failure.
-    """
+    """Converged to the target, no latched fault anywhere in the full-rate record, and from 2 s
+    after the enable to the stop the runout of every axis never above twice its settled value:
+    every late command bridged (the board's predictions), none kicked the rotor."""
     r = converged
-    ax = r["summary"]["axes"]["1x"]
     la = r["bench"]["lookahead"]
-    trips = r["bench"]["watchdog"]["trips"]
-    print(f"{r['transport']}: loop missed {r['missed_after_on']} samples after 1x was on; board "
-          f"used the look-ahead in {la['used']} periods, ran past it in {la['exhausted']}, "
-          f"{trips} watchdog trips; first fault {r['fault']} at t={r['fault_t']}")
-    if r["fault"] in LATCHED and (la["exhausted"] > 0 or trips > 0):
-        pytest.xfail(f"KNOWN: a stall longer than the look-ahead ({la['exhausted']} periods past "
-                     f"it, {trips} watchdog trips; longest run of missing samples before the "
-                     f"fault {r['gap_run_before_fault']}): 1x latched {r['fault']} at "
-                     f"t={r['fault_t']} s")
-    assert r["fault"] not in LATCHED, (r["fault"], r["fault_t"], r["gap_before_fault"], la)
-    assert ax["fault"] is None and ax["state"] in ("converging", "locked"), ax
-    assert ax["attenuation"] == pytest.approx(ax["runout_um_before"] / ax["runout_um"], rel=2e-2)
-    assert ax["attenuation"] >= 10.0, ax
+    print(f"{r['transport']}: board used the look-ahead in {la['used']} periods, ran past it in "
+          f"{la['exhausted']}, {r['bench']['watchdog']['trips']} watchdog trips; first fault "
+          f"{r['fault']}; first latched {r['latched']}")
+    fig = r["figures"]
+    assert fig["attenuation_min"] >= TARGET_ATTENUATION, \
+        f"did not converge to the target, so cannot stay there: {fig['attenuation']}"
+    assert r["latched"] is None, (r["latched"], la)
+    for a in AXES:
+        ax = r["summary"]["axes"][a]
+        assert ax["fault"] is None and ax["state"] in ("converging", "locked"), (a, ax)
+    rises = failures(fig, ("runout",))
+    assert not rises, rises
 
 
 def _converge(d: "Daemon", timeout=5.0, max_resets=3):
@@ -383,13 +290,13 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_bench_killed_safe_within_20ms_keeps_running_and_recovers(tmp_path):
+def test_bench_killed_safe_within_20ms_keeps_running_and_recovers(tmp_path, cpu_noise):
     """CAN FD over udp_multicast, with a third node on the bus listening (kernel timestamps):
     SIGKILL the bench; the daemon's first zero command follows the last sample within 20 ms; it
     reports safe/samples_lost, keeps running, and converges again on a new bench."""
     from drivers import protocol as P
     from drivers import sample as S
-    group = _group()
+    group = mcast_group()
     sniffer = Sniffer(group)
     sniffer.start()
     bench = Bench(tmp_path, "benchA", "can", group=group)
@@ -478,12 +385,6 @@ def test_bench_killed_safe_within_20ms_keeps_running_and_recovers(tmp_path):
         t20, st20, resets = _converge(d, timeout=6.0)
         print(f"new bench: samples back {t_back - t_b2:.3f} s after it was ready; 1x >= 20 dB "
               f"({st20 and st20['axes']['1x']['attenuation_db']} dB) after {t20} s, resets {resets}")
-        if t20 is None:
-            missed = d.poller.latest()["loop"]["overruns"] - st["loop"]["overruns"]
-            if missed > MAX_MISSED:
-                pytest.skip(f"machine too loaded to judge the re-convergence: the loop missed {missed} "
-                            f"samples on the new bench and 1x latched a guard fault {resets} times "
-                            f"(the loss detection above passed)")
         assert t20 is not None, f"1x did not converge again: {d.poller.latest()['axes']['1x']}"
         d.proc.send_signal(signal.SIGTERM)
         summary = d.finish(timeout=60)
@@ -499,10 +400,10 @@ def test_bench_killed_safe_within_20ms_keeps_running_and_recovers(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("transport", ["serial", "can"])
-def test_daemon_killed_board_watchdog_zeroes_the_correction(tmp_path, transport):
+def test_daemon_killed_board_watchdog_zeroes_the_correction(tmp_path, transport, cpu_noise):
     """SIGKILL the daemon's main process: its hard loop dies with it (PR_SET_PDEATHSIG) and the
     bench's board watchdog trips within its timeout (+ one bench tick), outputs zero."""
-    group = _group() if transport == "can" else None
+    group = mcast_group() if transport == "can" else None
     link = str(tmp_path / "board") if transport == "serial" else None
     bench = Bench(tmp_path, "bench", transport, link=link, group=group)
     d = None
@@ -513,7 +414,7 @@ def test_daemon_killed_board_watchdog_zeroes_the_correction(tmp_path, transport)
         d.poller.wait_for(lambda s: s["axes"]["1x"]["enabled"] and s["axes"]["1x"]["state"] in
                           ("converging", "locked") and abs(s["axes"]["1x"]["weight_norm"]) > 0, 10,
                           "1x on and adapting", d.proc)
-        loop_pid = next(e["pid"] for e in d.events() if e["event"] == "loop_starting")
+        loop_pid = d.loop_pid()
         assert _alive(loop_pid)
         d.poller.stop_evt.set()
         d.poller.join(5)

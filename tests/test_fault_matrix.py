@@ -13,7 +13,8 @@ three successive ``amb-hil serve --transport serial`` benches on the same pty li
 * bench 2, lockstep, restarted again: recovery after the operator's reset, then a stuck sensor
   (latched, reset, recovery).
 
-The daemon runs with ``safety.sample_timeout_s: 0.1`` (and ``loop.stall_ms: 400``) so that a
+The whole run goes with one busy process per core at normal priority beside it (conftest
+``cpu_noise_module``).  The daemon runs with ``safety.sample_timeout_s: 0.1`` (and ``loop.stall_ms: 400``) so that a
 frame lost in lockstep is a board sequence gap, not a loss of samples; the real-time cases are
 longer than that.  One run of everything takes about 35 s on the shared 2-core machine with a
 warm numba cache.
@@ -51,8 +52,7 @@ READY_TIMEOUT = 240.0          # a cold numba cache compiles the plant, bank and
 
 pytestmark = [
     pytest.mark.realtime,
-    pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1",
-                       reason="interpreted plant and bank cannot keep a 2 kHz real-time loop"),
+    pytest.mark.needs_jit,
     pytest.mark.timeout(600),
 ]
 
@@ -149,8 +149,9 @@ def _att_rec(matrix, seg, t_lo, t_hi):
 
 
 @pytest.fixture(scope="module")
-def matrix(tmp_path_factory):
-    """Run the whole schedule once; every test below asserts on its results."""
+def matrix(tmp_path_factory, cpu_noise_module):
+    """Run the whole schedule once, beside a busy process on every core (conftest); every test
+    below asserts on its results."""
     tmp = tmp_path_factory.mktemp("faults")
     link = str(tmp / "board")
     sock = str(tmp / "ambd.sock")
@@ -289,15 +290,15 @@ def matrix(tmp_path_factory):
 # helpers on the record
 
 def _require_usable_run(matrix):
-    """The per-fault checks read plant-time windows of the record: when the shared machine froze
-    the daemon itself (its loop did not wake for > loop.stall_ms, or the supervisor fell so far
-    behind that the telemetry ring overran and rows are missing), those windows are not there
-    to check.  That is reported (test_no_crash... fails on a stall) and these checks skip."""
+    """The per-fault checks read plant-time windows of the record: the daemon must not have
+    frozen (its loop did not wake for > loop.stall_ms) nor the supervisor fallen so far behind
+    that the telemetry ring overran and rows are missing.  On any machine of this class, with
+    the busy processes beside it: a failure here, named, is the finding."""
     lost = matrix["final_status"]["loop"]["telemetry_lost"]
     stalls = [ln for ln in matrix["log"] if ln["event"] == "loop_stalled"]
-    if lost or stalls:
-        pytest.skip(f"machine overloaded during the run: {lost} telemetry records lost, "
-                    f"{len(stalls)} loop stalls (longest {max([ln['ms_since_tick'] for ln in stalls] or [0])} ms)")
+    assert not lost and not stalls, (
+        f"the run is not usable: {lost} telemetry records lost, {len(stalls)} loop stalls "
+        f"(longest {max([ln['ms_since_tick'] for ln in stalls] or [0])} ms)")
 
 
 def _seg(matrix, n):

@@ -77,7 +77,7 @@ def test_bad_arguments_exit_2_with_one_line_naming_it():
 
 
 def test_can_virtual_lockstep_in_process_exact_round_trip():
-    can = pytest.importorskip("can")
+    import can
     ch = f"amb-serve-{os.getpid()}"
     plant = FakePlant()
     bench_bus = can.Bus(interface="virtual", channel=ch)

@@ -281,7 +281,7 @@ EXAMPLES = sorted(SYSTEMD.glob("ambd-*.yaml"))
 @pytest.mark.parametrize("example", EXAMPLES, ids=[p.name for p in EXAMPLES])
 def test_example_configs_fit_the_sandbox(example):
     """What install-service copies to /etc/ambd/ambd.yaml must work inside this unit."""
-    config = pytest.importorskip("daemon.config")
+    from daemon import config
     cfg = config.load_config(example, environ={})
     runtime = "/run/" + one("RuntimeDirectory")
     socket_path = cfg.control.socket or config.default_socket_path(
