@@ -3,7 +3,9 @@
 Each module ``bench/bench_*.py`` exposes ``run(quick: bool) -> str`` returning a Markdown
 section (its own ``## heading``, tables of figures measured side by side in this run, and the
 command that reproduces them).  Benchmarks report ratios measured in one run, not timed
-assertions.  ``python -m bench.run [--quick] [--only NAME ...]``.
+assertions.  ``python -m bench.run [--quick] [--only NAME ...] [--update]``; ``--update``
+rewrites only the sections of the modules run and keeps the others of the existing report
+(saying when each was generated).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import importlib
 import os
 import pkgutil
 import platform
+import re
 import sys
 import time
 import traceback
@@ -27,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="smaller budgets (for a smoke run)")
     ap.add_argument("--only", nargs="*", default=None, help="module names, e.g. bench_plant")
     ap.add_argument("--out", default=str(HERE / "REPORT.md"))
+    ap.add_argument("--update", action="store_true",
+                    help="replace only these modules' sections in the existing --out")
     args = ap.parse_args(argv)
 
     names = sorted(m.name for m in pkgutil.iter_modules([str(HERE)]) if m.name.startswith("bench_"))
@@ -36,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"bench: unknown module(s) {unknown}; expected some of {names}", file=sys.stderr)
             return 2
         names = [n for n in names if n in args.only]
-    sections = []
+    sections = {}
     failed = 0
     for name in names:
         t0 = time.perf_counter()
@@ -48,19 +53,42 @@ def main(argv: list[str] | None = None) -> int:
             failed += 1
             text = f"## {name}\n\nFAILED:\n\n```\n{traceback.format_exc()}```\n"
         dt = time.perf_counter() - t0
-        sections.append(text.rstrip() + f"\n\n_({name} took {dt:.1f} s)_\n")
+        sections[name] = text.rstrip() + f"\n\n_({name} took {dt:.1f} s)_\n"
         print(text, flush=True)
+    now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')
+    note = ""
+    if args.update and Path(args.out).exists():
+        old, when = _sections(Path(args.out).read_text())
+        kept = sorted(set(old) - set(sections))
+        for name in kept:
+            sections[name] = old[name]
+        if kept:
+            note = (f"Updated {now} with {', '.join(sorted(set(sections) - set(kept)))} "
+                    f"(`--update`); {', '.join(kept)} from the run {when or 'before'}.\n")
     head = (
         "# Benchmark report\n\n"
-        f"Generated {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} by "
+        f"Generated {now} by "
         f"`make bench` on {platform.node()} ({platform.machine()}, {os.cpu_count()} CPUs, "
         f"Python {platform.python_version()}).\n"
         "Figures are measured side by side in this one run; ratios matter, absolute times "
         "depend on the (shared, noisy) machine.\n"
     )
-    Path(args.out).write_text(head + "\n" + "\n".join(sections))
+    Path(args.out).write_text(head + note + "\n" + "\n".join(sections[n] for n in sorted(sections)))
     print(f"bench: wrote {args.out}")
     return 1 if failed else 0
+
+
+def _sections(text: str) -> tuple[dict, str | None]:
+    """The sections of an existing report by module name (each ends with its ``_(NAME took
+    ...)_`` line) and when that report was generated."""
+    m = re.search(r"^Generated (\S+)", text, re.M)
+    body = text[text.find("\n## "):] if "\n## " in text else ""
+    out = {}
+    for chunk in re.split(r"(?<=s\)_\n)", body):
+        t = re.search(r"^_\((bench_\w+) took [\d.]+ s\)_$", chunk, re.M)
+        if t:
+            out[t.group(1)] = chunk.strip("\n") + "\n"
+    return out, m.group(1) if m else None
 
 
 if __name__ == "__main__":

@@ -11,13 +11,14 @@ The targets (issue 10), on any machine of the 2-core class, noisy or not:
 * at the end of the run (the summary: runout over the last 0.2 s against the 0.2 s before the
   enable, from the recorded volts) every axis attenuated at least ``TARGET_ATTENUATION`` (500×);
 * the loop processed at least ``PROCESSED_MIN`` (99.99 %) of the samples the board sent;
-* from ``SETTLE_S`` after the enable to the stop, the runout (the loop's own 1× demodulator in
-  ``status``, polled) never above ``RISE_MAX`` (2) times its settled value.  The settled value is
-  the end-of-run runout, but never taken below what ``TARGET_ATTENUATION`` allows
-  (``runout_um_before / 500``): once converged this plant sits at the sensor-noise floor, where a
-  0.2 s runout figure scatters by 10× from window to window (measured: 0.002 .. 0.04 µm on 1x
-  at 75 µm uncontrolled), so a ratio to the floor itself would test the noise, not the balance.
-  A late command that the board cannot bridge kicks the rotor by tens of µm: far above either.
+* from ``SETTLE_S`` (2 s) after the enable to the stop, the runout (the loop's own 1×
+  demodulator in ``status``, polled) never above ``RISE_MAX`` (2) times its settled value.  The
+  settled value is the median of that runout over the first ``SETTLED_WINDOW_S`` (0.5 s) from
+  there, but never taken below what ``TARGET_ATTENUATION`` allows (``runout_um_before / 500``):
+  once converged this plant sits at the sensor-noise floor, where a 0.2 s runout figure
+  scatters by 10× from window to window (measured: 0.002 .. 0.04 µm on 1x at 75 µm
+  uncontrolled), so a ratio to the floor itself would test the noise, not the balance.  A late
+  command that the board cannot bridge kicks the rotor by tens of µm: far above either.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ AXES = ("1x", "1y", "2x", "2y")
 TARGET_ATTENUATION = 500.0
 PROCESSED_MIN = 0.9999
 SETTLE_S = 2.0
+SETTLED_WINDOW_S = 0.5
 RISE_MAX = 2.0
 
 
@@ -55,15 +57,18 @@ def runout_after_settling(obs, summary: dict, axes=AXES, settle_s: float = SETTL
     t_on = enabled_at(obs, axes)
     if t_on is None:
         return {}
-    after = [st for t, st in obs if t >= t_on + settle_s
+    t_set = t_on + settle_s
+    after = [(t, st) for t, st in obs if t >= t_set
              and st.get("state") not in ("stopping", "stopped")]
     out = {}
     for a in axes:
-        ax = summary["axes"][a]
-        before = ax.get("runout_um_before") or 0.0
-        settled = max(ax.get("runout_um") or 0.0, before / TARGET_ATTENUATION)
-        vals = [st["axes"][a]["runout_um"] for st in after if st["axes"][a]["runout_um"] is not None]
-        worst = max(vals) if vals else None
+        before = summary["axes"][a].get("runout_um_before") or 0.0
+        vals = [(t, st["axes"][a]["runout_um"]) for t, st in after
+                if st["axes"][a]["runout_um"] is not None]
+        first = sorted(v for t, v in vals if t < t_set + SETTLED_WINDOW_S)
+        level = first[len(first) // 2] if first else None
+        settled = max(level or 0.0, before / TARGET_ATTENUATION)
+        worst = max(v for _, v in vals) if vals else None
         out[a] = {"settled_um": settled, "worst_um": worst, "polls": len(vals),
                   "rise": (worst / settled) if (worst is not None and settled > 0) else None}
     return out
@@ -83,6 +88,17 @@ def sample_counts(summary: dict, bench: dict | None = None) -> dict:
     la = (bench or {}).get("lookahead") or {}
     return {"sent": sent, "processed": processed, "lost": sent - processed,
             "commands_late": la.get("late_periods"), "periods_unbridged": la.get("exhausted")}
+
+
+def status_counts(st: dict) -> dict:
+    """``{"processed", "lost", "periods_unbridged"}`` so far, from one ``status`` object
+    (differences of two give a stretch of the run).
+
+    TODO(issue 10, lead's loop work): ``samples_processed``, ``samples_lost`` and
+    ``periods_unbridged`` from the status once the loop reports them.  Until then: processed =
+    loop ticks, lost = the board sequence gaps the driver counted, unbridged unknown (None)."""
+    return {"processed": int(st["loop"]["ticks"]), "lost": int(st["driver"].get("seq_gaps") or 0),
+            "periods_unbridged": None}
 
 
 def figures(summary: dict, obs, bench: dict | None = None, axes=AXES,
