@@ -75,30 +75,24 @@ def runout_after_settling(obs, summary: dict, axes=AXES, settle_s: float = SETTL
 
 
 def sample_counts(summary: dict, bench: dict | None = None) -> dict:
-    """``{"sent", "processed", "lost", "commands_late", "periods_unbridged"}`` of the run.
-
-    TODO(issue 10, lead's loop work): read ``samples_sent``, ``samples_processed``,
-    ``samples_lost``, ``commands_late`` and ``periods_unbridged`` from the summary once the
-    loop reports them.  Until then: processed = loop ticks, sent = ticks + the board sequence
-    gaps the driver counted (each a sample the board sent that no tick processed), late /
-    unbridged periods from the bench's look-ahead counters (None without a bench)."""
-    loop, drv = summary["loop"], summary["driver"]
-    processed = int(loop["ticks"])
-    sent = processed + int(drv.get("seq_gaps") or 0)
-    la = (bench or {}).get("lookahead") or {}
-    return {"sent": sent, "processed": processed, "lost": sent - processed,
-            "commands_late": la.get("late_periods"), "periods_unbridged": la.get("exhausted")}
+    """``{"sent", "processed", "lost", "commands_late", "periods_unbridged"}`` of the run, as
+    the loop counted them (``--summary-json`` ``loop``: ``samples_sent`` = processed + lost, a
+    sample lost being one the board sent that no tick processed; ``commands_late``: answers
+    that came after the board's next period began, bridged by its predictions;
+    ``periods_unbridged``: periods the board had no prediction for).  ``bench``: ``amb-hil
+    serve``'s summary, kept for the caller's report; the figures are the daemon's."""
+    loop = summary["loop"]
+    return {"sent": int(loop["samples_sent"]), "processed": int(loop["samples_processed"]),
+            "lost": int(loop["samples_lost"]), "commands_late": loop.get("commands_late"),
+            "periods_unbridged": loop.get("periods_unbridged")}
 
 
 def status_counts(st: dict) -> dict:
     """``{"processed", "lost", "periods_unbridged"}`` so far, from one ``status`` object
-    (differences of two give a stretch of the run).
-
-    TODO(issue 10, lead's loop work): ``samples_processed``, ``samples_lost`` and
-    ``periods_unbridged`` from the status once the loop reports them.  Until then: processed =
-    loop ticks, lost = the board sequence gaps the driver counted, unbridged unknown (None)."""
-    return {"processed": int(st["loop"]["ticks"]), "lost": int(st["driver"].get("seq_gaps") or 0),
-            "periods_unbridged": None}
+    (differences of two give a stretch of the run)."""
+    loop = st["loop"]
+    return {"processed": int(loop["samples_processed"]), "lost": int(loop["samples_lost"]),
+            "periods_unbridged": loop.get("periods_unbridged")}
 
 
 def figures(summary: dict, obs, bench: dict | None = None, axes=AXES,

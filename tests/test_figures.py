@@ -8,17 +8,21 @@ from _figures import (AXES, SETTLE_S, TARGET_ATTENUATION, failures, figures, run
                       status_counts)
 
 
-def _summary(att=2000.0, ticks=16000, gaps=0):
+def _summary(att=2000.0, ticks=16000, gaps=0, unbridged=0):
     axes = {}
     for a in AXES:
         before = 75.0 if a.startswith("1") else 51.0
         axes[a] = {"runout_um_before": before, "runout_um": before / att, "attenuation": att,
                    "state": "locked", "fault": None}
-    return {"axes": axes, "loop": {"ticks": ticks}, "driver": {"seq_gaps": gaps}}
+    return {"axes": axes, "loop": {"ticks": ticks, "samples_sent": ticks + gaps,
+                                   "samples_processed": ticks, "samples_lost": gaps,
+                                   "commands_late": 7, "periods_unbridged": unbridged},
+            "driver": {"seq_gaps": gaps}}
 
 
-def _status(enabled, runout, state="running", ticks=0, gaps=0):
-    return {"state": state, "loop": {"ticks": ticks}, "driver": {"seq_gaps": gaps},
+def _status(enabled, runout, state="running", ticks=0, gaps=0, unbridged=0):
+    return {"state": state, "loop": {"ticks": ticks, "samples_processed": ticks,
+                                     "samples_lost": gaps, "periods_unbridged": unbridged},
             "axes": {a: {"enabled": enabled, "runout_um": runout(a)} for a in AXES}}
 
 
@@ -74,5 +78,7 @@ def test_not_converged_and_samples_lost_fail_naming_the_figures():
 
 
 def test_status_counts():
-    assert status_counts(_status(True, lambda a: 0.0, ticks=500, gaps=3)) == {
-        "processed": 500, "lost": 3, "periods_unbridged": None}
+    assert status_counts(_status(True, lambda a: 0.0, ticks=500, gaps=3, unbridged=2)) == {
+        "processed": 500, "lost": 3, "periods_unbridged": 2}
+    assert figures(_summary(), _obs())["samples"] == {
+        "sent": 16000, "processed": 16000, "lost": 0, "commands_late": 7, "periods_unbridged": 0}
