@@ -233,18 +233,20 @@ class AmbdProc:
     stdout: on the embedded rig (``driver="sim"``), over the pty ``link`` (``"serial"``) or
     udp_multicast ``group`` (``"can"``); ``--seconds``, ``--enable-at`` for ``axes`` (a
     comma list; None: all), the loop at ``priority`` (None: ``loop.priority``, 80); ``config``
-    more YAML for its file."""
+    more YAML for its file (not ``loop:``: that holds ``ready_timeout_s``)."""
 
     def __init__(self, tmp: Path, name: str, driver: str, link=None, group=None,
                  seconds: float = 8.0, enable_at: float | None = 0.5, axes: str | None = None,
-                 priority: str | None = None, config: str = "", error=_failed):
+                 priority: str | None = None, config: str = "", ready_timeout_s: float = 600.0,
+                 error=_failed):
         tmp = Path(tmp)
         self.error = error
         self.sock = str(tmp / f"{name}.sock")
         self.log_path = tmp / f"{name}.log"
         self.log = open(self.log_path, "w")
         cfg = tmp / f"{name}.yaml"
-        text = f"telemetry: {{record_dir: '{tmp}'}}\n"
+        # a cold numba cache beside busy processes compiles for minutes (the default: 120 s)
+        text = f"telemetry: {{record_dir: '{tmp}'}}\nloop: {{ready_timeout_s: {ready_timeout_s}}}\n"
         if driver == "sim":
             text += "driver: {kind: sim}\n"
         elif driver == "serial":
@@ -265,7 +267,7 @@ class AmbdProc:
                                      env=child_env(), cwd=ROOT)
         self.poller = None
 
-    def wait_ready(self, timeout: float = 240.0, poll_period_s: float = 0.01):
+    def wait_ready(self, timeout: float = 660.0, poll_period_s: float = 0.01):
         """Until the control socket answers (a cold numba cache compiles for minutes); then
         start polling ``status`` every ``poll_period_s`` (``self.poller``)."""
         wait_control(self.proc, self.sock, timeout, poll_s=0.05, error=self.error,

@@ -8,15 +8,19 @@ seconds of plant time in lockstep); skipped, with that reason, under ``NUMBA_DIS
 run the daemon once for several tests): one busy process per core at normal priority for as long
 as the test (module) runs, so that a quiet CI machine tests the loaded case as well
 (``_procs.busy_cores``: killed and reaped afterwards, bounded in time, gone with this process).
-Set ``AMB_TEST_NOISE=0`` to run without them (e.g. to compare).
+Set ``AMB_TEST_NOISE=0`` to run without them (e.g. to compare).  Before the first busy process
+starts, ``numba_warm`` (once per session) runs ``ambd --sim --lockstep`` for a second so that
+the numba cache holds the plant, bank and loop kernels: a cold compile beside the busy
+processes takes minutes, and the tests are about real time, not about compiling.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
 
 import pytest
-from _procs import busy_cores
+from _procs import PY, ROOT, busy_cores, child_env
 
 JIT_OFF = os.environ.get("NUMBA_DISABLE_JIT") == "1"
 NEEDS_JIT_REASON = ("needs the numba JIT: with NUMBA_DISABLE_JIT=1 the interpreted plant and "
@@ -39,6 +43,19 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+@pytest.fixture(scope="session")
+def numba_warm():
+    """The numba cache warm (``ambd --sim --lockstep`` for 1 s, no busy processes yet)."""
+    if JIT_OFF:
+        return
+    r = subprocess.run([PY, "-m", "daemon.cli", "--sim", "--lockstep", "--seconds", "1",
+                        "--no-control", "--summary-json"], capture_output=True, text=True,
+                       timeout=900, env=child_env(), cwd=ROOT)
+    if r.returncode != 0:
+        pytest.fail(f"warming the numba cache: ambd --sim --lockstep exited {r.returncode}: "
+                    f"{r.stderr[-2000:]}")
+
+
 def _noise():
     if not NOISE:
         yield []
@@ -48,12 +65,12 @@ def _noise():
 
 
 @pytest.fixture
-def cpu_noise():
+def cpu_noise(numba_warm):
     """One busy process per core at normal priority for the test's duration; their pids."""
     yield from _noise()
 
 
 @pytest.fixture(scope="module")
-def cpu_noise_module():
+def cpu_noise_module(numba_warm):
     """As ``cpu_noise``, for a whole module (its module-scoped fixtures and tests)."""
     yield from _noise()

@@ -68,7 +68,7 @@ def test_sim_run_converges_with_a_2khz_loop(tmp_path, cpu_noise):
     processed, the runout after settling never above twice its settled value."""
     d = AmbdProc(tmp_path, "ambd", "sim", seconds=RUN_S, enable_at=0.5)
     try:
-        d.wait_ready(READY_TIMEOUT)
+        d.wait_ready()
         summary = d.finish(timeout=60)            # stdout is exactly one JSON object
     finally:
         d.close()

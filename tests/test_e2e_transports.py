@@ -41,7 +41,6 @@ from _figures import AXES, TARGET_ATTENUATION, failures, figures
 from _procs import AmbdProc, ServeProc, mcast_group
 
 ROOT = Path(__file__).resolve().parents[1]
-READY_TIMEOUT = 240.0          # a cold numba cache compiles the plant, bank and loop kernels
 ROOT_USER = os.geteuid() == 0
 LOOP_PRIO = os.environ.get("AMB_E2E_LOOP_PRIO", "85" if ROOT_USER else "0")
 # above the 80/70 the other real-time runs on this shared machine use (the benchmarks, the soak,
@@ -68,10 +67,8 @@ def Bench(tmp: Path, name: str, transport: str, link=None, group=None) -> ServeP
 def Daemon(tmp: Path, name: str, transport: str, link=None, group=None, seconds: float = 6.0,
            enable_at: float | None = ENABLE_AT, axes: str | None = "1x") -> AmbdProc:
     """``ambd`` over ``transport`` at this module's loop priority."""
-    d = AmbdProc(tmp, name, transport, link=link, group=group, seconds=seconds,
-                 enable_at=enable_at, axes=axes, priority=LOOP_PRIO)
-    d.wait_ready = lambda: AmbdProc.wait_ready(d, READY_TIMEOUT)
-    return d
+    return AmbdProc(tmp, name, transport, link=link, group=group, seconds=seconds,
+                    enable_at=enable_at, axes=axes, priority=LOOP_PRIO)
 
 
 class Sniffer(threading.Thread):
