@@ -262,7 +262,8 @@ def render_status(st: dict) -> str:
     lines.append(f"samples sent {_fmt(lp.get('samples_sent'))}   processed "
                  f"{_fmt(lp.get('samples_processed'))}   lost {_fmt(lp.get('samples_lost'))}   "
                  f"commands late {_fmt(lp.get('commands_late'))} (bridged)   unbridged "
-                 f"{_fmt(lp.get('periods_unbridged'))}   horizon {_fmt(lp.get('horizon_ms'))} ms")
+                 f"{_fmt(lp.get('periods_unbridged'))}   horizon {_fmt(lp.get('horizon_ms'))} ms   "
+                 f"host p99.9 {_pct(lp.get('host_latency_us'), 'p999')} us")
     lines.append("")
     lines.append(f"{'axis':<5}{'on':<4}{'algorithm':<11}{'mu':>10}  {'state':<11}{'fault':<15}"
                  f"{'runout um':>10}{'atten dB':>10}{'corr V':>9}{'|w|':>9}")

@@ -188,6 +188,15 @@ def loop_main(cfg, names: dict, conn) -> int:
 
         rt_flags, warnings = rt.apply(cfg.loop.priority, cfg.loop.affinity, cfg.loop.mlockall)
         st[shm.S_RT_FLAGS] = rt_flags
+        host = None
+        if cfg.loop.probe_host_s > 0:
+            # the host's own wake-up latency, as cyclictest measures it, at this loop's priority
+            # (before the driver opens: the board's samples would queue meanwhile)
+            from daemon import hostprobe
+            host = hostprobe.probe(cfg.loop.probe_host_s, 1.0 / cfg.fs, cfg.loop.priority,
+                                   mlock=False)
+            host["horizon_ms"] = round(horizon * 1e3 / cfg.fs, 3)
+            host["covers"], host["message"] = hostprobe.horizon_covers(host, horizon / cfg.fs)
         kwargs = cfg.driver_kwargs()
         factory = names.get("driver_factory")
         if factory:   # "module:callable" building a driver from the same keywords (tests)
@@ -200,7 +209,7 @@ def loop_main(cfg, names: dict, conn) -> int:
         drv.arm()
         policy = rt.current_policy()
         conn.send(("ready", {"pid": os.getpid(), "warnings": warnings, "rt_flags": rt_flags,
-                             "policy": policy[0], "priority": policy[1]}))
+                             "policy": policy[0], "priority": policy[1], "host": host}))
     except BaseException as exc:  # noqa: BLE001 - reported to the supervisor, then exit
         st[shm.S_STATE] = LS_FAILED
         try:

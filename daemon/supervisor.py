@@ -273,6 +273,7 @@ class Supervisor:
         self._loop_cfg = cfg                     # the config the loop (and its probe) runs with
         self.path_file = None                    # the table the bank runs with (None: shipped)
         self._path_mismatch = None               # why the LMS may not be enabled (path fs)
+        self.host_probe = None                   # the loop's start-up host latency probe
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -326,6 +327,14 @@ class Supervisor:
         info = msg[1]
         for w in info.get("warnings", []):
             log.warning("loop_rt", message=w)
+        host = info.get("host")
+        self.host_probe = host
+        if host:
+            # a horizon shorter than the host's p99.9 wake-up latency: the board will run its
+            # continuation (or fade) in the stalls it cannot bridge
+            (log.info if host.get("covers") else log.warning)(
+                "host_latency", message=host.get("message"), latency_us=host.get("latency_us"),
+                horizon_ms=host.get("horizon_ms"), seconds=host.get("seconds"))
         # ticking?
         end = time.monotonic() + 5.0
         while self.status_blk.get(shm.S_TICKS) < 10:
@@ -767,6 +776,7 @@ class Supervisor:
                 "backlogs": st.get(shm.S_BACKLOGS), "backlog_max": st.get(shm.S_BACKLOG_MAX),
                 "board_rearms": st.get(shm.S_REARMS),
                 "horizon_periods": horizon,
+                "host_latency_us": (self.host_probe or {}).get("latency_us"),
                 "horizon_ms": round(horizon * 1e3 / self.cfg.fs, 3) if horizon else None,
                 "overruns": st.get(shm.S_OVERRUNS), "sample_loss_events": st.get(shm.S_SAMPLE_LOSS),
                 "telemetry_lost": int(self.ring.hdr[shm.T_OVERRUN]) if self.ring else 0,
@@ -1496,7 +1506,7 @@ class Supervisor:
                                               "deadlines", "samples_sent", "samples_processed",
                                               "samples_lost", "commands_late",
                                               "periods_unbridged", "backlogs", "backlog_max",
-                                              "board_rearms",
+                                              "board_rearms", "host_latency_us",
                                               "horizon_periods", "horizon_ms",
                                               "wake_latency_us", "compute_us", "overruns",
                                               "io_latency_us")},
