@@ -511,6 +511,7 @@ class _HardLoop:
         bseq = self.last_bseq
         lead = self.lead
         if bseq != newest and bseq + int(lead[0]) + S.AHEAD - 1 <= newest:
+            self.st[shm.S_CMDS_SKIPPED] += 1
             return False
         self.drv.write(self.out, self.ahead, self.rot, lead, seq=bseq)
         return True

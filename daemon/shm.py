@@ -373,6 +373,7 @@ S_BACKLOG_MAX = 24   # the largest backlog taken at once, samples
 S_DEADLINES_ON = 25  # 1: deadline misses are counted; 0: no deadline (lockstep)
 S_HORIZON = 26       # the prediction horizon sent to the board, periods
 S_REARMS = 27        # ARMs sent to a tripped or unarmed board
+S_CMDS_SKIPPED = 28  # commands not sent: answering a sample deep in a backlog, all rows stale
 N_INT = 32
 
 # loop states

@@ -211,10 +211,13 @@ def test_lms_converges_through_the_real_bytes(converged):
     assert drv["frames_bad"] == 0, drv
     assert loop["ticks"] > 0.8 * 2000 * RUN_S, loop
     # each tick consumed one decoded frame; frames read but not ticked are stale ones skipped
-    # after a late wake-up (latest=True), which the loop counts as sequence gaps
-    assert loop["ticks"] <= drv["frames_in"] <= loop["ticks"] + drv["seq_gaps"] + 2, (loop, drv)
+    # every frame read was processed: nothing skipped, nothing read twice
+    assert loop["ticks"] == drv["frames_in"], (loop, drv)
     b = r["bench"]
-    assert b["commands"]["bad"] == 0 and b["commands"]["valid"] >= loop["ticks"] * 0.99, b["commands"]
+    # every command arrived whole; the loop answers every sample except those deep in a backlog,
+    # whose every period the board had already passed (their rows would all be stale)
+    assert b["commands"]["bad"] == 0, b["commands"]
+    assert b["commands"]["valid"] >= loop["ticks"] - loop["commands_skipped"], (b["commands"], loop)
     # the physics: the paper imbalance uncontrolled, then >= 20 dB through the link, soon
     for a in AXES:
         ax = s["axes"][a]
