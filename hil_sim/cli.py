@@ -5,6 +5,11 @@ Subcommands::
     amb-hil frf --input 1x --output 1x [--fmin 5] [--fmax 1000] [--points N] [--json] [--plot F.png]
     amb-hil simulate --rpm 12000 --seconds 3 [--json] [--plot F.png] [--record F]
                      [--imbalance paper|natural|none] [--seed N] [--no-noise] [--fs HZ]
+    amb-hil sweep --grid mu=1e-4..1e-1:13:log rpm=1000..40000:14 path-phase-deg=-80..80:5
+                  [--algorithms sync,fxlms,paper] [--imbalance paper,natural] [--seeds N]
+                  [--seconds S] [--lms-on-at S] [--axes ...] [--harmonics ...] [--error ...]
+                  [--out F.parquet|F.csv] [--workers N] [--scheduler tcp://HOST:8786]
+                  [--no-dask] [--batch N] [--plot [F.png]]   (hil_sim.sweep, docs/lms.md)
     amb-hil serve ...            (the board side of the wire protocol: hil_sim.serve)
 
 Bad arguments exit 2 with one line ``amb-hil <cmd>: error: argument --x: ...``.
@@ -47,7 +52,7 @@ def _params_arg(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="amb-hil", description="MBC500 hardware-in-the-loop model (hil_sim)")
-    sub = ap.add_subparsers(dest="cmd", metavar="{frf,simulate,serve}", parser_class=_Parser)
+    sub = ap.add_subparsers(dest="cmd", metavar="{frf,simulate,sweep,serve}", parser_class=_Parser)
     sub.required = True
 
     f = sub.add_parser("frf", help="stepped-sine FRF of the nonlinear model (paper Fig. 6/7)",
@@ -90,9 +95,79 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lms_arguments(s)   # --lms, --axes, --mu, --taps, --reference, --harmonics, --error, --lms-on-at
     s.set_defaults(func=_cmd_simulate)
 
+    _add_sweep(sub)
+
     from . import serve
     serve.add_subparser(sub)
     return ap
+
+
+def _grid_arg(text: str):
+    from .sweep_grid import GridError, parse_axis
+    try:
+        return parse_axis(text)
+    except GridError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _choices_list(allowed: tuple[str, ...]):
+    def conv(text: str) -> tuple[str, ...]:
+        names = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [n for n in names if n not in allowed]
+        if not names or bad or len(set(names)) != len(names):
+            raise argparse.ArgumentTypeError(f"got {text!r}; expected a comma list of distinct names from "
+                                             f"{', '.join(allowed)}")
+        return tuple(names)
+    conv.__name__ = "list"
+    return conv
+
+
+_count = number(int, lambda v: 1 <= v <= 1000, _NOT_INT, "{text!r}: expected an integer in 1..1000", "_count")
+_workers = number(int, lambda v: 1 <= v <= 4096, _NOT_INT, "{text!r}: expected an integer in 1..4096", "_workers")
+_batch = number(int, lambda v: 1 <= v <= 100000, _NOT_INT, "{text!r}: expected an integer >= 1", "_batch")
+
+
+def _add_sweep(sub) -> None:
+    from lms_core import closed_loop as C
+    from .sweep_case import ALGORITHMS, IMBALANCES
+
+    w = sub.add_parser("sweep", help="design maps: a grid of closed-loop LMS runs on Dask -> one table",
+                       description="Run every combination of the grid axes, algorithms, imbalances and "
+                                   "seeds as one closed-loop simulate run each, on a Dask cluster; write "
+                                   "one row per case to OUT (resumable) and print which mu reaches 20 dB "
+                                   "at every speed (docs/lms.md, 'Design maps').")
+    w.add_argument("--grid", nargs="+", type=_grid_arg, default=[], metavar="NAME=SPEC",
+                   help="axes mu, rpm, path-phase-deg, each NAME=START..STOP:N[:log] or NAME=V1,V2,... "
+                        "(default: mu 0.01, rpm 12000, path-phase-deg 0)")
+    w.add_argument("--algorithms", type=_choices_list(ALGORITHMS), default=ALGORITHMS, metavar="sync,fxlms,paper",
+                   help="algorithms (default all three)")
+    w.add_argument("--imbalance", type=_choices_list(IMBALANCES), default=IMBALANCES, metavar="paper,natural",
+                   help="imbalance presets (default both)")
+    w.add_argument("--seeds", type=_count, default=1, help="noise seeds per operating point (default 1)")
+    w.add_argument("--seconds", type=_positive_float("seconds"), default=2.0,
+                   help="simulated time per case, s (default 2)")
+    w.add_argument("--lms-on-at", type=C.time_arg, default=0.5, metavar="SECONDS",
+                   help="time the LMS is switched on (default 0.5 s)")
+    w.add_argument("--axes", type=C.axes_arg, default=(0, 1, 2, 3), metavar="1x[,1y,2x,2y]",
+                   help="axes the LMS controls (default all four)")
+    w.add_argument("--harmonics", type=C.harmonics_arg, default=(1,), metavar="1[,2,3]",
+                   help="harmonics of the speed to cancel (default 1)")
+    w.add_argument("--error", choices=("displacement", "force"), default="displacement",
+                   help="error signal (default displacement)")
+    w.add_argument("--fs", type=_positive_float("fs"), default=2000.0, help="sample rate, Hz (default 2000)")
+    w.add_argument("--out", metavar="F.parquet|F.csv", default=None,
+                   help="results table (default sweep.parquet, or sweep.csv without pyarrow); "
+                        "cases already in it are skipped")
+    w.add_argument("--workers", type=_workers, default=None,
+                   help="LocalCluster worker processes (default: one per core)")
+    w.add_argument("--scheduler", metavar="tcp://HOST:8786", default=None,
+                   help="run on this existing Dask cluster instead of a LocalCluster")
+    w.add_argument("--no-dask", action="store_true", help="run in this process (with --workers 1; debugging)")
+    w.add_argument("--batch", type=_batch, default=None,
+                   help=f"cases per Dask task (default: about 6 tasks per worker, at most 64)")
+    w.add_argument("--plot", metavar="F.png", nargs="?", const="", default=None,
+                   help="draw the stability maps of this grid (default name: OUT with .png)")
+    w.set_defaults(func=_cmd_sweep)
 
 
 def _load_params(path):
@@ -195,6 +270,73 @@ def _cmd_simulate(args) -> int:
             print(f"record: {args.record} (+ {args.record}.json)")
         if args.plot:
             print(f"plot: {args.plot}")
+    return 0
+
+
+def _cmd_sweep(args) -> int:
+    import os
+
+    from drivers.sample import AXES as _AX
+    from . import sweep, sweep_maps, sweep_store
+    from .sweep_grid import GridError, parse_grid
+
+    names = [name for name, _ in args.grid]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        return _fail(args, f"argument --grid: axis {dup[0]}: given twice; expected each of mu, rpm, "
+                           "path-phase-deg at most once")
+    try:
+        grid = parse_grid([])
+    except GridError as exc:  # pragma: no cover - the defaults are valid
+        return _fail(args, f"argument --grid: {exc}")
+    grid.update(dict(args.grid))
+    if args.lms_on_at < 0.2:
+        return _fail(args, f"argument --lms-on-at: {args.lms_on_at:g} s; expected >= 0.2 s "
+                           "(the runout before is measured over 0.2 s)")
+    if args.lms_on_at >= args.seconds - 0.2:
+        return _fail(args, f"argument --lms-on-at: {args.lms_on_at:g} s leaves less than 0.2 s of a "
+                           f"{args.seconds:g} s run to measure")
+    if args.no_dask and args.scheduler:
+        return _fail(args, "argument --no-dask: runs in this process; expected no --scheduler with it")
+    if args.no_dask and args.workers not in (None, 1):
+        return _fail(args, f"argument --workers: {args.workers}: --no-dask runs in this process; expected --workers 1")
+    if args.scheduler and "://" not in args.scheduler:
+        return _fail(args, f"argument --scheduler: {args.scheduler!r}; expected an address like tcp://HOST:8786")
+    out = args.out or sweep_store.default_path()
+    try:
+        sweep_store.table_format(out)
+    except sweep_store.StoreError as exc:
+        return _fail(args, f"argument --out: {exc}")
+    if not args.no_dask:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            return _fail(args, "dask.distributed is not installed (pip install '.[sweep]'); "
+                               "expected it, or --workers 1 --no-dask")
+    opts = sweep.Options(seconds=args.seconds, lms_on_at=args.lms_on_at,
+                         axes=",".join(_AX[a] for a in args.axes),
+                         harmonics=",".join(str(h) for h in args.harmonics), error=args.error, fs=args.fs)
+    cases = sweep.build_cases(grid, args.algorithms, args.imbalance, args.seeds, opts)
+    _mkparent(out)
+    try:
+        st = sweep.run_sweep(cases, out, workers=args.workers or (1 if args.no_dask else os.cpu_count()),
+                             scheduler=args.scheduler, dask=not args.no_dask, batch=args.batch)
+    except sweep_store.StoreError as exc:
+        return _fail(args, f"argument --out: {exc}")
+    rate = st.ran / st.elapsed_s if st.elapsed_s > 0 else 0.0
+    print(f"sweep: {st.total} cases, {st.skipped} already in {out}, {st.ran} run"
+          + (f" in {st.batches} batches of up to {st.batch_size} on {st.engine} ({st.workers} "
+             f"worker{'s' if st.workers != 1 else ''}) in {st.elapsed_s:.1f} s: {rate:.2f} cases/s "
+             f"(start and warm-up {st.warm_s:.1f} s)" if st.ran else ""))
+    ids = {c.case_id for c in cases}
+    rows = [r for r in sweep_store.read_file(out) if r["case_id"] in ids]
+    print("\n".join(sweep_maps.summary_lines(rows)))
+    print(f"table: {out}")
+    if args.plot is not None:
+        png = args.plot or str(Path(out).with_suffix(".png"))
+        _mkparent(png)
+        sweep_maps.plot(rows, png)
+        print(f"plot: {png}")
     return 0
 
 

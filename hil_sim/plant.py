@@ -748,14 +748,30 @@ class Plant:
         """Compile the kernels (first call of each) without changing this plant's state.
 
         Not RT-safe (compiles or loads the numba cache, copies the state): call before ready."""
-        saved = self._blob.copy()
-        rng_state = (self._rng_noise.bit_generator.state, self._rng_jit.bit_generator.state)
+        saved = self.snapshot()
         self.step(self._u_scratch, self._sample_scratch)
         u = np.zeros((1, 4))
         self.run(u, np.zeros((1, S.SAMPLE_LEN)), np.zeros((1, AUX_LEN)))
         self.aux_row(np.zeros(AUX_LEN))
-        self._blob[:] = saved
-        self._rng_noise.bit_generator.state, self._rng_jit.bit_generator.state = rng_state
+        self.restore(saved)
+
+    def snapshot(self) -> tuple:
+        """The plant's whole mutable state: a copy of its one state block (integrator state,
+        speed, imbalance, noise buffers ...) and both random generators' states.  Not RT-safe
+        (allocates).  ``restore(snapshot())`` later puts the plant back exactly: a run from
+        there gives the same samples, bit for bit, as one from a plant built anew with the same
+        arguments (``amb-hil sweep`` reuses one plant per operating point that way instead of
+        rebuilding its matrices, ~0.17 s, for every case)."""
+        return (self._blob.copy(), self._rng_noise.bit_generator.state, self._rng_jit.bit_generator.state)
+
+    def restore(self, snap: tuple) -> None:
+        """Put back a state taken by :meth:`snapshot` of this plant.  Not RT-safe."""
+        blob, rng_noise, rng_jit = snap
+        if blob.shape != self._blob.shape:
+            raise ValueError(f"Plant.restore: a snapshot of {blob.shape[0]} values, expected {self._blob.shape[0]}")
+        self._blob[:] = blob
+        self._rng_noise.bit_generator.state = rng_noise
+        self._rng_jit.bit_generator.state = rng_jit
 
     # --- state ----------------------------------------------------------------------------------
     @property

@@ -103,6 +103,12 @@ _time_arg = number(float, nonneg, "got {text!r}; expected seconds >= 0",
                    "got {text!r}; expected seconds >= 0", "_time_arg")
 
 
+#: the converters, for other command lines with the same options (``amb-hil sweep``)
+axes_arg = _axes_arg
+harmonics_arg = _harmonics_arg
+time_arg = _time_arg
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Add the LMS options to ``amb-hil simulate`` (``--fs``, ``--rpm-ramp``, ``--rpm-end`` are
     the plant's own options)."""
@@ -154,9 +160,12 @@ def make_bank(cfg: LmsConfig, path=None) -> B.Bank:
 
 
 def run(plant, seconds: float, cfg: LmsConfig, bank: B.Bank | None = None, on_tick=None,
-        record_status: bool = False):
+        record_status: bool = False, warmup: bool = True):
     """Closed loop with the bank switched on at ``cfg.on_at``; returns ``(res, bank, status)``
-    (``status``: float64[n, 4, N_STATUS] per tick if ``record_status``, else None)."""
+    (``status``: float64[n, 4, N_STATUS] per tick if ``record_status``, else None).
+    ``warmup`` compiles the bank's and the plant's kernels first (``Bank.warmup``,
+    ``Plant.warmup``); a caller that runs many cases in one process (``amb-hil sweep``) warms
+    up once and passes False."""
     from hil_sim import simulate
 
     bank = make_bank(cfg) if bank is None else bank
@@ -173,8 +182,9 @@ def run(plant, seconds: float, cfg: LmsConfig, bank: B.Bank | None = None, on_ti
         if on_tick is not None:
             on_tick(k, pl)
 
-    bank.warmup()
-    res = simulate.run(plant, seconds, bank, on_tick=hook)
+    if warmup:
+        bank.warmup()
+    res = simulate.run(plant, seconds, bank, on_tick=hook, warmup=warmup)
     if status is not None:
         status[-1] = bank.status
     return res, bank, status
@@ -256,13 +266,23 @@ def _runout_track(res, t_on: float, window_s: float = 0.05) -> tuple[np.ndarray,
 def time_to(res, t_on: float, before: np.ndarray, db: float, axes) -> float:
     """Seconds after ``t_on`` from which the runout of every axis in ``axes`` stays below
     ``before·10^(−db/20)`` until the end (inf if never)."""
+    return times_to(res, t_on, before, (db,), axes)[0]
+
+
+def times_to(res, t_on: float, before: np.ndarray, dbs, axes) -> list[float]:
+    """:func:`time_to` for each level in ``dbs`` from one runout track (true displacement,
+    0.05 s windows every 10 ms after ``t_on``)."""
     t, v = _runout_track(res, t_on)
-    lim = before * 10.0 ** (-db / 20.0)
-    ok = np.all(v[:, list(axes)] <= lim[list(axes)], axis=1)
-    if not ok[-1]:
-        return math.inf
-    bad = np.flatnonzero(~ok)
-    return float(t[bad[-1] + 1]) if bad.size else float(t[0])
+    out = []
+    for db in dbs:
+        lim = before * 10.0 ** (-db / 20.0)
+        ok = np.all(v[:, list(axes)] <= lim[list(axes)], axis=1)
+        if ok.size == 0 or not ok[-1]:
+            out.append(math.inf)
+            continue
+        bad = np.flatnonzero(~ok)
+        out.append(float(t[bad[-1] + 1]) if bad.size else float(t[0]))
+    return out
 
 
 def convergence_times(quick: bool = False) -> list[tuple[str, str, str, str, str]]:

@@ -28,6 +28,7 @@ grid the end value is held.  Not real-time code except :func:`gain_at` (jitted, 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +167,25 @@ class SecondaryPath:
 
     def save(self, path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+
+    def rotated(self, phase_deg: float) -> "SecondaryPath":
+        """A copy whose complex gains (both modes, every out/in pair, every frequency) are
+        multiplied by ``e^{j·phase_deg}``: a model with a phase error of ``phase_deg`` against
+        this one (``amb-hil sweep`` maps the tolerance to identification error with it).
+
+        Everything the bank reads for ``fxlms`` with a sine reference and for ``sync`` is that
+        gain (fxlms realises it as the two-tap filter ``a + b·z^-q``); ``paper`` reads no model.
+        The optional FIR (fxlms with a pulse reference only) has no exact constant-phase
+        rotation, so the copy has none: a FIR-model run on it faults ``bad_settings`` instead of
+        silently using the unrotated FIR.  ``phase_deg == 0`` returns ``self``."""
+        phi = float(phase_deg)
+        if not math.isfinite(phi):
+            raise PathError(f"phase_deg must be a finite number of degrees, got {phase_deg!r}")
+        if phi == 0.0:
+            return self
+        g = self.gain * np.exp(1j * math.radians(phi))
+        prov = (self.provenance + "; " if self.provenance else "") + f"phase rotated by {phi:+g} deg"
+        return SecondaryPath(self.freq_hz, g, None, self.fs_hz, prov)
 
     # -- evaluation ---------------------------------------------------------------------------
     def at(self, f_hz: float, mode: int = 0) -> np.ndarray:
