@@ -12,7 +12,7 @@ all: test
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev,plot,can-udp]'
+	$(BIN)/python -m pip install -q -e '.[dev,plot,can-udp,sweep]'
 	@touch $(STAMP)
 
 venv: $(STAMP)

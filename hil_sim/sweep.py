@@ -205,7 +205,8 @@ def _run_dask(batches, writer, bar, workers: int, scheduler, client):
         else:
             import logging
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address=None, silence_logs=logging.ERROR)
+                                   dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                                   silence_logs=logging.ERROR)
             client = Client(cluster)
     try:
         if scheduler or not own:

@@ -81,7 +81,7 @@ def _ranges(vals, ok) -> str:
     if cur:
         runs.append(cur)
     if not runs:
-        return f"none (of {len(vals)})"
+        return f"none (0 of {len(vals)})"
     txt = ", ".join(f"{r[0]:.3g}" if len(r) == 1 else f"{r[0]:.3g}..{r[-1]:.3g}" for r in runs)
     return f"{txt} ({sum(ok)} of {len(vals)})"
 
@@ -170,10 +170,8 @@ def plot(rows, path, title: str = "") -> dict:
     tmax = float(np.max(tfin)) if tfin.size else 1.0
     att_norm = colors.TwoSlopeNorm(vmin=min(vmin, -1e-6), vcenter=0.0, vmax=vmax) if vmin < 0 \
         else colors.Normalize(vmin=0.0, vmax=vmax)
-    cmap_att = plt.get_cmap("viridis").copy()
-    cmap_t = plt.get_cmap("magma_r").copy()
-    cmap_t.set_bad("0.8")
-    cmap_att.set_bad("0.8")
+    cmap_att = plt.get_cmap("viridis").with_extremes(bad="0.8")
+    cmap_t = plt.get_cmap("magma_r").with_extremes(bad="0.8")
     titles = []
     for ri, (algo, imb) in enumerate(combos):
         for ci, (yaxis, what) in enumerate((("rpm", "att"), ("rpm", "t20"), ("path_phase_deg", "att"),
