@@ -45,11 +45,12 @@ def _nearest_zero(vals):
     return min(vals, key=lambda v: (abs(v), v))
 
 
-def cell_table(rows, algorithm: str, imbalance: str, yaxis: str):
+def cell_table(rows, algorithm: str, imbalance: str, yaxis: str, rpms=None):
     """``(mus, ys, att, t20, stable)`` for one algorithm × imbalance: matrices [len(ys), len(mus)]
     (NaN where the grid has no case), over ``yaxis`` ``"rpm"`` (at the phase nearest 0) or
-    ``"path_phase_deg"`` (worst over rpm)."""
-    sel = [r for r in rows if r["algorithm"] == algorithm and r["imbalance"] == imbalance]
+    ``"path_phase_deg"`` (worst over rpm, or over the speeds ``rpms`` only)."""
+    sel = [r for r in rows if r["algorithm"] == algorithm and r["imbalance"] == imbalance
+           and (rpms is None or r["rpm"] in rpms)]
     if yaxis == "rpm" and sel:
         ph0 = _nearest_zero(_values(sel, "path_phase_deg"))
         sel = [r for r in sel if r["path_phase_deg"] == ph0]
@@ -103,17 +104,30 @@ def summary_lines(rows) -> list[str]:
                 continue
             ok = [bool(np.all(att[:, j] >= TARGET_DB) and np.all(stable[:, j] == 1.0)) for j in range(len(mus))]
             line = f"  {algo:>5} {imb:>7}: mu {_ranges(mus, ok)}"
+            speeds = None
             worst = [ys[int(np.nanargmin(att[:, j]))] for j in range(len(mus))]
             if not any(ok):
                 # which speed limits it, at the μ that does best there
                 jb = int(np.nanargmax(np.nanmin(att, axis=0)))
                 line += f"; best mu {mus[jb]:.3g} reaches {np.nanmin(att[:, jb]):.1f} dB, worst at {worst[jb]:g} rpm"
+                # speeds where no μ of the grid gets there (e.g. the actuator saturates): the
+                # range over the others, still stable at every speed
+                never = [i for i in range(len(ys)) if not np.any((att[i] >= TARGET_DB) & (stable[i] == 1.0))]
+                if never and len(never) < len(ys):
+                    rest = [i for i in range(len(ys)) if i not in never]
+                    ok_r = [bool(np.all(att[rest, j] >= TARGET_DB) and np.all(stable[:, j] == 1.0))
+                            for j in range(len(mus))]
+                    line += (f"; no mu reaches it at {', '.join(f'{ys[i]:g}' for i in never)} rpm; at the "
+                             f"other speeds, stable at all: mu {_ranges(mus, ok_r)}")
+                    speeds = [ys[i] for i in rest]
             phs = _values([r for r in rows if r["algorithm"] == algo and r["imbalance"] == imb], "path_phase_deg")
             if len(phs) > 1:
-                m2, ph, att2, _, st2 = cell_table(rows, algo, imb, "path_phase_deg")
+                m2, ph, att2, _, _ = cell_table(rows, algo, imb, "path_phase_deg", speeds)
+                _, _, _, _, st2 = cell_table(rows, algo, imb, "path_phase_deg")
                 jd = _nearest_index(m2, DEFAULT_MU)
                 ok2 = [bool(att2[i, jd] >= TARGET_DB and st2[i, jd] == 1.0) for i in range(len(ph))]
-                line += f"; at mu {m2[jd]:.3g}, path phase error (deg) {_ranges(ph, ok2)}"
+                line += (f"; at mu {m2[jd]:.3g}" + (" and those speeds" if speeds is not None else "")
+                         + f", path phase error (deg) {_ranges(ph, ok2)}")
             lines.append(line)
     return lines
 
@@ -210,10 +224,10 @@ def plot(rows, path, title: str = "") -> dict:
                 ys_ = _frac_index(ys, SHIPPED[yaxis])
                 if xs is not None and ys_ is not None:
                     ax.plot(xs, ys_, marker="*", ms=13, color="gold", mec="k", mew=0.8, ls="none")
-            step = max(1, len(mus) // 7)
+            step = max(1, math.ceil(len(mus) / 7))
             ax.set_xticks(range(0, len(mus), step))
             ax.set_xticklabels([f"{m:.0e}" if m > 0 else "0" for m in mus[::step]], fontsize=7)
-            ystep = max(1, len(ys) // 8)
+            ystep = max(1, math.ceil(len(ys) / 8))
             ax.set_yticks(range(0, len(ys), ystep))
             ax.set_yticklabels([f"{y:g}" for y in ys[::ystep]], fontsize=7)
             ax.set_xlabel("μ", fontsize=8)

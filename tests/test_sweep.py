@@ -250,8 +250,8 @@ def test_maps_png_and_summary(inproc, tmp_path):
     for algo in ("sync", "fxlms"):
         sel = [r for r in rows if r["algorithm"] == algo]
         ok = sorted({r["mu"] for r in sel} - {r["mu"] for r in sel if r["att_min_db"] < 20 or not r["stable"]})
-        line = next(ln for ln in lines if ln.split()[0] == algo)
-        assert (f"({len(ok)} of 2)" in line) and (("none" in line) == (not ok))
+        first = next(ln for ln in lines if ln.split()[0] == algo).split(";")[0]
+        assert first.endswith(f"({len(ok)} of 2)") and (("none" in first) == (not ok))
 
 
 def test_summary_ranges_on_made_up_rows():
@@ -263,6 +263,16 @@ def test_summary_ranges_on_made_up_rows():
                              stable=att > 0))
     lines = sweep_maps.summary_lines(rows)
     assert lines[1] == "   sync   paper: mu 0.003..0.03 (3 of 5)"
+    # 1000 rpm out of reach for every mu: the range over the other speeds, stable at all
+    for r in rows:
+        if r["rpm"] == 1000.0:
+            r["att_min_db"] = min(r["att_min_db"], 15.0)
+    assert summary_tail(sweep_maps.summary_lines(rows)[1]) == (
+        "no mu reaches it at 1000 rpm; at the other speeds, stable at all: mu 0.003..0.03 (3 of 5)")
+
+
+def summary_tail(line):
+    return line.split("; ", 2)[2]
 
 
 def test_shipped_marker_is_the_daemon_default():
