@@ -278,17 +278,14 @@ def _cmd_sweep(args) -> int:
 
     from drivers.sample import AXES as _AX
     from . import sweep, sweep_maps, sweep_store
-    from .sweep_grid import GridError, parse_grid
+    from .sweep_grid import DEFAULTS
 
     names = [name for name, _ in args.grid]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         return _fail(args, f"argument --grid: axis {dup[0]}: given twice; expected each of mu, rpm, "
                            "path-phase-deg at most once")
-    try:
-        grid = parse_grid([])
-    except GridError as exc:  # pragma: no cover - the defaults are valid
-        return _fail(args, f"argument --grid: {exc}")
+    grid = {name: [v] for name, v in DEFAULTS.items()}
     grid.update(dict(args.grid))
     if args.lms_on_at < 0.2:
         return _fail(args, f"argument --lms-on-at: {args.lms_on_at:g} s; expected >= 0.2 s "
@@ -323,6 +320,8 @@ def _cmd_sweep(args) -> int:
                              scheduler=args.scheduler, dask=not args.no_dask, batch=args.batch)
     except sweep_store.StoreError as exc:
         return _fail(args, f"argument --out: {exc}")
+    except sweep.ClusterError as exc:
+        return _fail(args, f"argument --scheduler: {exc}")
     rate = st.ran / st.elapsed_s if st.elapsed_s > 0 else 0.0
     print(f"sweep: {st.total} cases, {st.skipped} already in {out}, {st.ran} run"
           + (f" in {st.batches} batches of up to {st.batch_size} on {st.engine} ({st.workers} "

@@ -31,6 +31,12 @@ from .sweep_case import Case
 
 MAX_BATCH = 64
 BATCHES_PER_WORKER = 6
+#: seconds to wait for an existing scheduler to answer and for its first worker
+CONNECT_S = 60.0
+
+
+class ClusterError(RuntimeError):
+    """An existing Dask cluster that cannot be used (one line naming its address)."""
 
 
 @dataclass(frozen=True)
@@ -201,7 +207,11 @@ def _run_dask(batches, writer, bar, workers: int, scheduler, client):
     cluster = None
     if own:
         if scheduler:
-            client = Client(scheduler, timeout="20s")
+            try:
+                client = Client(scheduler, timeout=f"{CONNECT_S:g}s")
+            except (OSError, TimeoutError) as exc:
+                raise ClusterError(f"{scheduler}: no Dask scheduler answered within {CONNECT_S:g} s "
+                                   f"({type(exc).__name__}); expected one started with `dask scheduler`") from None
         else:
             import logging
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -210,7 +220,11 @@ def _run_dask(batches, writer, bar, workers: int, scheduler, client):
             client = Client(cluster)
     try:
         if scheduler or not own:
-            client.wait_for_workers(1, timeout=60)
+            try:
+                client.wait_for_workers(1, timeout=CONNECT_S)
+            except TimeoutError:
+                raise ClusterError(f"{scheduler or 'the cluster'}: no worker joined within {CONNECT_S:g} s; "
+                                   "expected at least one `dask worker` connected to it") from None
         info = client.run(sweep_case.warm)        # every worker: load the kernels once
         used = len(info)
         warm_s = time.perf_counter() - t0

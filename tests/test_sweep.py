@@ -159,6 +159,17 @@ def test_a_live_lock_is_refused(tmp_path, capsys):
                    "is writing it; expected one sweep per output"]
 
 
+def test_no_scheduler_there(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(sweep, "CONNECT_S", 2.0)
+    addr = f"tcp://127.0.0.1:{_free_port()}"
+    assert main([*GRID, "--scheduler", addr, "--out", str(tmp_path / "n.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"amb-hil sweep: error: argument --scheduler: {addr}: no Dask "
+                                               "scheduler answered within 2 s"), err
+    assert not sweep_store.parts_dir(tmp_path / "n.csv").exists()
+
+
 def test_csv_and_parquet_hold_the_same_rows(inproc, tmp_path):
     rows = sweep_store.read_file(inproc)
     rows[0] = dict(rows[0], t20_s=math.inf, fault_1x="error_growth", stable=False)
