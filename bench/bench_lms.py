@@ -40,8 +40,10 @@ def _tick_costs_us(algo: int, n: int, configs):
     recorded; one identical bank per configuration replays them, so each runs exactly the
     converged closed-loop path while only the call is timed (minus the bare loop).  The banks
     take turns chunk by chunk (tick on even chunks, step on odd ones), so the configurations
-    see the same machine load.  Returns ``[(tick median, tick best, step median, step best,
-    axis state)]`` in the order of ``configs``."""
+    see the same machine load; before its calls each chunk also runs through every bank's
+    kernel from a jitted loop (no dispatch).  Returns ``[(tick median, tick best, step median,
+    step best, axis state, step per chunk, kernel per chunk)]`` (µs per tick) in the order of
+    ``configs``."""
     fs = 2000.0
     f = 12000.0 / 60.0
     warm = 4000
@@ -75,15 +77,16 @@ def _tick_costs_us(algo: int, n: int, configs):
     for c in range(0, n - chunk + 1, chunk):
         part = rows[c:c + chunk]
         order = range(len(banks)) if (c // chunk) % 4 < 2 else range(len(banks) - 1, -1, -1)
-        if (c // chunk) % 8 == 7:
-            # the kernel alone, no dispatch: a jitted loop over this chunk's frames, which the
-            # calls below then replay once more (12,000 rpm at 2 kHz is 10 samples a turn and a
-            # chunk 500 turns: the tach and the loop see a continuous signal)
+        # the kernel alone, no dispatch: a jitted loop over this chunk's frames in pieces of
+        # 500 ticks (~1 ms: most fit in one time slice of a loaded machine), the banks taking
+        # turns piece by piece; the calls below then replay the chunk once more (12,000 rpm at
+        # 2 kHz is 10 samples a turn: the tach and the loop see a continuous signal)
+        for p0 in range(0, chunk, 500):
             for b in order:
                 mem = banks[b]._mem
                 t0 = time.perf_counter()
-                _replay(mem, frames, warm + c, warm + c + chunk, out)
-                kern[b].append((time.perf_counter() - t0) / chunk * 1e6)
+                _replay(mem, frames, warm + c + p0, warm + c + p0 + 500, out)
+                kern[b].append((time.perf_counter() - t0) / 500 * 1e6)
         for b in order:
             bank = banks[b]
             if (c // chunk) % 2 == 0:
@@ -112,7 +115,7 @@ def _tick_costs_us(algo: int, n: int, configs):
                 reps_step[b].append(((t1 - t0) - (t2 - t1)) / chunk * 1e6)
     return [(float(np.median(reps[b])), float(np.min(reps[b])), float(np.median(reps_step[b])),
              float(np.min(reps_step[b])), banks[b].state_name(0), np.asarray(reps_step[b]),
-             float(np.median(kern[b]))) for b in range(len(banks))]
+             np.asarray(kern[b])) for b in range(len(banks))]
 
 
 @njit(cache=True)
@@ -176,11 +179,10 @@ def run(quick: bool = False) -> str:
                  "on by default), and with horizon 40 (20 ms at 2 kHz: `Bank.set_horizon(40)`, the "
                  "rows at lead 1 on even ticks and at lead 37 on odd ticks). The machine is shared "
                  "(load varies within a run): medians, and differences taken chunk by chunk. "
-                 "*kernel µs*: the same tick from a jitted loop over a chunk (no dispatch, the "
-                 "computation alone; every 8th chunk). *40 − 4*: the horizon's extra cost over the "
-                 "four-period look-ahead, the median over chunks of the difference between the two "
-                 "banks' `step()` chunks timed back to back, and (kernel) the difference of the "
-                 "kernel medians; target ≤ 0.5 µs.")
+                 "*kernel µs*: the same tick from a jitted loop over each chunk in pieces of 500 "
+                 "ticks (no dispatch: the computation alone). *40 − 4*: the horizon's extra cost over the four-period "
+                 "look-ahead, the median over chunks (pieces) of the difference between the two banks' "
+                 "chunks timed back to back (`step()`, and the kernel); target ≤ 0.5 µs.")
     lines.append("")
     lines.append("| algorithm | look-ahead | `step()` µs (median) | `step()` µs (best) | "
                  "`tick(sample, out)` µs (median) | kernel µs (median) | target | axis state | "
@@ -192,11 +194,12 @@ def run(quick: bool = False) -> str:
                         (B.ALGO_FXLMS, "filtered-x, 20 taps, sine"),
                         (B.ALGO_SYNC, "sync canceller, 1x")):
         res = _tick_costs_us(algo, n, configs)
-        for i, (med, best, smed, sbest, st, steps, kmed) in enumerate(res):
+        for i, (med, best, smed, sbest, st, steps, kern) in enumerate(res):
+            kmed = float(np.median(kern))
             extra = extra_k = ""
             if i == 2:
                 extra = f"{float(np.median(steps - res[1][5])):+.2f}"
-                extra_k = f"{kmed - res[1][6]:+.2f}"
+                extra_k = f"{float(np.median(kern - res[1][6])):+.2f}"
             lines.append(f"| {label} | {names[i]} | {smed:.2f} | {sbest:.2f} | {med:.2f} | {kmed:.2f} "
                          f"| < 2 | {st} | {extra} | {extra_k} |")
     lines.append("")
