@@ -221,10 +221,10 @@ class SafetyConfig:
                                   "board's FIFO.",
                                   lo=0.0005, hi=1.0)
     max_seq_gaps_per_s: float = opt(100.0, "More samples lost on the link in one second than "
-                                    "this (board sequence numbers that never arrived; samples the "
-                                    "loop itself skipped after a late wake-up do not count: the "
-                                    "board bridges those with the look-ahead) → link hold for the "
-                                    "next second (weights frozen, correction faded out).", lo=0.0)
+                                    "this (board sequence numbers that never arrived; a late loop "
+                                    "loses nothing: its samples wait in the board's FIFO and the "
+                                    "board bridges their periods) → link hold for the next second "
+                                    "(weights frozen, correction faded out).", lo=0.0)
     max_bad_frame_rate: float = opt(0.01, "Fraction of bad (CRC, truncated) frames over one "
                                     "second above which → the same one-second safe state.", lo=0.0, hi=1.0)
     tach_loss_periods: float = opt(2.0, "Tach lost when no edge arrives within this many "
