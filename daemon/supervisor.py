@@ -57,6 +57,7 @@ SETTABLE = {
     "slew": "slew_v_per_s", "slew_v_per_s": "slew_v_per_s", "fade_s": "fade_s", "fade": "fade_s",
     "reference": "reference", "harmonics": "harmonics", "error": "error",
     "algorithm": "algorithm", "normalized": "normalized", "normalised": "normalized",
+    "converge_s": "converge_s",
 }
 #: keys that need a restart (they size the loop's memory or pick its hardware)
 RESTART_KEYS = ("fs", "driver", "loop", "telemetry.ring_records", "telemetry.decimation",
@@ -91,6 +92,7 @@ def settings_block(cfg: Config, axes_cfg: dict[str, AxisConfig], enabled: dict[s
         s[i, B.SET_ENABLE] = 1.0 if enabled[a] else 0.0
         s[i, B.SET_ALGORITHM] = B.ALGORITHM_NAMES.index(ax.algorithm)
         s[i, B.SET_MU] = ax.mu
+        s[i, B.SET_CONVERGE_S] = ax.converge_s
         s[i, B.SET_LEAK] = ax.leakage
         s[i, B.SET_NORMALISE] = 1.0 if ax.normalized else 0.0
         s[i, B.SET_CLAMP_V] = ax.clamp_v

@@ -40,6 +40,10 @@ SET_MU_PER_REV         fxlms/sync: μ is capped at this × f_rot/fs, i.e. at mos
                        revolution (time constant ≥ 1/this revolutions); 0 = no cap (0)
 SET_DISP_LIMIT_V       guard: fault when the sensor leaves its value at enable by more than this
                        for 3 ticks, V (0.8 V ≈ 145 µm by eq. 7; touchdown at 200 µm) (0.8)
+SET_CONVERGE_S         sync: the time to 20 dB the operator asks for, s; μ and the plane form
+                       (per-axis or mimo) are then scheduled over speed from the path table and
+                       SET_MU / SET_MIMO are ignored (docs/lms.md, "Convergence schedule");
+                       0 = raw μ as set (0)
 =====================  =====================================================================
 
 Status (``bank.status``, float64[4, N_STATUS])
@@ -49,7 +53,8 @@ the error signal in use, V zero-to-peak, running demodulator τ = 0.1 s), ST_COR
 this tick), ST_DISP_RUNOUT_V, ST_FORCE_RUNOUT_V (1× amplitude of sensor and of control voltage),
 ST_BASELINE_RUNOUT_V (ST_RUNOUT_V when the axis was enabled), ST_ERROR_RMS_V (fast, DC removed),
 ST_FADE (fade gain 0..1), ST_SAT_S (time continuously saturated), ST_ON_S (time since enable),
-ST_PATH_RE / ST_PATH_IM (model gain in use at 1×), ST_ADAPTING (1 while weights are updated).
+ST_PATH_RE / ST_PATH_IM (model gain in use at 1×), ST_ADAPTING (1 while weights are updated),
+ST_MU (the step size in use: SET_MU, or the schedule's when SET_CONVERGE_S > 0).
 
 State codes: STATE_IDLE (disabled), STATE_CONVERGING, STATE_LOCKED (runout steady), STATE_SATURATED
 (output held at the clamp), STATE_FAULTED (see ST_FAULT).  ``STATE_NAMES`` gives the strings.
@@ -102,10 +107,12 @@ SET_ERROR_SCALE = 16
 SET_MIMO = 17
 SET_MU_PER_REV = 18
 SET_DISP_LIMIT_V = 19
-N_SETTINGS = 20
+SET_CONVERGE_S = 20
+N_SETTINGS = 21
 SETTING_NAMES = ("enable", "algorithm", "mu", "leak", "normalise", "clamp_v", "slew_v_per_s",
                  "reference", "harmonics", "error", "fade_s", "growth_limit", "weight_limit",
-                 "sat_fault_s", "nlms_eps", "path_model", "error_scale", "mimo", "mu_per_rev", "disp_limit_v")
+                 "sat_fault_s", "nlms_eps", "path_model", "error_scale", "mimo", "mu_per_rev", "disp_limit_v",
+                 "converge_s")
 
 ALGO_PAPER = 0
 ALGO_FXLMS = 1
@@ -167,6 +174,7 @@ DEFAULT_SETTINGS = np.array([
     0.0,        # mu_per_rev: off (a cap did not help at 1,000 rpm and slowed 2,700-6,000 rpm)
     0.8,        # disp_limit_v: sensor excursion from its value at enable that faults (0.8 V = 145 um
                 #   by eq. 7; the backup bearing is at 200 um, hil_sim/params.yaml touchdown)
+    0.0,        # converge_s: 0 = raw mu (the paper mode and experts); > 0 = the schedule
 ])
 
 _DEF_CLAMP = float(DEFAULT_SETTINGS[SET_CLAMP_V])
@@ -189,6 +197,7 @@ ST_ON_S = 11
 ST_PATH_RE = 12
 ST_PATH_IM = 13
 ST_ADAPTING = 14
+ST_MU = 15            # the step size in use (the schedule's when converge_s > 0; 0 while the settings are bad)
 N_STATUS = 16
 
 STATE_IDLE = 0
@@ -224,6 +233,15 @@ LOCK_FLOOR_V = 2e-3
 LOCK_HOLD_S = 0.2       # ... for this long -> LOCKED
 GROWTH_FLOOR_V = 0.02   # guard: error rms floor for the growth test (sensor noise level)
 STUCK_S = 0.05          # guard: a bit-identical sensor reading this long while running = stuck
+#: convergence schedule (schedule_mu): the plane inverse is used while ρ stays within
+#: RHO_MIMO_MAX (measured, natural imbalance, mimo at μ 0.01: ρ 2.15 at 4,200 rpm converged in
+#: 0.19 s, ρ 3.10 at 12,000 rpm did not (25×, still converging at 2 s); docs/lms.md: mimo
+#: diverges at 12,000 and 24,000 rpm (ρ 2.8)); the bound lies between the two measured cases;
+#: per-axis, μ·|λ_fast| stays within AXIS_LOOP_MAX (0.01·1.68 at 12,000 rpm converges;
+#: 0.0178·1.65 at 24,000 rpm trips, the sweep's design map), Re(λ_slow) is floored at SLOW_FLOOR
+RHO_MIMO_MAX = 2.5
+AXIS_LOOP_MAX = 0.017
+SLOW_FLOOR = 0.1
 SAT_FRAC = 0.1          # fraction of recent ticks (τ 50 ms) at the clamp (FIR: output; sync: weight
                         # amplitude) that counts as saturated
 
@@ -274,7 +292,11 @@ _STUCK = 55           # consecutive ticks with a bit-identical sensor reading
 _UPOW = 56            # NLMS: running Σu² over the update's reference window (FIR modes)
 _UPOW_K = 57          # ticks since it was last summed exactly
 _UPOW_ALGO = 58       # the algorithm whose buffer it tracks (+1; 0 = none yet)
-_W0 = 59              # FIR weights start here
+_SC_F = 59            # convergence schedule cache: frequency, key (path version, converge_s,
+_SC_KEY = 60          #   coupled), scheduled μ, 1 = plane inverse (mimo)
+_SC_MU = 61
+_SC_MIMO = 62
+_W0 = 63              # FIR weights start here
 UPOW_EXACT_TICKS = 32  # the running power is re-summed exactly this often (no drift)
 RH_N = 64             # raw reference history for the filtered-x path filter
 
@@ -358,6 +380,8 @@ def _settings_ok(m, S):
     if not (m[S + SET_MU_PER_REV] >= 0.0 and m[S + SET_MU_PER_REV] < 1e12):
         return False
     if not (m[S + SET_DISP_LIMIT_V] > 0.0 and m[S + SET_DISP_LIMIT_V] < 1e12):
+        return False
+    if not (m[S + SET_CONVERGE_S] >= 0.0 and m[S + SET_CONVERGE_S] < 1e6):
         return False
     return True
 
@@ -724,6 +748,63 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
 
 
 @njit(cache=True)
+def schedule_mu(g11r, g11i, g12r, g12i, g21r, g21i, g22r, g22i, coupled, converge_s, fade_s, dt):
+    """The convergence schedule (``converge_s`` > 0, sync): ``(μ, mimo)`` for an axis whose
+    plane's gains at the running speed are ``G = [[g11, g12], [g21, g22]]`` (the axis is 1,
+    its same-plane partner 2; ``coupled``: the partner runs sync on the same error too).
+
+    μ_τ = 1 − exp(−ln 10·dt/(converge_s − fade_s)): a loop whose matrix is the identity
+    (the plane's inverse, or an uncoupled axis) reaches 20 dB ``converge_s`` after enable (the
+    fade first).  Coupled, the per-axis loop matrix ``G·diag(1/g11, 1/g22)`` has eigenvalues
+    ``1 ± r``, r² = g12·g21/(g11·g22): the slow one (real part 0.15 at 4,200 rpm) sets the time.
+    The plane inverse makes it the identity but multiplies the gain of the weak direction by
+    ρ = max|g_aa|/σ_min(G); it is used where ρ ≤ RHO_MIMO_MAX, else the per-axis form with
+    μ = μ_τ/Re(λ_slow), capped at AXIS_LOOP_MAX/|λ_fast| (docs/lms.md, "Convergence schedule").
+    """
+    t = converge_s - fade_s
+    if t < 20.0 * dt:
+        t = 20.0 * dt
+    mu_t = 1.0 - math.exp(-math.log(10.0) * dt / t)
+    if not coupled:
+        return mu_t, False
+    d1 = g11r * g11r + g11i * g11i
+    d2 = g22r * g22r + g22i * g22i
+    if not (d1 > 1e-30 and d2 > 1e-30):
+        return mu_t, False
+    # σ_min² of the 2×2 complex G: (F − sqrt(F² − 4|det|²))/2, F = ‖G‖²_F
+    fro = d1 + d2 + g12r * g12r + g12i * g12i + g21r * g21r + g21i * g21i
+    dr = g11r * g22r - g11i * g22i - (g12r * g21r - g12i * g21i)
+    di = g11r * g22i + g11i * g22r - (g12r * g21i + g12i * g21r)
+    det2 = dr * dr + di * di
+    disc = fro * fro - 4.0 * det2
+    smin2 = 0.5 * (fro - math.sqrt(disc if disc > 0.0 else 0.0))
+    if smin2 > 1e-30:
+        rho = math.sqrt(max(d1, d2) / smin2)
+        if rho <= RHO_MIMO_MAX:
+            return mu_t, True
+    # r² = g12·g21/(g11·g22)
+    nr = g12r * g21r - g12i * g21i
+    ni = g12r * g21i + g12i * g21r
+    qr = g11r * g22r - g11i * g22i
+    qi = g11r * g22i + g11i * g22r
+    q2 = qr * qr + qi * qi
+    r2r = (nr * qr + ni * qi) / q2
+    r2i = (ni * qr - nr * qi) / q2
+    # principal square root of r²
+    mod = math.sqrt(math.sqrt(r2r * r2r + r2i * r2i))
+    ang = 0.5 * math.atan2(r2i, r2r)
+    rr = mod * math.cos(ang)
+    ri = mod * math.sin(ang)
+    slow = 1.0 - abs(rr)
+    fast = _hyp(1.0 + abs(rr), ri)
+    mu = mu_t / max(slow, SLOW_FLOOR)
+    cap = AXIS_LOOP_MAX / fast
+    if mu > cap:
+        mu = cap
+    return mu, False
+
+
+@njit(cache=True)
 def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     """Second pass for one axis: reference, output, update, guard, output stage; returns volts.
 
@@ -769,6 +850,27 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         if mr < mu:
             mu = mr
     k1 = _lowest_harmonic(hmask)
+    sched_mimo = -1.0     # the schedule's plane form (−1: no schedule, SET_MIMO as set)
+    pa = a + 2 if a < 2 else a - 2
+    if algo == ALGO_SYNC and ok_set and m[S + SET_CONVERGE_S] > 0.0:
+        fs1 = k1 * f1
+        coupled = m[SP + SET_ENABLE] > 0.5 and int(m[SP + SET_ALGORITHM]) == ALGO_SYNC \
+            and m[SP + SET_ERROR] == m[S + SET_ERROR] and int(m[SP + SET_HARMONICS]) == hmask
+        key = m[G + G_PATHVER] * 4.0 + (2.0 if coupled else 0.0) + float(mode) \
+            + m[S + SET_CONVERGE_S] * 1e6 + m[S + SET_FADE_S] * 1e3
+        if abs(m[A + _SC_F] - fs1) > GAIN_REUSE_REL * fs1 or m[A + _SC_KEY] != key:
+            s11r, s11i = gain_at(m, P, mode, a, a, fs1)
+            s12r, s12i = gain_at(m, P, mode, a, pa, fs1)
+            s21r, s21i = gain_at(m, P, mode, pa, a, fs1)
+            s22r, s22i = gain_at(m, P, mode, pa, pa, fs1)
+            smu, smimo = schedule_mu(s11r, s11i, s12r, s12i, s21r, s21i, s22r, s22i, coupled,
+                                     m[S + SET_CONVERGE_S], m[S + SET_FADE_S], dt)
+            m[A + _SC_F] = fs1
+            m[A + _SC_KEY] = key
+            m[A + _SC_MU] = smu
+            m[A + _SC_MIMO] = 1.0 if smimo else 0.0
+        mu = m[A + _SC_MU]
+        sched_mimo = m[A + _SC_MIMO]
 
     # model gain at the (lowest) cancelled harmonic, for status and fx/sync
     fk1 = k1 * f1
@@ -788,6 +890,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         g_im = m[A + _GC_IM]
     m[A + ST_PATH_RE] = g_re
     m[A + ST_PATH_IM] = g_im
+    m[A + ST_MU] = mu
 
     running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok and m[G + G_HOLD] == 0.0
     gain = K.fade_gain(m[A + ST_FADE], running, fade_step)
@@ -879,13 +982,12 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
                 wn2 += m[wo + i] * m[wo + i]
     else:
         so = A + _W0 + 5 * taps + 2 * RH_N
-        mimo = m[S + SET_MIMO] == 1.0 and m[SP + SET_ENABLE] > 0.5 and int(m[SP + SET_ALGORITHM]) == ALGO_SYNC \
+        mimo = (m[S + SET_MIMO] == 1.0 if sched_mimo < 0.0 else sched_mimo == 1.0) and m[SP + SET_ENABLE] > 0.5 and int(m[SP + SET_ALGORITHM]) == ALGO_SYNC \
             and m[SP + SET_ERROR] == m[S + SET_ERROR] and int(m[SP + SET_HARMONICS]) == hmask
         ep = m[AP + _E]
         if not math.isfinite(ep):
             mimo = False
         amp = 0.0
-        pa = a + 2 if a < 2 else a - 2
         for k in range(1, MAX_HARMONICS + 1):
             if not ((hmask >> (k - 1)) & 1):
                 continue

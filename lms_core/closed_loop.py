@@ -35,6 +35,7 @@ class LmsConfig:
     algorithm: str = "sync"
     axes: tuple[int, ...] = (0, 1, 2, 3)
     mu: float = DEFAULT_MU
+    converge_s: float = 0.0      # > 0 (sync): the convergence schedule, mu is then not used
     taps: int = 20
     reference: str = "sync"
     harmonics: tuple[int, ...] = (1,)
@@ -49,6 +50,7 @@ class LmsConfig:
         algo = B.ALGORITHM_NAMES.index(self.algorithm)
         s[:, B.SET_ALGORITHM] = algo
         s[:, B.SET_MU] = self.mu
+        s[:, B.SET_CONVERGE_S] = self.converge_s
         s[:, B.SET_REFERENCE] = B.REFERENCE_NAMES.index(self.reference)
         s[:, B.SET_HARMONICS] = float(sum(1 << (h - 1) for h in self.harmonics))
         s[:, B.SET_ERROR] = B.ERROR_NAMES.index(self.error)
@@ -66,7 +68,7 @@ class LmsConfig:
     def as_json(self) -> dict:
         s = self.settings()
         d = {"algorithm": self.algorithm, "axes": [AXES[a] for a in self.axes], "mu": self.mu,
-             "taps": self.taps, "reference": self.reference, "harmonics": list(self.harmonics),
+             "converge_s": self.converge_s, "taps": self.taps, "reference": self.reference, "harmonics": list(self.harmonics),
              "error": self.error, "on_at_s": self.on_at}
         if self.algorithm == "fxlms":
             d["path_model"] = "fir" if s[0, B.SET_PATH_MODEL] == B.PATH_FIR else "gain"
@@ -118,6 +120,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--axes", type=_axes_arg, default=(0, 1, 2, 3), metavar="1x[,1y,2x,2y]",
                    help="axes the LMS controls (default all four)")
     g.add_argument("--mu", type=_mu_arg, default=DEFAULT_MU, help=f"step size (default {DEFAULT_MU})")
+    g.add_argument("--converge-s", type=_time_arg, default=0.0, metavar="SECONDS",
+                   help="sync: the time to 20 dB to schedule mu for over speed (the path table "
+                        "picks mu and the per-axis or plane form); 0 = raw --mu (default)")
     g.add_argument("--taps", type=_taps_arg, default=20, help="FIR taps for paper/fxlms (default 20)")
     g.add_argument("--reference", choices=B.REFERENCE_NAMES, default=None,
                    help="reference: pulse (paper Table 1), pulse-zero-mean, sine, sync "
@@ -145,7 +150,10 @@ def configure(args) -> tuple[LmsConfig | None, str | None]:
     ref = args.reference or DEFAULT_REFERENCE[args.lms]
     if args.lms == "sync" and ref not in ("sync", "sine"):
         return None, f"argument --reference: {ref} is a FIR reference; --lms sync uses the rotor angle (sync)"
+    if args.converge_s > 0 and args.lms != "sync":
+        return None, f"argument --converge-s: {args.converge_s:g} s needs --lms sync (got --lms {args.lms})"
     cfg = LmsConfig(algorithm=args.lms, axes=tuple(args.axes), mu=args.mu, taps=args.taps,
+                    converge_s=args.converge_s,
                     reference=ref, harmonics=tuple(args.harmonics), error=args.error,
                     on_at=args.lms_on_at, fs=args.fs)
     return cfg, None
@@ -232,7 +240,8 @@ def merge_summary(out: dict, add: dict) -> dict:
 def text_lines(out: dict) -> list[str]:
     """Human-readable lines for ``amb-hil simulate --lms ...`` (after the plant's own table)."""
     lms = out["lms"]
-    lines = [f"LMS {lms['algorithm']} on {','.join(lms['axes'])} at {lms['on_at_s']:g} s: mu {lms['mu']:g}, "
+    step = (f"converge_s {lms['converge_s']:g} s" if lms.get("converge_s") else f"mu {lms['mu']:g}")
+    lines = [f"LMS {lms['algorithm']} on {','.join(lms['axes'])} at {lms['on_at_s']:g} s: {step}, "
              f"reference {lms['reference']}, harmonics {lms['harmonics']}, error {lms['error']}"
              + (f", {lms['taps']} taps" if lms["algorithm"] != "sync" else "")]
     hdr = f"{'axis':>6} {'before_um':>10} {'after_um':>9} {'attenuation':>12} {'state':>11} {'fault':>12}"
