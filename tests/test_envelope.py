@@ -1,0 +1,187 @@
+"""Issue 12 (the envelope), parts 2 and 3: one convergence time over speed (``converge_s``) and
+recovery after a sudden imbalance change.
+
+Why: with one μ the sync canceller reached 20 dB in 0.19-0.27 s from 6,000 to 40,000 rpm but in
+0.53 s at 2,700 and 0.44 s at 4,200 rpm.  There the bearings' coupling sets the time: the
+per-axis loop matrix of a plane, ``G·diag(1/G_aa)``, has eigenvalues ``1 ± r`` whose slow one
+has a real part of 0.15 at 4,200 rpm, and at 2,700 rpm (45 Hz, next to the resonance where the
+path's group delay is 18 ms) the per-axis loop rings.  The schedule (``bank.schedule_mu``)
+uses the plane inverse there (loop matrix = I) and ``μ_τ/Re(λ_slow)`` capped by
+``AXIS_LOOP_MAX/|λ_fast|`` elsewhere (docs/lms.md, "Convergence schedule").
+
+The closed-loop runs need the JIT (7 × 2 s of plant time); the schedule, the settings and the
+config tests do not.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hil_sim.plant import Plant
+from lms_core import bank as B
+from lms_core import closed_loop as CL
+from lms_core.measure import sync_amplitude
+from lms_core.path import SecondaryPath
+
+DT = 1.0 / 2000.0
+CONVERGE_S = 0.2
+FADE_S = float(B.DEFAULT_SETTINGS[B.SET_FADE_S])
+
+
+def _plane(rpm, a=0, pa=2):
+    G = SecondaryPath.default().at(rpm / 60.0, 0)
+    g = [G[a, a], G[a, pa], G[pa, a], G[pa, pa]]
+    args = []
+    for x in g:
+        args += [float(x.real), float(x.imag)]
+    return G, args
+
+
+def _mu_tau(converge_s):
+    return 1.0 - math.exp(-math.log(10.0) * DT / (converge_s - FADE_S))
+
+
+def test_schedule_uncoupled_is_the_identity_loop_step():
+    _, args = _plane(12000.0)
+    mu, mimo = B.schedule_mu(*args, False, CONVERGE_S, FADE_S, DT)
+    assert mu == pytest.approx(_mu_tau(CONVERGE_S), rel=1e-12)
+    assert not mimo
+    # a longer time is a smaller step
+    assert B.schedule_mu(*args, False, 1.0, FADE_S, DT)[0] < mu
+
+
+@pytest.mark.parametrize("rpm", [1000.0, 2700.0, 4200.0, 6000.0, 12000.0, 24000.0, 40000.0])
+def test_schedule_from_the_table(rpm):
+    """Plane inverse where the weak direction's gain ρ = max|G_aa|/σ_min ≤ RHO_MIMO_MAX; else
+    the per-axis step μ_τ/Re(λ_slow), capped so that μ·|λ_fast| ≤ AXIS_LOOP_MAX (numpy's
+    eigenvalues and singular values as the independent reference)."""
+    G, args = _plane(rpm)
+    mu, mimo = B.schedule_mu(*args, True, CONVERGE_S, FADE_S, DT)
+    P = np.array([[G[0, 0], G[0, 2]], [G[2, 0], G[2, 2]]])
+    rho = max(abs(P[0, 0]), abs(P[1, 1])) / np.linalg.svd(P, compute_uv=False)[-1]
+    mt = _mu_tau(CONVERGE_S)
+    if rho <= B.RHO_MIMO_MAX:
+        assert mimo and mu == pytest.approx(mt, rel=1e-12)
+    else:
+        assert not mimo
+        lam = np.linalg.eigvals(P @ np.diag([1.0 / P[0, 0], 1.0 / P[1, 1]]))
+        slow, fast = min(lam.real), abs(lam[np.argmax(lam.real)])
+        want = min(mt / max(slow, B.SLOW_FLOOR), B.AXIS_LOOP_MAX / fast)
+        assert mu == pytest.approx(want, rel=1e-9)
+    # the measured cases the bound sits between
+    if rpm in (2700.0, 4200.0):
+        assert mimo
+    if rpm in (12000.0, 24000.0):
+        assert not mimo
+
+
+def test_converge_s_is_validated():
+    s = np.tile(B.DEFAULT_SETTINGS, (4, 1))
+    assert B.DEFAULT_SETTINGS[B.SET_CONVERGE_S] == 0.0
+    assert B.SETTING_NAMES[B.SET_CONVERGE_S] == "converge_s"
+    s[:, B.SET_CONVERGE_S] = 0.2
+    assert B.validate_settings(s) == []
+    for bad in (-0.1, math.nan, math.inf):
+        s[1, B.SET_CONVERGE_S] = bad
+        probs = B.validate_settings(s)
+        assert len(probs) == 1 and probs[0].startswith("axis 1") and "converge_s" in probs[0]
+
+
+def _short_run(converge_s, rpm=12000.0, seconds=0.7):
+    cfg = CL.LmsConfig(on_at=0.5, converge_s=converge_s)
+    res, bank, st = CL.run(Plant(rpm=rpm, imbalance="natural", seed=0), seconds, cfg, record_status=True)
+    return bank, st
+
+
+def test_raw_mu_mode_reports_set_mu_and_schedule_reports_its_step():
+    """converge_s 0: ST_MU is SET_MU (the raw mode, as before); > 0: the schedule's step."""
+    bank, st = _short_run(0.0)
+    assert np.all(st[-1, :, B.ST_MU] == 0.01)
+    bank, st = _short_run(CONVERGE_S)
+    G, args = _plane(float(bank.tach_status[0]))
+    # the bank evaluates the table at its tach estimate: within 0.1 % of the speed (the cache)
+    want, _ = B.schedule_mu(*args, True, CONVERGE_S, FADE_S, DT)
+    assert st[-1, 0, B.ST_MU] == pytest.approx(want, rel=1e-2)
+    assert st[-1, 0, B.ST_MU] != 0.01
+
+
+def test_config_and_settable_accept_converge_s():
+    from daemon.config import build_config
+    from daemon.errors import ConfigError
+    from daemon.supervisor import SETTABLE, settings_block
+
+    cfg = build_config({"axes": {"1x": {"converge_s": 0.2}}})
+    assert cfg.axes["1x"].converge_s == 0.2 and cfg.axes["1y"].converge_s == 0.0
+    s = settings_block(cfg, dict(cfg.axes.items()), {a: True for a in ("1x", "1y", "2x", "2y")})
+    assert s[0, B.SET_CONVERGE_S] == 0.2 and s[1, B.SET_CONVERGE_S] == 0.0
+    with pytest.raises(ConfigError, match=r"axes\.1x\.converge_s"):
+        build_config({"axes": {"1x": {"converge_s": -1}}})
+    assert SETTABLE["converge_s"] == "converge_s"
+
+
+def _t20(rpm, converge_s, noise=True, seconds=2.0):
+    cfg = CL.LmsConfig(on_at=0.5, converge_s=converge_s)
+    res, bank, _ = CL.run(Plant(rpm=rpm, imbalance="natural", seed=0, noise=noise), seconds, cfg)
+    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
+    before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
+    faults = [bank.fault_name(a) for a in range(4)]
+    return CL.time_to(res, 0.5, before, 20.0, (0, 1, 2, 3)), faults
+
+
+@pytest.mark.needs_jit
+@pytest.mark.slow
+def test_uniform_convergence_across_speed():
+    """converge_s 0.2 s: 2,700-40,000 rpm reach 20 dB within a factor 2 of each other, the
+    slowest ≤ 0.3 s, no fault.  1,000 rpm is left out: there the runout (0.36/0.11 µm) is
+    below the sensor noise (0.4 µm rms) and 20 dB is not reached with noise at any μ
+    (docs/lms.md, "Convergence schedule")."""
+    t = {}
+    for rpm in (2700.0, 4200.0, 6000.0, 12000.0, 24000.0, 40000.0):
+        t[rpm], faults = _t20(rpm, CONVERGE_S)
+        assert faults == [None] * 4, (rpm, faults)
+    assert max(t.values()) <= 0.3 + 1e-9, t
+    assert max(t.values()) <= 2.0 * min(t.values()), t
+
+
+def _shed(imbalance, factor, dphase_deg, t_shed=1.5, seconds=2.3):
+    """12,000 rpm, converged (on at 0.5 s), the imbalance × ``factor`` and turned by
+    ``dphase_deg`` at ``t_shed``; returns (time back to 20 dB of the new uncontrolled runout —
+    the old one × factor, the plant is linear in it — and the faults)."""
+    cfg = CL.LmsConfig(on_at=0.5, converge_s=CONVERGE_S)
+    pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
+    k_shed = int(round(t_shed * pl.fs))
+
+    def hook(k, p):
+        if k == k_shed:
+            p.set_imbalance(p.mass_ecc_kg_m * factor, p.imbalance_phase_rad + math.radians(dphase_deg))
+
+    res, bank, _ = CL.run(pl, seconds, cfg, on_tick=hook)
+    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
+    before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
+    return CL.time_to(res, t_shed, before * factor, 20.0, (0, 1, 2, 3)), [bank.fault_name(a) for a in range(4)]
+
+
+@pytest.mark.needs_jit
+@pytest.mark.slow
+def test_mass_shed_natural_recovers_without_a_fault():
+    """Natural imbalance: a 90° phase step is back to 20 dB within 0.3 s (measured 0.24 s);
+    × 0.3 recovers without a fault but takes longer than the target (0.49 s measured: the
+    target is 10 dB stricter than the first convergence's), so only "no fault, recovers" is
+    asserted for it."""
+    t, faults = _shed("natural", 1.0, 90.0)
+    assert faults == [None] * 4 and t <= 0.3, (t, faults)
+    t, faults = _shed("natural", 0.3, 0.0)
+    assert faults == [None] * 4 and math.isfinite(t), (t, faults)
+
+
+@pytest.mark.needs_jit
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 12 part 2 open: with the paper imbalance the old "
+                   "correction drives the rotor past the 145 um displacement limit before the "
+                   "synchronous error has risen (docs/lms.md, 'After a mass shed')")
+def test_mass_shed_paper_phase_step_without_a_fault():
+    t, faults = _shed("paper", 1.0, 90.0)
+    assert faults == [None] * 4 and t <= 0.3, (t, faults)
