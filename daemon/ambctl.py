@@ -5,7 +5,7 @@
     ambctl [--socket PATH] [--timeout S] COMMAND ...
     ambctl status [--json]                     the daemon's status object
     ambctl get [KEY] [--axis AXIS] [--json]    settings (all, one key, one axis)
-    ambctl set KEY VALUE [--axis AXIS ...]     mu, leakage, clamp, reference, harmonics, error, ...
+    ambctl set KEY VALUE [--axis AXIS ...]     mu, converge_s, leakage, clamp, reference, harmonics, ...
     ambctl enable|disable|reset [AXIS ...]     default: every axis
     ambctl identify                            secondary-path identification (takes a while)
     ambctl watch [--interval S] [--once | --count N] [--json]
@@ -45,7 +45,7 @@ EXIT_LOCAL = 4
 
 AXES = ("1x", "1y", "2x", "2y")
 SYSTEM_SOCKET_PATH = "/run/ambd/control.sock"
-SETTABLE_HELP = ("mu, leakage, clamp, reference, harmonics, error, algorithm, ... "
+SETTABLE_HELP = ("mu, converge_s, leakage, clamp, reference, harmonics, error, algorithm, ... "
                  "(the daemon validates the key, the type and the configured range)")
 MAX_REPLY = 16 * 1024 * 1024
 

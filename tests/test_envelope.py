@@ -15,6 +15,7 @@ config tests do not.
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -185,3 +186,22 @@ def test_mass_shed_natural_recovers_without_a_fault():
 def test_mass_shed_paper_phase_step_without_a_fault():
     t, faults = _shed("paper", 1.0, 90.0)
     assert faults == [None] * 4 and t <= 0.3, (t, faults)
+
+
+def test_simulate_converge_s_option(capsys):
+    """``amb-hil simulate --converge-s``: sync only (a one-line error naming it otherwise)."""
+    from hil_sim.cli import main
+
+    code = main(["simulate", "--lms", "paper", "--converge-s", "0.2", "--seconds", "1"])
+    err = capsys.readouterr().err
+    assert code != 0 and "--converge-s" in err and "--lms sync" in err
+
+
+@pytest.mark.needs_jit
+def test_simulate_converge_s_json(capsys):
+    from hil_sim.cli import main
+
+    code = main(["simulate", "--lms", "sync", "--converge-s", "0.2", "--seconds", "0.8", "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert json.loads(out)["lms"]["converge_s"] == 0.2
