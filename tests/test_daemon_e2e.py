@@ -387,7 +387,8 @@ def test_supervisor_notices_a_stopped_loop_within_50ms(cpu_noise):
     from daemon.config import build_config
     from daemon.supervisor import Supervisor
 
-    cfg = build_config({"loop": {"mlockall": False}})
+    # 50 ms, not the default (250 ms, longer than the board bridges): the bound is the setting
+    cfg = build_config({"loop": {"mlockall": False, "stall_ms": 50.0}})
     sup = Supervisor(cfg, serve_control=False)
     try:
         sup.start()
