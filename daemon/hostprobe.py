@@ -140,7 +140,8 @@ def probe(seconds: float = 3.0, interval_s: float = 500e-6, priority: int = 80,
     ``mlock``.  Returns ``{"seconds", "interval_us", "samples", "missed", "overflow",
     "latency_us": {"p50", "p99", "p999", "max"}, "policy", "priority", "mlocked", "sleep",
     "warnings"}``; ``warnings`` holds one line per real-time step not permitted (the
-    measurement still runs, without it)."""
+    measurement still runs, without it); ``mlocked`` says whether the process's memory was
+    locked while it measured (by this call, or already, e.g. by the loop's ``rt.apply``)."""
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise ValueError(f"seconds={seconds!r}: expected a finite number of seconds > 0")
     if not (isinstance(interval_s, (int, float)) and math.isfinite(interval_s)
@@ -160,6 +161,7 @@ def probe(seconds: float = 3.0, interval_s: float = 500e-6, priority: int = 80,
             if w:
                 res["warnings"].append(f"host probe: {w}")
             res["policy"], res["priority"] = rt.current_policy()
+            res["mlocked"] = _locked_kb() > 0     # this process's memory, however locked
             gc_was = gc.isenabled()
             gc.disable()
             try:
@@ -191,7 +193,7 @@ def probe(seconds: float = 3.0, interval_s: float = 500e-6, priority: int = 80,
             "samples": n - missed, "missed": missed, "overflow": over,
             "latency_us": _percentiles(hist, over, mx / 1e3),
             "policy": res["policy"], "priority": res["priority"],
-            "mlocked": locked_here or (mlock and _locked_kb() > 0), "sleep": name,
+            "mlocked": res["mlocked"], "sleep": name,
             "warnings": res["warnings"]}
 
 
