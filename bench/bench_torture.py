@@ -40,7 +40,7 @@ from bench.bench_realtime import PRIORITY as REF_PRIO
 from bench.bench_realtime import _cyclictest, _ensure_cyclictest
 from tests._figures import (AXES, PROCESSED_MIN, RISE_MAX, SETTLE_S, TARGET_ATTENUATION, failures,
                             figures, status_counts)
-from tests._procs import AmbdProc, ServeProc, busy_cores, mcast_group
+from tests._procs import AmbdProc, ServeProc, busy_cores, mcast_group, warm_numba_cache
 
 ROOT_USER = os.geteuid() == 0
 LOOP_PRIO = "85" if ROOT_USER else "0"       # as the end-to-end tests (tests/test_e2e_transports)
@@ -241,6 +241,9 @@ def run(quick: bool = False) -> str:
         cases = [("none", t) for t in TRANSPORTS] + cases
     results = []
     base = Path(tempfile.mkdtemp(prefix="ambtorture-"))
+    w = warm_numba_cache()              # the runs measure real time, not a cold compile
+    if w.returncode != 0:
+        raise RuntimeError(f"warming the numba cache: ambd exited {w.returncode}: {w.stderr[-500:]}")
     for case, transport in cases:
         tmp = base / f"{case}_{transport}"
         tmp.mkdir()

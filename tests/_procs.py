@@ -63,6 +63,15 @@ def busy_cores(n: int | None = None, seconds: float = 900.0):
             p.wait(10)
 
 
+def warm_numba_cache(timeout: float = 900.0) -> subprocess.CompletedProcess:
+    """Run ``ambd --sim --lockstep`` for 1 s, so that the numba cache (``child_env``) holds the
+    plant, bank and loop kernels before a real-time run: a cold compile beside busy processes
+    takes minutes.  The finished process (check ``returncode``)."""
+    return subprocess.run([PY, "-m", "daemon.cli", "--sim", "--lockstep", "--seconds", "1",
+                           "--no-control", "--summary-json"], capture_output=True, text=True,
+                          timeout=timeout, env=child_env(), cwd=ROOT)
+
+
 def mcast_group() -> tuple[str, int]:
     """A random administratively scoped multicast group and port: parallel runs cannot collide."""
     r = random.SystemRandom()

@@ -17,10 +17,9 @@ processes takes minutes, and the tests are about real time, not about compiling.
 from __future__ import annotations
 
 import os
-import subprocess
 
 import pytest
-from _procs import PY, ROOT, busy_cores, child_env
+from _procs import busy_cores, warm_numba_cache
 
 JIT_OFF = os.environ.get("NUMBA_DISABLE_JIT") == "1"
 NEEDS_JIT_REASON = ("needs the numba JIT: with NUMBA_DISABLE_JIT=1 the interpreted plant and "
@@ -48,9 +47,7 @@ def numba_warm():
     """The numba cache warm (``ambd --sim --lockstep`` for 1 s, no busy processes yet)."""
     if JIT_OFF:
         return
-    r = subprocess.run([PY, "-m", "daemon.cli", "--sim", "--lockstep", "--seconds", "1",
-                        "--no-control", "--summary-json"], capture_output=True, text=True,
-                       timeout=900, env=child_env(), cwd=ROOT)
+    r = warm_numba_cache()
     if r.returncode != 0:
         pytest.fail(f"warming the numba cache: ambd --sim --lockstep exited {r.returncode}: "
                     f"{r.stderr[-2000:]}")
