@@ -210,7 +210,6 @@ def test_lms_converges_through_the_real_bytes(converged):
     # the data flowed at the board's rate and every frame was good
     assert drv["frames_bad"] == 0, drv
     assert loop["ticks"] > 0.8 * 2000 * RUN_S, loop
-    # each tick consumed one decoded frame; frames read but not ticked are stale ones skipped
     # every frame read was processed: nothing skipped, nothing read twice
     assert loop["ticks"] == drv["frames_in"], (loop, drv)
     b = r["bench"]
