@@ -25,10 +25,10 @@ def _plot(csv: Path, png: Path, enable_at_t: float | None, cfg, title: str) -> N
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from hil_sim.record import read_record
+    from recfile import read_record
     from lms_core.measure import sensor_volts_to_metres
 
-    cols, _meta = read_record(csv)
+    cols = read_record(csv).columns
     t = np.asarray(cols["t"], dtype=float)
     t = t - t[0]
     fig, axs = plt.subplots(2, 2, figsize=(11, 6), sharex=True, sharey=True)
@@ -110,10 +110,9 @@ def main(argv=None) -> int:
               f"{c['p50']}/{c['p99']}/{c['p999']}/{c['max']} us")
     png = out / "demo.png"
     try:
-        from hil_sim.record import read_record  # noqa: F401
         import numpy as np
-        from hil_sim.record import read_record as rr
-        cols, _ = rr(csv)
+        from recfile import read_record as rr
+        cols = rr(csv).columns
         t0 = float(np.asarray(cols["t"], dtype=float)[0])
         # the enable instant on the recording's clock: first row where any axis left idle
         states = np.asarray(cols["state_1x"], dtype=float)

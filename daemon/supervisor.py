@@ -1514,12 +1514,12 @@ class Supervisor:
 
 
 class _Recorder:
-    """Full-rate telemetry into hil_sim.record's CSV + JSON sidecar, gap rows marked."""
+    """Full-rate telemetry into a recfile CSV + JSON sidecar, gap rows marked."""
 
     FIELDS = None
 
     def __init__(self, path: str, seconds: float | None, sup: Supervisor):
-        from hil_sim.record import RecordWriter
+        from recfile import RecordWriter
         cols = [("tick", "1", "loop tick number"), ("seq", "1", "board sequence number"),
                 ("t", "s", "board time of the sample")]
         cols += [(f"sensor_{a}", "V", f"sensor voltage {a} (eq. 7)") for a in AXES]

@@ -156,7 +156,7 @@ RECORD_COLUMNS = (
 
 def write_record(res: SimResult, path, metadata: dict[str, Any] | None = None) -> int:
     """Write ``res`` as a record (CSV + JSON sidecar, docs/record-format.md); returns rows."""
-    from .record import RecordWriter
+    from recfile import RecordWriter
 
     n = res.t.shape[0]
     block = np.column_stack([np.arange(n), res.t, res.sensor_v, res.control_v, res.correction_v,

@@ -253,7 +253,7 @@ def test_plot_writes_png(tmp_path, capsys):
 
 
 def test_plot_reads_a_simulation_record_in_metres(tmp_path, capsys):
-    from hil_sim import record
+    import recfile as record
     fs, rpm, n = 2000.0, 9000.0, 1500
     t = np.arange(n) / fs
     ang = (2 * np.pi * rpm / 60 * t) % (2 * np.pi)

@@ -135,9 +135,9 @@ def _first_fault(rec_path, axes=AXES, window_s=0.05, kinds=None) -> dict | None:
     """From the daemon's full-rate record, the first fault (of ``kinds``, names; None: any) on
     any of ``axes``: its axis, name, board time, the samples missing in the ``window_s`` before
     it and the longest run of them; None if there was none."""
-    from hil_sim.record import read_record
+    from recfile import read_record
     from lms_core.bank import FAULT_NAMES
-    cols, _ = read_record(str(rec_path))
+    cols = read_record(str(rec_path)).columns
     codes = None if kinds is None else [FAULT_NAMES.index(k) for k in kinds]
     first = None
     for a in axes:

@@ -272,8 +272,9 @@ def matrix(tmp_path_factory, cpu_noise_module):
         res["bench2_ready"] = b2.ready_mono
         res["log"] = [json.loads(ln) for ln in (tmp / "ambd.log").read_text().splitlines()
                       if ln.startswith("{")]
-        from hil_sim.record import read_record
-        res["cols"], res["side"] = read_record(rec)
+        from recfile import read_record
+        r = read_record(rec)
+        res["cols"], res["side"] = r.columns, r.sidecar
         yield res
     finally:
         if poller is not None:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from hil_sim.cli import main
-from hil_sim.record import Column, RecordError, RecordWriter, read_record, sidecar_path
+from recfile import Column, RecordError, RecordWriter, read_record, sidecar_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,7 +64,7 @@ def test_simulate_record_and_plot(tmp_path, capsys):
     units = {c["name"]: c["unit"] for c in side["columns"]}
     assert units["sensor_1x"] == "V" and units["disp_1x"] == "m" and units["t"] == "s"
     assert side["metadata"]["fs_hz"] == 2000.0 and side["metadata"]["imbalance"] == "paper"
-    data, _ = read_record(rec)
+    data = read_record(rec).columns
     assert np.all(data["gap"] == 0)
     np.testing.assert_allclose(np.diff(data["t"]), 1 / 2000.0, rtol=1e-6)
     np.testing.assert_allclose(data["sensor_1x"], 5000 * data["disp_1x"] + 24e9 * data["disp_1x"] ** 3, atol=0.02)
@@ -78,7 +78,8 @@ def test_record_writer_streams_and_marks_gaps(tmp_path):
         w.write_row([1, 0.5])
         w.write_row([3, float("nan")], gap=True)
         w.write_rows(np.array([[4.0, 1e-9], [5.0, -2.25]]))
-    data, side = read_record(p)
+    r = read_record(p)
+    data, side = r.columns, r.sidecar
     assert side["rows"] == 4 and side["complete"] is True and side["metadata"]["who"] == "test"
     assert list(data["gap"]) == [0, 1, 0, 0]
     assert np.isnan(data["v"][1]) and data["v"][2] == 1e-9 and data["v"][3] == -2.25
