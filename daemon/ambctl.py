@@ -472,10 +472,13 @@ def cmd_record(args, client: Client) -> int:
         print(f"ambctl record: argument --seconds: must be a number > 0, got {args.seconds}",
               file=sys.stderr)
         return EXIT_USAGE
-    # a bare name goes to the daemon's record directory (telemetry.record_dir); a path with a
-    # directory part is made absolute here (the daemon's working directory is not ours)
-    path = args.file if os.sep not in args.file else os.path.abspath(args.file)
-    res = client.call("record", action="start", path=path, seconds=args.seconds)
+    # the path goes as typed: the daemon resolves a relative one against its
+    # telemetry.record_dir (never against our working directory) and refuses one outside it
+    path = args.file
+    req = {"action": "start", "path": path, "seconds": args.seconds}
+    if args.mkdir:
+        req["mkdir"] = True
+    res = client.call("record", **req)
     if not args.json:
         print(f"recording {args.seconds:g} s to {res.get('path', path)} ...", flush=True)
     deadline = time.monotonic() + args.seconds + max(30.0, 0.2 * args.seconds)
@@ -486,22 +489,27 @@ def cmd_record(args, client: Client) -> int:
             if not st.get("active"):
                 break
             if time.monotonic() > deadline:
-                client.call("record", action="stop")
+                st = client.call("record", action="stop")
                 print(f"ambctl record: the daemon did not finish the {args.seconds:g} s recording "
                       "in time; stopped it", file=sys.stderr)
-                return EXIT_REFUSED
+                break
     except KeyboardInterrupt:
         st = client.call("record", action="stop")
         print("ambctl record: interrupted; recording stopped", file=sys.stderr)
     if args.json:
         _print_json(st)
     else:
-        rows, gaps = st.get("rows"), st.get("gaps")
-        print(f"wrote {st.get('path', path)}: {_fmt(rows)} rows, {_fmt(gaps)} gaps"
-              + (f", {st['seconds']:g} s" if isinstance(st.get("seconds"), (int, float)) else ""))
-        if st.get("error"):
-            print(f"ambctl record: the daemon reports: {st['error']}", file=sys.stderr)
-            return EXIT_REFUSED
+        print(f"wrote {st.get('path', path)}: {_fmt(st.get('rows'))} rows, "
+              f"{_fmt(st.get('gaps'))} gaps, {_fmt(st.get('missing_ticks'))} ticks missing, "
+              f"{_fmt(st.get('missed_samples'))} board samples missed"
+              + (", complete" if st.get("complete") else ", INCOMPLETE"))
+    if st.get("error"):
+        print(f"ambctl record: the daemon reports: {st['error']}", file=sys.stderr)
+    if not st.get("complete"):
+        print(f"ambctl record: incomplete: {_fmt(st.get('missing_ticks'))} of "
+              f"{_fmt(st.get('span_ticks'))} ticks have no row (ended: {st.get('ended')}); "
+              f"the sidecar {st.get('path', path)}.json lists them", file=sys.stderr)
+        return EXIT_REFUSED
     return EXIT_OK
 
 
@@ -859,10 +867,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("record", parents=[jp], help="record full-rate telemetry (CSV + JSON)",
                        description="The daemon writes every tick the loop runs (gaps marked) to "
-                                   "FILE (CSV) and FILE.json; see docs/record-format.md.")
-    s.add_argument("file", nargs="?", metavar="FILE", help="CSV file to write (the daemon writes it)")
+                                   "FILE (CSV) and FILE.json; see docs/record-format.md. Exit 1 "
+                                   "if the record is incomplete (ticks missing).")
+    s.add_argument("file", nargs="?", metavar="FILE", help="CSV file the daemon writes: relative "
+                   "to its telemetry.record_dir, or an absolute path inside it")
     s.add_argument("--seconds", type=float, default=None, metavar="N", help="duration")
     s.add_argument("--stop", action="store_true", help="stop a running recording")
+    s.add_argument("--mkdir", action="store_true", help="let the daemon create FILE's missing "
+                   "directories (inside telemetry.record_dir)")
     s.set_defaults(func=cmd_record)
 
     s = sub.add_parser("plot", parents=[jp], help="PNG of a record: displacement, orbits, spectrum")

@@ -214,7 +214,7 @@ def _parse_args(cmd: str, obj: dict) -> dict:
         rate = _positive_number(obj, "rate_hz", MAX_SUBSCRIBE_HZ)
         return {"rate_hz": DEFAULT_SUBSCRIBE_HZ if rate is None else rate}
     if cmd == "record":
-        _check_fields(obj, cmd, ("action", "path", "seconds"))
+        _check_fields(obj, cmd, ("action", "path", "seconds", "mkdir"))
         action = obj.get("action")
         if action not in RECORD_ACTIONS:
             raise ValueError(f"record action must be one of {', '.join(RECORD_ACTIONS)}, got "
@@ -232,7 +232,13 @@ def _parse_args(cmd: str, obj: dict) -> dict:
         seconds = _positive_number(obj, "seconds")
         if action != "start" and seconds is not None:
             raise ValueError(f"seconds only goes with record start, not {action}")
-        return {"action": action, "path": path, "seconds": seconds}
+        mkdir = obj.get("mkdir", False)
+        if not isinstance(mkdir, bool):
+            raise ValueError(f"record mkdir must be true or false, got {_type_name(mkdir)} "
+                             f"{_short(mkdir)}")
+        if mkdir and action != "start":
+            raise ValueError(f"mkdir only goes with record start, not {action}")
+        return {"action": action, "path": path, "seconds": seconds, "mkdir": mkdir}
     raise AssertionError(cmd)  # pragma: no cover - guarded by the caller
 
 
@@ -828,7 +834,7 @@ class ControlServer:
         if cmd == "identify":
             return api.identify(peer)
         if cmd == "record":
-            return api.record(a["action"], a["path"], a["seconds"], peer)
+            return api.record(a["action"], a["path"], a["seconds"], peer, mkdir=a["mkdir"])
         if cmd == "version":
             result = api.version()
             if isinstance(result, dict):

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from daemon import recorder as R
 from daemon import shm
 from daemon.config import AXES, AxisConfig, Config, ConfigError, _convert, _Errors, \
     default_socket_path, get_type_hints, load_config
@@ -460,7 +461,7 @@ class Supervisor:
         self._drain()              # the last records (summary, recorder)
         with self._rec_lock:
             if self._recorder is not None:
-                self._recorder.close()
+                self._recorder.finish(R.ENDED_SHUTDOWN)
         self._stop_loop(t_end)
         for sub in list(self._subs):
             sub.closed = True
@@ -1117,25 +1118,34 @@ class Supervisor:
                 self._subs.remove(sub)
 
     def record(self, action: str, path: str | None = None, seconds: float | None = None,
-               peer: dict | None = None) -> dict:
+               peer: dict | None = None, mkdir: bool = False) -> dict:
+        """``start`` (refused only while a recording is active), ``stop``, ``status``: each
+        returns the current or last recording (``daemon.recorder.TelemetryRecorder.status``)."""
         with self._rec_lock:
             if action == "status":
                 return self._rec_status()
             if action == "stop":
-                if self._recorder is None:
+                r = self._recorder
+                if r is None:
                     raise ControlError("record stop: no record is being written")
-                info = self._rec_status()
-                self._recorder.close()
-                self._recorder = None
-                info["active"] = False
-                log.info("record_stopped", path=info["path"], rows=info["rows"],
-                         **self._peer_fields(peer))
-                return info
+                if not r.done:
+                    r.finish(R.ENDED_STOP)
+                    log.info("record_stopped", path=str(r.path), rows=r.rows,
+                             missing_ticks=r.missing_ticks, **self._peer_fields(peer))
+                return self._rec_status()
             if action != "start":
                 raise ControlError(f"record action {action!r}: expected start, stop or status")
-            if self._recorder is not None:
-                raise ControlError(f"record start: already writing {self._recorder.path}")
-            full = self._record_path(path)
+            if self._recorder is not None and not self._recorder.done:
+                raise ControlError(f"record start: already writing {self._recorder.path} "
+                                   "(ambctl record --stop ends it)")
+            decim = self.cfg.telemetry.decimation
+            if decim != 1:
+                raise ControlError(f"record start: telemetry.decimation is {decim}; a record "
+                                   "needs every tick (1)")
+            try:
+                full = R.resolve_path(path, self.cfg.telemetry.record_dir, mkdir=bool(mkdir))
+            except R.PathError as exc:
+                raise ControlError(str(exc)) from None
             if seconds is not None:
                 try:
                     seconds = float(seconds)
@@ -1144,7 +1154,8 @@ class Supervisor:
                 if not (math.isfinite(seconds) and seconds > 0):
                     raise ControlError(f"seconds {seconds!r}: expected a finite number > 0")
             try:
-                self._recorder = _Recorder(full, seconds, self)
+                self._recorder = R.TelemetryRecorder(
+                    full, seconds, self.cfg.fs, {"driver": self.cfg.driver.kind})
             except Exception as exc:  # noqa: BLE001 - RecordError, OSError
                 raise ControlError(f"record start: {exc}") from None
             log.info("record_started", path=full, seconds=seconds, **self._peer_fields(peer))
@@ -1153,25 +1164,10 @@ class Supervisor:
     def _rec_status(self) -> dict:
         r = self._recorder
         if r is None:
-            return {"active": False, "path": None, "seconds": None, "rows": 0, "gaps": 0}
-        return {"active": not r.done, "path": str(r.path), "seconds": r.seconds,
-                "rows": r.rows, "gaps": r.gaps}
-
-    def _record_path(self, path) -> str:
-        if not isinstance(path, str) or not path:
-            raise ControlError("record start: a path is required (absolute, or a bare file name "
-                               f"inside {self.cfg.telemetry.record_dir})")
-        base = os.path.realpath(self.cfg.telemetry.record_dir)
-        if os.path.isabs(path):
-            full = os.path.realpath(path)
-        else:
-            if "/" in path or path in (".", ".."):
-                raise ControlError(f"record path {path!r}: give an absolute path or a bare file "
-                                   "name (no directories, no ..)")
-            full = os.path.realpath(os.path.join(base, path))
-        if os.path.commonpath([base, full]) != base:
-            raise ControlError(f"record path {path!r} is outside telemetry.record_dir {base}")
-        return full
+            return {"active": False, "path": None, "seconds": None, "rows": 0, "gaps": 0,
+                    "missing_ticks": 0, "missed_samples": 0, "span_ticks": None,
+                    "complete": None, "ended": None}
+        return r.status()
 
     def version(self) -> dict:
         import numba
@@ -1210,12 +1206,17 @@ class Supervisor:
             self._hist.add(h)
             self._track_open_loop(blk)
             with self._rec_lock:
-                if self._recorder is not None and not self._recorder.done:
+                r = self._recorder
+                if r is not None and not r.done:
                     try:
-                        self._recorder.add(blk, lost)
-                    except Exception as exc:  # noqa: BLE001
-                        log.error("record_failed", reason=str(exc))
-                        self._recorder.close()
+                        r.add(blk)
+                    except Exception as exc:  # noqa: BLE001 - RecordError, OSError
+                        log.error("record_failed", path=str(r.path), reason=str(exc))
+                        r.finish(R.ENDED_ERROR, error=str(exc))
+                    if r.done:
+                        log.info("record_done", path=str(r.path), rows=r.rows, gaps=r.gaps,
+                                 missing_ticks=r.missing_ticks, complete=r.complete,
+                                 ended=r.ended)
             if n < len(self._buf):
                 break
         return total
@@ -1511,78 +1512,6 @@ class Supervisor:
                                               "wake_latency_us", "compute_us", "overruns",
                                               "io_latency_us")},
                 "driver": self._driver_status()}
-
-
-class _Recorder:
-    """Full-rate telemetry into a recfile CSV + JSON sidecar, gap rows marked."""
-
-    FIELDS = None
-
-    def __init__(self, path: str, seconds: float | None, sup: Supervisor):
-        from recfile import RecordWriter
-        cols = [("tick", "1", "loop tick number"), ("seq", "1", "board sequence number"),
-                ("t", "s", "board time of the sample")]
-        cols += [(f"sensor_{a}", "V", f"sensor voltage {a} (eq. 7)") for a in AXES]
-        cols += [(f"correction_{a}", "V", f"correction voltage written for {a}") for a in AXES]
-        cols += [("tach", "V", "tach level"), ("rpm", "rpm", "speed estimate"),
-                 ("angle", "rad", "rotor angle estimate")]
-        cols += [(f"state_{a}", "1", "axis state code (idle 0, converging 1, locked 2, "
-                                     "saturated 3, faulted 4)") for a in AXES]
-        cols += [(f"fault_{a}", "1", "axis fault code (lms_core.bank FAULT_*, 0 = none)")
-                 for a in AXES]
-        cols += [("flags", "1", "loop flags: 1 safe (link hold, correction zero), 2 new "
-                                "parameters, 4 board sequence gap, 8 deadline miss")]
-        self._idx = ([shm.R_TICK, shm.R_BSEQ, shm.R_T]
-                     + list(range(shm.R_SENSOR, shm.R_SENSOR + 4))
-                     + list(range(shm.R_CORR, shm.R_CORR + 4))
-                     + [shm.R_TACH, shm.R_RPM, shm.R_ANGLE]
-                     + list(range(shm.R_STATE, shm.R_STATE + 4))
-                     + list(range(shm.R_FAULT, shm.R_FAULT + 4)) + [shm.R_FLAGS])
-        meta = {"source": "ambd", "fs_hz": sup.cfg.fs, "driver": sup.cfg.driver.kind,
-                "decimation": sup.cfg.telemetry.decimation}
-        self.w = RecordWriter(path, cols, meta)
-        self.path = self.w.path
-        self.seconds = seconds
-        self.rows = 0
-        self.gaps = 0
-        self.done = False
-        self._first_tick = None
-        self._last_tick = None
-        self._limit_ticks = None if seconds is None else int(round(seconds * sup.cfg.fs))
-        self._decim = sup.cfg.telemetry.decimation
-
-    def add(self, blk: np.ndarray, lost: int) -> None:
-        if self.done:
-            return
-        ticks = blk[:, shm.R_TICK]
-        if self._first_tick is None:
-            self._first_tick = ticks[0]
-            self._last_tick = ticks[0] - self._decim
-            self._last_seq = blk[0, shm.R_BSEQ] - self._decim
-        if self._limit_ticks is not None:
-            keep = ticks < self._first_tick + self._limit_ticks
-            blk = blk[keep]
-            ticks = ticks[keep]
-        if len(blk):
-            # a gap: ticks the ring lost, or board samples the loop never saw
-            prev = np.concatenate(([self._last_tick], ticks[:-1]))
-            seq = blk[:, shm.R_BSEQ]
-            prev_seq = np.concatenate(([self._last_seq], seq[:-1]))
-            gap = ((ticks - prev) != self._decim) | ((seq - prev_seq) != self._decim)
-            self.gaps += int(gap.sum())
-            self.w.write_rows(blk[:, self._idx], gap.astype(np.float64))
-            self.rows += len(blk)
-            self._last_tick = ticks[-1]
-            self._last_seq = seq[-1]
-        if self._limit_ticks is not None and self._last_tick is not None and \
-                self._last_tick >= self._first_tick + self._limit_ticks - self._decim:
-            self.close()
-
-    def close(self) -> None:
-        if not self.done:
-            self.done = True
-            self.w.metadata.update({"rows": self.rows, "gaps": self.gaps})
-            self.w.close()
 
 
 def _loop_entry(cfg, names, conn):

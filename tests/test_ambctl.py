@@ -137,14 +137,40 @@ def test_record(srv, capsys, tmp_path):
     assert start[2] == str(tmp_path / "run.csv") and start[3] == 0.3
     rc, _, err = run(srv, capsys, "record", "x.csv")
     assert rc == 2 and "--seconds" in err
-    # a bare name is left for the daemon to place in its record directory
+    # a relative path goes as typed (the daemon resolves it against its record directory,
+    # not against our working directory); --mkdir is passed on
     rc, out, _ = run(srv, capsys, "record", "bare.csv", "--seconds", "0.1", "--json")
     assert rc == 0 and json.loads(out)["path"] == "bare.csv" and json.loads(out)["active"] is False
+    assert srv.api.record_mkdir is False
+    rc, out, _ = run(srv, capsys, "record", "runs/a.csv", "--seconds", "0.1", "--mkdir")
+    assert rc == 0 and srv.api.recording["path"] == "runs/a.csv" and srv.api.record_mkdir is True
+    # the daemon refuses '..' (exit 1, its message); nothing is made absolute here
+    rc, _, err = run(srv, capsys, "record", "../etc/x.csv", "--seconds", "0.1")
+    assert rc == 1 and "no '..'" in err
     # a second start while one runs is refused by the daemon: exit 1 with its message
     srv.api.recording = {"active": True, "path": "/tmp/a.csv", "seconds": 100, "rows": 0,
                          "gaps": 0, "t0": 1e18}
     rc, _, err = run(srv, capsys, "record", "/tmp/b.csv", "--seconds", "1")
     assert rc == 1 and "already recording" in err
+
+
+def test_record_incomplete_exits_1_naming_what_is_missing(srv, capsys, monkeypatch):
+    """A recording the daemon ended at its span with ticks missing: the file is written, the
+    summary says INCOMPLETE and how much, and the exit status is 1 (scripts must not take it
+    for a whole record)."""
+    real = srv.api.record
+
+    def record(action, path, seconds, peer, mkdir=False):
+        res = real(action, path, seconds, peer, mkdir)
+        if action == "status":
+            res.update(active=False, rows=12098, gaps=3, missing_ticks=7902, span_ticks=20000,
+                       complete=False, ended="span end")
+        return res
+    monkeypatch.setattr(srv.api, "record", record)
+    rc, out, err = run(srv, capsys, "record", "run.csv", "--seconds", "10")
+    assert rc == 1
+    assert "12098 rows, 3 gaps, 7902 ticks missing" in out and "INCOMPLETE" in out
+    assert "incomplete: 7902 of 20000 ticks have no row (ended: span end)" in err
 
 
 def test_cannot_connect_exit_3(tmp_path, capsys):

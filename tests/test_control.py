@@ -136,23 +136,28 @@ class FakeAPI:
         self._log("subscribe", rate_hz)
         return FakeSubscription(self, rate_hz)
 
-    def record(self, action, path, seconds, peer):
+    def record(self, action, path, seconds, peer, mkdir=False):
         self._log("record", action, path, seconds, peer)
         if action == "start":
+            self.record_mkdir = mkdir
             if self.recording and self.recording["active"]:
                 raise ControlError("already recording")
             self.recording = {"active": True, "path": path, "seconds": seconds, "rows": 0,
-                              "gaps": 0, "t0": time.monotonic()}
+                              "gaps": 0, "missing_ticks": 0, "missed_samples": 0,
+                              "span_ticks": None if seconds is None else int(2000 * seconds),
+                              "complete": None, "ended": None, "t0": time.monotonic()}
         elif action == "stop":
             if not self.recording:
                 raise ControlError("not recording")
-            self.recording["active"] = False
+            if self.recording["active"]:
+                self.recording.update(active=False, complete=False, ended="stopped")
         elif self.recording is None:
             return {"active": False}
         rec = self.recording
         if rec["active"] and rec["seconds"] and time.monotonic() - rec["t0"] >= rec["seconds"]:
-            rec["active"] = False
-        rec["rows"] = int(2000 * min(time.monotonic() - rec["t0"], rec["seconds"] or 1e9))
+            rec.update(active=False, complete=True, ended="span end")
+        if rec["active"] or rec["ended"] == "span end":
+            rec["rows"] = int(2000 * min(time.monotonic() - rec["t0"], rec["seconds"] or 1e9))
         return {k: v for k, v in rec.items() if k != "t0"}
 
     def version(self):
@@ -263,6 +268,9 @@ def test_every_command_round_trip(server):
     assert r["active"] is True and r["path"] == "/tmp/x.csv"
     assert c.ask({"id": 11, "cmd": "record", "action": "status"})["active"] is True
     assert c.ask({"id": 12, "cmd": "record", "action": "stop"})["active"] is False
+    assert server.api.record_mkdir is False                 # the default, passed on
+    c.ask({"id": 14, "cmd": "record", "action": "start", "path": "runs/x.csv", "mkdir": True})
+    assert server.api.record_mkdir is True
     v = c.ask({"id": 13, "cmd": "version"})
     assert v["version"] == "0.1.0-fake" and v["protocol"] == control.PROTOCOL_VERSION
     # the peer passed to the API is this process (SO_PEERCRED)
@@ -332,6 +340,9 @@ BAD_REQUESTS = [
     (b'{"id": 1, "cmd": "record", "action": "start", "path": "a/../../etc/x"}', 1, "no '..'"),
     (b'{"id": 1, "cmd": "record", "action": "start", "path": ""}', 1, "non-empty"),
     (b'{"id": 1, "cmd": "record", "action": "start", "path": "/a", "seconds": -1}', 1, "> 0"),
+    (b'{"id": 1, "cmd": "record", "action": "start", "path": "a", "mkdir": "yes"}', 1,
+     "mkdir must be true or false"),
+    (b'{"id": 1, "cmd": "record", "action": "stop", "mkdir": true}', 1, "only goes with record start"),
     (b'{"id": 1, "cmd": "get", "key": 3}', 1, "key must be"),
     (b'\xff\xfe{}', None, "UTF-8"),
     (b"[" * 2000 + b"]" * 2000, None, "nests too deeply"),

@@ -597,7 +597,12 @@ def test_record_complete_with_gaps_marked(matrix):
     stop = matrix["record_stop"]
     lost = matrix["final_status"]["loop"]["telemetry_lost"]
     print(f"record: {len(tick)} rows, {int(gap.sum())} gap rows, ring lost {lost}, stop {stop}")
-    assert side["complete"] and side["rows"] == len(tick) == stop["rows"]
+    # stopped, not time-limited: complete means no tick of it is missing (ring overruns)
+    meta = side["metadata"]
+    assert side["closed"] and meta["ended"] == "stopped" and stop["ended"] == "stopped"
+    assert side["complete"] == (meta["missing_ticks"] == 0) == stop["complete"]
+    assert meta["missing_ticks"] == int(np.sum(d - 1)) == stop["missing_ticks"]
+    assert side["rows"] == len(tick) == stop["rows"]
     assert np.all(d >= 1)
     if lost == 0:        # a row for every tick the loop ran while recording
         assert np.all(d == 1) and len(tick) == tick[-1] - tick[0] + 1
