@@ -514,297 +514,38 @@ def cmd_record(args, client: Client) -> int:
 
 
 def cmd_plot(args, client: None) -> int:
+    from recfile import RecordError
     out = args.output or os.path.splitext(args.file)[0] + ".png"
     try:
+        from daemon.recplot import plot_record
         info = plot_record(args.file, out)
     except RecordError as exc:
         print(f"ambctl plot: {exc}", file=sys.stderr)
         return EXIT_LOCAL
     if args.json:
         _print_json(info)
+        return EXIT_OK
+    missing = []
+    if info["missing_ticks"] is not None:
+        missing.append(f"{info['missing_ticks']} ticks missing")
+    if info["missed_samples"] is not None:
+        missing.append(f"{info['missed_samples']} board samples missed")
+    if not missing:
+        missing.append(f"{info['missing_samples']} samples missing")
+    w = info["runout_window"]
+    if info["runout_um"]:
+        runout = (f"runout ({info['runout_method']}, "
+                  + (f"{w['revolutions']} revolutions " if w.get("revolutions") else "")
+                  + f"{w['t0_s']:.3f}-{w['t1_s']:.3f} s) "
+                  + ", ".join(f"{a} {v:.2f} um" for a, v in info["runout_um"].items()))
     else:
-        missing = "" if info["missing_ticks"] is None else f", {info['missing_ticks']} missing ticks"
-        print(f"wrote {info['png']} ({info['rows']} rows, {info['gaps']} gap(s){missing}, "
-              f"{info['seconds']:.3g} s; runout ({info['runout_method']}, last {info['window_s']:g} s) "
-              + ", ".join(f"{a} {v:.2f} um" for a, v in info["runout_um"].items()) + ")")
+        runout = f"no runout: {w['reason']}"
+    print(f"wrote {info['png']} ({info['rows']} rows, {info['seconds']:.3g} s, "
+          f"{info['gaps']} gap(s): {', '.join(missing)}; {runout})")
+    for sp in info["spectra"]:
+        if "reason" in sp:
+            print(f"  no spectrum {sp['label']}: {sp['reason']}")
     return EXIT_OK
-
-
-# ------------------------------------------------------------------------------------------
-# records and plots
-
-class RecordError(Exception):
-    """A record file that cannot be read or plotted (exit 4); the message names the file."""
-
-
-_LENGTH_TO_UM = {"m": 1e6, "mm": 1e3, "um": 1.0, "µm": 1.0, "micron": 1.0, "v": None}
-
-
-def read_record(path: str) -> dict:
-    """Read a record (docs/record-format.md: CSV with one header row, JSON sidecar
-    ``PATH.json``) into ``{"columns": {name: float64 array}, "units": {name: unit},
-    "meta": sidecar metadata}``.  The sidecar is optional (a CSV from elsewhere plots too);
-    non-numeric cells (a state as a word, an empty cell) become NaN.  Not RT code."""
-    import csv
-
-    import numpy as np
-    try:
-        fh = open(path, newline="", encoding="utf-8")
-    except OSError as exc:
-        raise RecordError(f"cannot read {path}: {exc.strerror}") from None
-    with fh:
-        reader = csv.reader(line for line in fh if not line.startswith("#"))
-        try:
-            header = [h.strip() for h in next(reader)]
-            rows = [row for row in reader if row]
-        except StopIteration:
-            raise RecordError(f"{path} is empty (expected a CSV header row)") from None
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise RecordError(f"{path} is not a CSV record: {exc}") from None
-    if not rows:
-        raise RecordError(f"{path} has a header but no rows")
-    cols: dict = {}
-    for j, name in enumerate(header):
-        vals = np.full(len(rows), np.nan)
-        for i, row in enumerate(rows):
-            if j < len(row):
-                try:
-                    vals[i] = float(row[j])
-                except ValueError:
-                    pass
-        cols[name] = vals
-    side: dict = {}
-    for cand in (path + ".json", os.path.splitext(path)[0] + ".json"):
-        if os.path.exists(cand):
-            try:
-                with open(cand, encoding="utf-8") as sf:
-                    side = json.load(sf)
-            except (OSError, ValueError) as exc:
-                raise RecordError(f"cannot read the sidecar {cand}: {exc}") from None
-            break
-    side = side if isinstance(side, dict) else {}
-    units = {}
-    for c in side.get("columns") or []:
-        if isinstance(c, dict) and isinstance(c.get("name"), str):
-            units[c["name"]] = str(c.get("unit", ""))
-    meta = side.get("metadata") if isinstance(side.get("metadata"), dict) else {}
-    return {"columns": cols, "units": units, "meta": meta, "sidecar": side}
-
-
-def _find(names: list[str], axis: str, prefixes: tuple[str, ...]) -> str | None:
-    for pre in prefixes:
-        for n in names:
-            low = n.lower()
-            if low.startswith(pre) and low.endswith(axis) or low.startswith(pre + axis):
-                return n
-    return None
-
-
-def record_displacement_um(rec: dict) -> tuple:
-    """``(t, {axis: displacement µm}, gap_before, source)`` from a record.
-
-    The measured sensor voltages (``sensor_<axis>``, V) through the exact inverse of eq. 7 —
-    what the rig sees, in daemon and simulation records alike — with the calibration from the
-    record's metadata (``sensor.lin_v_per_m`` / ``cubic_v_per_m3``) or eq. 7's defaults; else
-    displacement columns (``disp_<axis>``) in the unit the sidecar gives (m if it gives none and
-    the values are below a centimetre).  ``gap_before[i]`` is true where ticks are missing just
-    before row ``i`` (the record's ``gap`` column).  Not RT code."""
-    import numpy as np
-    from lms_core.measure import SENSOR_CUBIC_V_PER_M3, SENSOR_LIN_V_PER_M, sensor_volts_to_metres
-    cols, meta, units = rec["columns"], rec["meta"], rec["units"]
-    names = list(cols)
-    n = len(next(iter(cols.values())))
-    gname = next((c for c in names if c.lower() == "gap"), None)
-    gap = np.zeros(n, dtype=bool) if gname is None else np.nan_to_num(cols[gname]) != 0.0
-    cal = meta.get("sensor") if isinstance(meta.get("sensor"), dict) else {}
-    lin = float(cal.get("lin_v_per_m", SENSOR_LIN_V_PER_M))
-    cubic = float(cal.get("cubic_v_per_m3", SENSOR_CUBIC_V_PER_M3))
-    disp, source = {}, None
-    for a in AXES:
-        c = _find(names, a, ("sensor_", "sensor", "v_"))
-        if c is not None:
-            disp[a] = sensor_volts_to_metres(cols[c], lin, cubic) * 1e6
-            source = "sensor voltage (inverse of eq. 7)"
-    if not disp:
-        for a in AXES:
-            c = _find(names, a, ("disp_", "displacement_", "x_"))
-            if c is None:
-                continue
-            unit = units.get(c, "").strip().lower()
-            if not unit:
-                unit = "um" if c.lower().endswith(("_um", "um")) else (
-                    "m" if np.nanmax(np.abs(cols[c])) < 1e-2 else "um")
-            scale = _LENGTH_TO_UM.get(unit)
-            if scale is None:
-                raise RecordError(f"column {c} has unit {unit!r}; expected m, mm or um")
-            disp[a] = cols[c] * scale
-            source = f"displacement column ({unit})"
-    if not disp:
-        raise RecordError("the record has no sensor_<axis> (V) or disp_<axis> columns; it has: "
-                          + ", ".join(names[:24]))
-    tname = next((c for c in names if c.lower() in ("t", "t_s", "time", "time_s")), None)
-    if tname is not None:
-        t = cols[tname]
-    else:
-        fs = meta.get("fs_hz") or meta.get("fs")
-        if not fs:
-            raise RecordError("the record has no time column t and its sidecar gives no fs_hz")
-        t = np.arange(n) / float(fs)
-    return t, disp, gap, source
-
-
-def _missing_ticks(cols: dict) -> int | None:
-    import numpy as np
-    for name in ("tick", "seq"):
-        if name in cols:
-            s = cols[name]
-            s = s[np.isfinite(s)]
-            if s.size > 1:
-                d = np.diff(s)
-                return int(np.sum(np.where(d > 1, d - 1, 0)))
-    return None
-
-
-def _broken(t, y, gap):
-    """Insert a NaN before each gap so a plotted line is broken where ticks are missing."""
-    import numpy as np
-    idx = np.flatnonzero(gap)
-    idx = idx[idx > 0]
-    if not idx.size:
-        return t, y
-    return np.insert(t, idx, np.nan), np.insert(y, idx, np.nan)
-
-
-def plot_record(path: str, out: str, window_s: float = 0.2) -> dict:
-    """Write a PNG of a record: X and Y displacement against time (paper Fig. 11: both
-    bearings), each bearing's orbit (first and last three revolutions) and the displacement
-    amplitude spectrum of the last gap-free second.  Returns a summary with each axis's
-    synchronous (1×) zero-to-peak runout over the last ``window_s``.  Not RT code."""
-    import numpy as np
-    rec = read_record(path)
-    t, disp, gap, source = record_displacement_um(rec)
-    cols, meta = rec["columns"], rec["meta"]
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise RecordError("plotting needs matplotlib: pip install 'ambalance[plot]'") from None
-    good_t = t[np.isfinite(t)]
-    if good_t.size < 8:
-        raise RecordError(f"{path}: fewer than eight rows with a time")
-    dt = float(np.nanmedian(np.diff(good_t)))
-    if not dt > 0:
-        raise RecordError(f"{path}: the time column does not increase")
-    fs = 1.0 / dt
-    # break lines also where the time jumps (samples the board sent but the loop never saw)
-    jump = np.zeros(len(t), dtype=bool)
-    jump[1:] = np.diff(t) > 1.5 * dt
-    breaks = gap | jump
-    rpm_col = next((c for c in cols if c.lower() in ("rpm", "speed_rpm")), None)
-    rpm = float(np.nanmedian(cols[rpm_col])) if rpm_col is not None else meta.get("rpm")
-    rpm = rpm if isinstance(rpm, (int, float)) and math.isfinite(rpm) and rpm > 0 else None
-    # the last gap-free stretch (spectrum and runout are computed on contiguous samples only)
-    last_gap = int(np.flatnonzero(gap)[-1]) if gap.any() else 0
-    fig = plt.figure(figsize=(11, 12), constrained_layout=True)
-    gs = fig.add_gridspec(4, 2)
-    ax_x = fig.add_subplot(gs[0, :])
-    ax_y = fig.add_subplot(gs[1, :], sharex=ax_x)
-    for ax, plane in ((ax_x, "x"), (ax_y, "y")):
-        for b in ("1", "2"):
-            a = b + plane
-            if a in disp:
-                ax.plot(*_broken(t, disp[a], breaks), lw=0.6, label=f"{a.upper()} (bearing {b})")
-        ax.set_ylabel(f"{plane.upper()} displacement (µm)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right")
-    ax_x.set_title(f"{os.path.basename(path)}: displacement against time (cf. paper Fig. 11)"
-                   + (f", {int(gap.sum())} gap(s) marked" if gap.any() else ""))
-    ax_y.set_xlabel("time (s)")
-    per = max(4, int(round(fs * 60.0 / rpm)) if rpm else int(fs * 0.02))
-    for col, b in enumerate(("1", "2")):
-        ax = fig.add_subplot(gs[2, col])
-        x, y = disp.get(b + "x"), disp.get(b + "y")
-        if x is not None and y is not None:
-            k = min(len(x), 3 * per)
-            ax.plot(*_broken(x[:k], y[:k], breaks[:k]), lw=0.8, label=f"first {k / fs:.3g} s")
-            ax.plot(*_broken(x[-k:], y[-k:], breaks[-k:]), lw=0.8, label=f"last {k / fs:.3g} s")
-            ax.legend(loc="upper right", fontsize=8)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"bearing {b} orbit")
-        ax.set_xlabel("X (µm)")
-        ax.set_ylabel("Y (µm)")
-        ax.grid(True, alpha=0.3)
-    ax_s = fig.add_subplot(gs[3, :])
-    nwin = min(len(t) - last_gap, int(round(fs)))
-    tw = t[len(t) - nwin:]
-    tu = tw[0] + dt * np.arange(int(round((tw[-1] - tw[0]) / dt)) + 1)   # uniform time grid
-    for a, d in disp.items():
-        seg = d[len(d) - nwin:]
-        ok = np.isfinite(seg) & np.isfinite(tw)
-        if ok.sum() < 8:
-            continue
-        seg = np.interp(tu, tw[ok], seg[ok])     # bridges skipped samples, keeps the lines sharp
-        w = np.hanning(seg.size)
-        spec = np.abs(np.fft.rfft((seg - seg.mean()) * w)) * 2.0 / w.sum()
-        f = np.fft.rfftfreq(seg.size, dt)
-        ax_s.semilogy(f[1:], np.maximum(spec[1:], 1e-6), lw=0.7, label=a.upper())
-    title = f"displacement spectrum, last {tu[-1] - tu[0] + dt:.3g} s"
-    if rpm:
-        for h in (1, 2, 3):
-            ax_s.axvline(h * rpm / 60.0, color="grey", ls=":", lw=0.8)
-        title += f" (dotted: 1×, 2×, 3× of {rpm:.0f} rpm)"
-    ax_s.set_title(title)
-    ax_s.set_xlabel("frequency (Hz)")
-    ax_s.set_ylabel("amplitude, zero-to-peak (µm)")
-    ax_s.grid(True, which="both", alpha=0.3)
-    ax_s.legend(loc="upper right")
-    try:
-        fig.savefig(out, dpi=90)
-    except OSError as exc:
-        raise RecordError(f"cannot write {out}: {exc.strerror}") from None
-    finally:
-        plt.close(fig)
-    # runout over the last window_s: synchronous 1x amplitude on the rotor angle (the record's
-    # angle column, else integrated from its speed) — else half the peak-to-peak
-    k = max(8, min(int(round(window_s * fs)), len(t) - last_gap))
-    angle = None
-    if rpm:
-        # rotor angle integrated from the speed over the record's own times (right across
-        # skipped board samples too)
-        tt = t[-k:]
-        if rpm_col is not None and np.all(np.isfinite(cols[rpm_col][-k:])):
-            fr = cols[rpm_col][-k:] / 60.0
-            angle = 2 * np.pi * np.concatenate(([0.0], np.cumsum(0.5 * (fr[1:] + fr[:-1])
-                                                                  * np.diff(tt))))
-        else:
-            angle = 2 * np.pi * rpm / 60.0 * (tt - tt[0])
-    if "angle" in cols and np.all(np.isfinite(cols["angle"][-k:])):
-        # the record's own angle column, where it advances with the speed as a rotor angle
-        # does (tach-locked phase); otherwise the integrated one is used
-        rec_angle = np.unwrap(cols["angle"][-k:])
-        if angle is None:
-            angle = rec_angle
-        else:
-            step_ok = np.abs(np.diff(rec_angle) - np.diff(angle)) < 0.2
-            if step_ok.mean() > 0.95:
-                angle = rec_angle
-    from lms_core.measure import sync_amplitude
-    runout = {}
-    for a, d in disp.items():
-        tail = d[-k:]
-        ok = np.isfinite(tail)
-        if ok.sum() < 8:
-            continue
-        if angle is not None:
-            runout[a] = float(sync_amplitude(tail[ok], angle[ok], 1)[0])
-        else:
-            runout[a] = float((tail[ok].max() - tail[ok].min()) / 2.0)
-    return {"png": out, "rows": int(len(t)), "gaps": int(gap.sum()),
-            "missing_ticks": _missing_ticks(cols), "seconds": float(good_t[-1] - good_t[0] + dt),
-            "fs_hz": fs, "rpm": rpm, "source": source, "window_s": round(k / fs, 6),
-            "runout_method": "synchronous 1x, zero-to-peak" if angle is not None
-            else "half peak-to-peak", "runout_um": runout}
 
 
 # ------------------------------------------------------------------------------------------

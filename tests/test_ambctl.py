@@ -268,7 +268,10 @@ def test_plot_writes_png(tmp_path, capsys):
     png = tmp_path / "run.png"
     assert info["png"] == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert png.stat().st_size > 20000
-    assert info["rows"] == 1999 and info["gaps"] == 1 and info["missing_ticks"] == 1
+    # the record has a seq column, no tick column: one board sample missing
+    assert info["rows"] == 1999 and info["gaps"] == 1 and info["missing_samples"] == 1
+    assert info["missing_ticks"] is None and info["missed_samples"] == 1
+    assert info["runout_window"]["revolutions"] == 40          # 0.2 s at 200 Hz, whole revs
     assert info["runout_method"].startswith("synchronous") and info["rpm"] == 12000.0
     # the inverse of eq. 7 recovers the orbit we wrote
     for a, amp in zip(AXES, (75.0, 75.0, 20.0, 20.0)):
@@ -308,6 +311,106 @@ def test_plot_bad_files_exit_4(tmp_path, capsys):
     empty.write_text("")
     assert ambctl.main(["plot", str(empty)]) == 4
     assert "empty" in capsys.readouterr().err
+
+
+# the PNG, read back: daemon records with gaps, faults and the LMS switch-on
+
+def _png_checks(info):
+    """Read the PNG back: its size, and every panel's pixel box drawn on (not blank)."""
+    import matplotlib.image as mpimg
+    im = mpimg.imread(info["png"])
+    h, w = im.shape[:2]
+    assert [w, h] == info["png_size"] and w >= 1000 and h >= 1100
+    for p in info["panels"]:
+        x0, y0, x1, y1 = p["bbox_px"]
+        assert 0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h, p
+        box = im[y0:y1, x0:x1, :3]
+        ink = np.mean(np.any(box < 0.8, axis=2))           # share of non-white pixels
+        assert ink > 0.01 and box.std() > 0.03, (p["name"], ink, box.std())
+    return {p["name"]: p for p in info["panels"]}
+
+
+def _daemon_record(path, lost=(), missed_every=0, missed_from=0, missed_to=0, seconds=10.0,
+                   tail=0):
+    """A daemon record written by the daemon's own recorder from synthetic ring blocks:
+    75 µm runout, the LMS on at tick 4000 (2 s; runout falls to 1 µm), fault code 5 on 2x
+    over ticks 12000-12400, ring losses over the tick ranges ``lost``, a board sample missed
+    every ``missed_every`` ticks in [missed_from, missed_to), the last ``tail`` ticks lost."""
+    from daemon.recorder import TelemetryRecorder
+    from test_record import ring_rows
+    n = int(seconds * 2000)
+    ticks = np.arange(n)
+    step = np.ones(n, dtype=np.int64)
+    if missed_every:
+        sel = (ticks >= missed_from) & (ticks < missed_to) & (ticks % missed_every == 0)
+        step[sel] = 2
+    seq = 100 + np.cumsum(step)
+    keep = ticks < n - tail
+    for a, b in lost:
+        keep &= (ticks < a) | (ticks >= b)
+    blk = ring_rows(ticks, seq, on_tick=4000, fault=(2, 5, 12000, 12400))[keep]
+    r = TelemetryRecorder(str(path), seconds, 2000.0)
+    r.add(blk)
+    r.add(ring_rows([n + 5]))           # the next record drained is past the span's end
+    assert r.done
+    return int((step - 1)[keep].sum()), int(n - keep.sum())
+
+
+def test_plot_of_a_gapped_daemon_record(tmp_path, capsys):
+    rec = tmp_path / "gapped.csv"
+    missed, missing = _daemon_record(rec, lost=[(6000, 6100)], missed_every=37,
+                                     missed_from=14000, missed_to=18000, tail=200)
+    rc = ambctl.main(["plot", str(rec), "--json"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    info = json.loads(out)
+    print({k: v for k, v in info.items() if k != "panels"})
+    panels = _png_checks(info)
+    assert set(panels) == {"x_time", "y_time", "orbit_1_before", "orbit_1_after",
+                           "orbit_2_before", "orbit_2_after", "spectrum_before", "spectrum_after"}
+    # what is missing, counted as the record says: ticks (ring, end) and board samples
+    assert info["missing_ticks"] == missing == 300 and info["missed_samples"] == missed > 100
+    assert info["gaps"] == 1 + missed + 1             # the ring loss, each missed sample, the end
+    # time from the start of the record; LMS on, faults and gaps marked
+    xt = panels["x_time"]
+    assert panels["y_time"]["xlabel"] == "time from the start of the record (s)"
+    assert xt["xlim"][0] == 0.0 and panels["y_time"]["xlim"] == xt["xlim"]
+    assert 10.0 <= xt["xlim"][1] <= 10.3
+    assert {"LMS on (1x,1y,2x,2y)", "missing samples", "fault"} <= set(xt["legend"])
+    assert info["lms_on_s"] == [{"axes": "1x,1y,2x,2y", "t_s": 2.0}]
+    assert [(f["axis"], f["code"]) for f in info["faults"]] == [("2x", 5)]
+    assert abs(info["faults"][0]["t0_s"] - 6.0) < 0.01
+    # runout over whole revolutions of gap-free samples, the latest such window
+    w = info["runout_window"]
+    assert w["revolutions"] == 40 and w["samples"] == 400 and w["t1_s"] > 9.8
+    for a in AXES:
+        assert abs(info["runout_um"][a] - (1.0 if a[0] == "1" else 20.0 / 75.0)) < 0.02, a
+    # two spectra, before the LMS went on and at the end, whole revolutions of gap-free data
+    before, after = info["spectra"]
+    assert before["t1_s"] <= 2.0 and before["revolutions"] == 200
+    assert after["t1_s"] > 9.8 and after["revolutions"] >= 10
+    assert abs(before["peak_1x_um"]["1x"] - 75.0) < 1.0 and after["peak_1x_um"]["1x"] < 1.5
+    assert panels["spectrum_before"]["yscale"] == "log" and panels["spectrum_before"]["lines"] >= 4
+    # orbits: the samples of several revolutions and the synchronous orbit through them
+    for name in ("orbit_1_before", "orbit_1_after", "orbit_2_before", "orbit_2_after"):
+        assert panels[name]["lines"] == 2 and "synchronous orbit (1×–4×)" in panels[name]["legend"]
+        assert any(t.startswith("samples, 20 rev") for t in panels[name]["legend"])
+
+
+def test_plot_says_why_when_no_window_of_whole_revolutions_is_gap_free(tmp_path, capsys):
+    """The issue's case: so many gaps that no stretch holds three revolutions.  No runout
+    over a fraction of a revolution: the summary says why."""
+    rec = tmp_path / "holes.csv"
+    _daemon_record(rec, missed_every=25, missed_from=0, missed_to=20000, seconds=2.0)
+    rc = ambctl.main(["plot", str(rec)])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "no runout: no gap-free stretch of 3 whole revolutions (longest: 2.5)" in out
+    assert "no spectrum at the end: no gap-free stretch of 10 whole revolutions" in out
+    rc = ambctl.main(["plot", str(rec), "--json"])
+    info = json.loads(capsys.readouterr().out)
+    assert info["runout_um"] == {} and "3 whole revolutions" in info["runout_window"]["reason"]
+    assert all("reason" in sp for sp in info["spectra"])
 
 
 # ------------------------------------------------------------------------------------------
@@ -395,9 +498,10 @@ def test_live_daemon_mu_and_twenty_clients(tmp_path, cpu_noise):
         r = subprocess.run([sys.executable, "-m", "daemon.ambctl", "--socket", sock, "record", rec,
                             "--seconds", "10", "--json"], capture_output=True, text=True, env=env,
                            timeout=120)
-        assert r.returncode == 0, r.stderr
         summary = json.loads(r.stdout)
-        cols = ambctl.read_record(rec)["columns"]
+        assert r.returncode == (0 if summary["complete"] else 1), r.stderr
+        from recfile import read_record
+        cols = read_record(rec, require_sidecar=True).columns
         tick, gap = cols["tick"], cols["gap"]
         d = np.diff(tick)
         ds = np.diff(cols["seq"]) if "seq" in cols else np.ones_like(d)
@@ -406,16 +510,23 @@ def test_live_daemon_mu_and_twenty_clients(tmp_path, cpu_noise):
         assert summary["rows"] == len(tick) and not summary["active"]
         # gaps marked exactly where ticks are missing (loop ticks or board samples), no others
         assert np.all(d >= 1) and np.array_equal(gap[1:] != 0, (d > 1) | (ds > 1))
-        assert abs((tick[-1] - tick[0] + 1) - 20000) <= 2                # 10 s of 2 kHz ticks
+        # 10 s of 2 kHz ticks, every one a row or counted missing
+        assert summary["span_ticks"] == 20000 and summary["ended"] == "span end"
+        assert len(tick) + summary["missing_ticks"] == 20000
         r = subprocess.run([sys.executable, "-m", "daemon.ambctl", "plot", rec, "--json"],
                            capture_output=True, text=True, env=env, timeout=120)
         assert r.returncode == 0, r.stderr
         info = json.loads(r.stdout)
-        print("plot:", info)
+        print("plot:", {k: v for k, v in info.items() if k != "panels"})
         assert os.path.getsize(info["png"]) > 20000
-        assert info["rows"] == len(tick) and info["gaps"] == int(gap.sum())
-        assert sorted(info["runout_um"]) == list(AXES)
-        assert all(math.isfinite(v) and 0 <= v < 400 for v in info["runout_um"].values())
+        assert info["rows"] == len(tick) and info["gaps"] == summary["gaps"]
+        assert info["missing_ticks"] == summary["missing_ticks"]
+        assert info["missed_samples"] == summary["missed_samples"]
+        if info["runout_um"]:
+            assert sorted(info["runout_um"]) == list(AXES)
+            assert all(math.isfinite(v) and 0 <= v < 400 for v in info["runout_um"].values())
+        else:
+            assert "whole revolutions" in info["runout_window"]["reason"]
         r = subprocess.run([sys.executable, "-m", "daemon.ambctl", "--socket", sock, "watch",
                             "--count", "2", "--interval", "0.2"], capture_output=True, text=True,
                            env=env, timeout=60)
