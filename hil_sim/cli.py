@@ -166,6 +166,8 @@ def _cmd_simulate(args) -> int:
     res.meta.update({"rpm": args.rpm, "rpm_ramp": args.rpm_ramp, "rpm_end": args.rpm_end,
                      "imbalance": args.imbalance, "seed": args.seed, "noise": not args.no_noise,
                      "params": params.source_path,
+                     "lms_on_s": None if lms is None else lms.on_at,
+                     "lms_axes": None if lms is None else [AXES[a] for a in lms.axes],
                      "controller": "analog PIDs only" if lms is None else
                      f"analog PIDs + lms_core {lms.algorithm} on {','.join(AXES[a] for a in lms.axes)} "
                      f"from {lms.on_at:g} s"})
@@ -178,7 +180,8 @@ def _cmd_simulate(args) -> int:
     if args.plot:
         _mkparent(args.plot)
         simulate.plot(res, args.plot, title=f"{args.rpm:g} rpm, imbalance {args.imbalance}, " + (
-            "PIDs only" if lms is None else f"LMS {lms.algorithm} on {','.join(AXES[a] for a in lms.axes)} at {lms.on_at:g} s"))
+            "PIDs only" if lms is None else f"LMS {lms.algorithm} on {','.join(AXES[a] for a in lms.axes)} at {lms.on_at:g} s"),
+            lms_on_s=None if lms is None else lms.on_at)
     if args.json:
         print(json.dumps(out))
     else:

@@ -170,22 +170,119 @@ def write_record(res: SimResult, path, metadata: dict[str, Any] | None = None) -
     return rows
 
 
-def plot(res: SimResult, path, title: str = "") -> None:
-    """Paper Fig. 10 style: X (upper) and Y (lower) displacement at both sensors vs time (PNG)."""
+ENVELOPE_REVS = 5      # revolutions per point of the 1x envelope (25 ms at 12,000 rpm)
+ZOOM_REVS = 5          # revolutions of raw trace in the zoom
+
+
+def sync_envelope(res: SimResult, revs: int = ENVELOPE_REVS):
+    """The 1× synchronous amplitude (µm, zero-to-peak) per block of ``revs`` whole revolutions
+    of the rotor angle: ``(t_mid, amp_um[blocks, 4])``, from the sensor voltages through the
+    exact inverse of eq. 7 (what the rig sees).  Empty when the rotor turns less than that."""
+    from lms_core.measure import sensor_volts_to_metres, sync_amplitude
+
+    turns = np.floor(np.unwrap(res.angle) / (2 * np.pi))
+    block = (turns - turns[0]) // revs
+    edges = np.flatnonzero(np.diff(block)) + 1
+    starts = np.concatenate(([0], edges))[:-1]     # whole blocks only: drop the last, partial one
+    stops = edges
+    x_um = sensor_volts_to_metres(res.sensor_v) * 1e6
+    t_mid = np.empty(len(starts))
+    amp = np.empty((len(starts), 4))
+    for j, (a, b) in enumerate(zip(starts, stops)):
+        t_mid[j] = 0.5 * (res.t[a] + res.t[b - 1])
+        for k in range(4):
+            amp[j, k] = sync_amplitude(x_um[a:b, k], res.angle[a:b], 1)[0] if b - a > 3 else np.nan
+    return t_mid, amp
+
+
+def plot(res: SimResult, path, title: str = "", lms_on_s: float | None = None) -> dict:
+    """Paper Fig. 10 style, for the eye: per plane (X upper, Y lower) the 1× synchronous
+    amplitude envelope of both bearings on a log scale (dB on the right, re bearing 1 before
+    the LMS), the raw trace of the last revolutions in a zoom beside it, the LMS switch-on
+    marked, the legend below the panels (PNG).  Returns :func:`hil_sim.plotdesc.figure`'s
+    description of the panels plus the before/after numbers."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
-    for ax, (i1, i2, lab) in zip(axs, ((0, 2, "X"), (1, 3, "Y"))):
-        ax.plot(res.t, res.disp_m[:, i1] * 1e6, lw=0.6, label=f"1{lab.lower()} (bearing 1)")
-        ax.plot(res.t, res.disp_m[:, i2] * 1e6, lw=0.6, alpha=0.7, label=f"2{lab.lower()} (bearing 2)")
-        ax.set_ylabel(f"{lab} displacement (µm)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    axs[-1].set_xlabel("time (s)")
-    fig.suptitle(title or "Simulated displacement (paper Fig. 10 style)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from lms_core.measure import sensor_volts_to_metres
+    from .plotdesc import figure
+
+    t_env, env = sync_envelope(res)
+    if t_env.size == 0:
+        raise ValueError(f"plot: the rotor turns less than {ENVELOPE_REVS} revolutions in "
+                         f"{res.sim_seconds:g} s; no 1x envelope to draw")
+    # before: the 0.2 s before the LMS went on (without one: the first 0.2 s); after: the end
+    before = runout(res, RUNOUT_WINDOW_S,
+                    t_end=lms_on_s if lms_on_s is not None else res.t[0] + RUNOUT_WINDOW_S)
+    after = runout(res, RUNOUT_WINDOW_S)
+    x_um = sensor_volts_to_metres(res.sensor_v) * 1e6
+    rpm = float(np.median(res.rpm[-max(2, int(res.fs * 0.05)):]))
+    spr = res.fs * 60.0 / rpm if rpm > 0 else 10.0
+    nz = min(len(res.t), max(4, int(round(ZOOM_REVS * spr))))
+
+    fig = plt.figure(figsize=(11, 7.5), dpi=100)
+    gs = fig.add_gridspec(2, 2, width_ratios=(3.2, 1), hspace=0.42, wspace=0.42,
+                          left=0.08, right=0.93, top=0.87, bottom=0.16)
+    panels, out = {}, {"before_um": {}, "after_um": {}, "attenuation_db": {}}
+    lines, dbs = [], []
+    for row, (plane, (i1, i2)) in enumerate((("x", (0, 2)), ("y", (1, 3)))):
+        ax = fig.add_subplot(gs[row, 0])
+        zoom = fig.add_subplot(gs[row, 1])
+        ref = max(before[S.AXES[i1]]["runout_um"], 1e-9)
+        parts = []
+        for k, color in ((i1, "C0"), (i2, "C1")):
+            a = S.AXES[k]
+            b, f = before[a]["runout_um"], after[a]["runout_um"]
+            db = 20 * math.log10(max(f, 1e-12) / max(b, 1e-12))
+            out["before_um"][a], out["after_um"][a], out["attenuation_db"][a] = b, f, db
+            ln, = ax.semilogy(t_env, env[:, k], "-", color=color, lw=1.6,
+                              label=f"bearing {a[0]} ({a[0]}X, {a[0]}Y)")
+            if row == 0:
+                lines.append(ln)
+            parts.append(f"{a.upper()} {b:.3g} → {f:.3g} µm ({db:+.1f} dB)")
+            zoom.plot(res.t[-nz:], x_um[-nz:, k], ".-", color=color, lw=0.8, ms=3)
+        if lms_on_s is not None:
+            vl = ax.axvline(lms_on_s, color="k", ls="--", lw=1.0, label="LMS on")
+            ax.annotate(f"LMS on {lms_on_s:g} s", (lms_on_s, 0.0), xycoords=("data", "axes fraction"),
+                        xytext=(4, 4), textcoords="offset points", fontsize=8)
+            if row == 0:
+                lines.append(vl)
+        ax.set_xlim(0.0, res.t[-1])
+        ax.set_ylabel(f"{plane.upper()} 1× amplitude (µm, 0-pk)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.set_title(", ".join(parts), fontsize=9)
+        dbs.append((ax, ref, plane))
+        zoom.set_title(f"raw, last {nz / res.fs * 1e3:.0f} ms ({ZOOM_REVS} rev)", fontsize=9)
+        zoom.set_ylabel(f"{plane.upper()} (µm)")
+        zoom.grid(True, alpha=0.3)
+        zoom.tick_params(axis="x", labelsize=7)
+        panels[f"{plane}_envelope"] = ax
+        panels[f"{plane}_zoom"] = zoom
+    for ax, ref, plane in dbs:
+        # dB beside the log scale: a linear twin axis over the same span, 0 dB = ``ref``
+        lo, hi = ax.get_ylim()
+        tw = ax.twinx()
+        tw.set_ylim(20 * math.log10(lo / ref), 20 * math.log10(hi / ref))
+        tw.set_ylabel(f"dB re 1{plane.upper()} "
+                      + ("before the LMS" if lms_on_s is not None else "at the start")
+                      + f" ({ref:.3g} µm)", fontsize=8)
+        panels[f"{plane}_db"] = tw
+    panels["x_envelope"].tick_params(labelbottom=True)
+    panels["y_envelope"].set_xlabel("time (s)")
+    panels["y_zoom"].set_xlabel("time (s)")
+    leg = fig.legend(handles=lines, loc="lower center", ncol=len(lines), fontsize=9,
+                     frameon=False, bbox_to_anchor=(0.5, 0.01))
+    when = "the 0.2 s before the LMS went on" if lms_on_s is not None else "the first 0.2 s"
+    fig.suptitle((title or "Simulated displacement") + f"\n1× synchronous amplitude per "
+                 f"{ENVELOPE_REVS} revolutions (cf. paper Fig. 10); the numbers: 1× over {when} "
+                 "→ over the last 0.2 s", fontsize=10)
+    desc = figure(fig, panels)
+    bb = leg.get_window_extent()
+    desc["legend_bbox_px"] = [bb.x0, fig.bbox.height - bb.y1, bb.x1, fig.bbox.height - bb.y0]
+    fig.savefig(path, dpi=fig.dpi)
     plt.close(fig)
+    desc.update(out)
+    desc["legend"] = [ln.get_label() for ln in lines]
+    return desc

@@ -70,6 +70,95 @@ def test_simulate_record_and_plot(tmp_path, capsys):
     np.testing.assert_allclose(data["sensor_1x"], 5000 * data["disp_1x"] + 24e9 * data["disp_1x"] ** 3, atol=0.02)
 
 
+def _ink(im, bbox):
+    x0, y0, x1, y1 = bbox
+    return float(np.mean(np.any(im[y0:y1, x0:x1, :3] < 0.8, axis=2)))
+
+
+def _png(path, desc, empty=()):
+    """Read a PNG back: its size as described, every panel's box drawn on (but those in
+    ``empty``: frame and grid only); the image."""
+    import matplotlib.image as mpimg
+    im = mpimg.imread(str(path))
+    h, w = im.shape[:2]
+    assert [w, h] == desc["png_size"]
+    for p in desc["panels"]:
+        ink = _ink(im, p["bbox_px"])
+        assert (ink > 0.015) != (p["name"] in empty), (p["name"], ink)
+    return im
+
+
+def _spy(monkeypatch, module, name):
+    got = {}
+    real = getattr(module, name)
+
+    def spy(*a, **k):
+        got["desc"] = real(*a, **k)
+        return got["desc"]
+    monkeypatch.setattr(module, name, spy)
+    return got
+
+
+def _share(box, rgb, tol=0.12):
+    """Share of a box's pixels within ``tol`` of colour ``rgb``."""
+    return float(np.mean(np.all(np.abs(box - np.asarray(rgb)) < tol, axis=2)))
+
+
+def test_simulate_plot_envelope_for_the_eye(tmp_path, capsys, monkeypatch):
+    """`amb-hil simulate --plot` with the LMS: per plane the 1× envelope of both bearings on a
+    log scale with dB beside it (lines, not bands: both colours visible), the raw trace in a
+    zoom of the last revolutions, the LMS-on instant marked, the legend off the data."""
+    from hil_sim import simulate
+    got = _spy(monkeypatch, simulate, "plot")
+    png = tmp_path / "fig10.png"
+    code, out, err = _run(capsys, "simulate", "--seconds", "1.5", "--lms", "sync",
+                          "--lms-on-at", "0.5", "--plot", str(png), "--record", str(tmp_path / "r.csv"))
+    assert code == 0, err
+    d = got["desc"]
+    im = _png(png, d)
+    assert d["png_size"] == [1100, 750]
+    p = {q["name"]: q for q in d["panels"]}
+    for plane in ("x", "y"):
+        env, zoom, db = p[f"{plane}_envelope"], p[f"{plane}_zoom"], p[f"{plane}_db"]
+        assert env["yscale"] == "log" and env["ylabel"] == f"{plane.upper()} 1× amplitude (µm, 0-pk)"
+        assert env["lines"] == 3 and env["xlim"][0] == 0.0 and "LMS on 0.5 s" in env["texts"]
+        assert db["ylabel"].startswith(f"dB re 1{plane.upper()} before the LMS")
+        assert db["bbox_px"] == env["bbox_px"]                  # beside it, on the same panel
+        # 0 dB is the reference amplitude: the dB axis spans the log axis exactly
+        lo, hi = env["ylim"]
+        ref = d["before_um"][f"1{plane}"]
+        assert db["ylim"] == pytest.approx([20 * np.log10(lo / ref), 20 * np.log10(hi / ref)])
+        assert zoom["title"] == "raw, last 25 ms (5 rev)" and zoom["lines"] == 2
+        assert zoom["xlim"][0] > 1.47 and zoom["bbox_px"][0] > env["bbox_px"][2]   # beside
+        # both bearings' envelopes show (the 2x line does not cover the 1x one)
+        x0, y0, x1, y1 = env["bbox_px"]
+        box = im[y0:y1, x0:x1, :3]
+        assert _share(box, (0.12, 0.47, 0.71)) > 0.002 and _share(box, (1.0, 0.5, 0.05)) > 0.002
+    assert p["y_envelope"]["xlabel"] == "time (s)"
+    assert d["legend"] == ["bearing 1 (1X, 1Y)", "bearing 2 (2X, 2Y)", "LMS on"]
+    lx0, ly0, lx1, ly1 = d["legend_bbox_px"]
+    for q in d["panels"]:                                        # the legend is on no panel
+        x0, y0, x1, y1 = q["bbox_px"]
+        assert lx1 <= x0 or lx0 >= x1 or ly1 <= y0 or ly0 >= y1, q["name"]
+    assert d["before_um"]["1x"] == pytest.approx(75, rel=0.1) and d["after_um"]["1x"] < 5
+    assert d["attenuation_db"]["1x"] < -20
+    # the record says when the LMS went on (ambctl plot marks it)
+    assert read_record(tmp_path / "r.csv").meta["lms_on_s"] == 0.5
+
+
+def test_simulate_plot_without_lms(tmp_path, capsys, monkeypatch):
+    from hil_sim import simulate
+    got = _spy(monkeypatch, simulate, "plot")
+    code, _, err = _run(capsys, "simulate", "--seconds", "0.5", "--plot", str(tmp_path / "p.png"))
+    assert code == 0, err
+    d = got["desc"]
+    _png(tmp_path / "p.png", d)
+    p = {q["name"]: q for q in d["panels"]}
+    assert p["x_envelope"]["lines"] == 2 and p["x_envelope"]["texts"] == []
+    assert p["x_db"]["ylabel"].startswith("dB re 1X at the start")
+    assert d["legend"] == ["bearing 1 (1X, 1Y)", "bearing 2 (2X, 2Y)"]
+
+
 def test_record_writer_streams_and_marks_gaps(tmp_path):
     p = tmp_path / "tele.csv"
     with RecordWriter(p, [Column("seq", "1", "sequence"), ("v", "V", "a voltage")], {"who": "test"}) as w:
