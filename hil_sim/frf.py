@@ -28,6 +28,9 @@ MEASURE_CYCLES = 10
 NYQUIST_MARGIN = 0.99  # points at the Nyquist frequency are measured at 0.99 fs/2
 
 
+SNR_MIN = 3.0          # |H| below SNR_MIN x the noise floor: the phase is not drawn
+
+
 @dataclass
 class FRF:
     input: str
@@ -36,6 +39,7 @@ class FRF:
     h: np.ndarray          # complex V/V
     amplitude_v: float
     fs: float
+    noise_floor: np.ndarray | None = None   # V/V: standard error of |H| from the fit residual
 
     @property
     def mag(self) -> np.ndarray:
@@ -48,6 +52,13 @@ class FRF:
     def peaks_hz(self, min_rel: float = 0.05, min_prominence: float = 0.01) -> list[float]:
         return find_peaks(self.freq_hz, self.mag, min_rel=min_rel, min_prominence=min_prominence)
 
+    @property
+    def resolved(self) -> np.ndarray:
+        """Points where |H| stands at least SNR_MIN x above its noise floor (all without one)."""
+        if self.noise_floor is None:
+            return np.ones(self.freq_hz.shape, dtype=bool)
+        return self.mag >= SNR_MIN * self.noise_floor
+
     def as_json(self) -> dict:
         return {
             "input": self.input,
@@ -58,6 +69,8 @@ class FRF:
             "peaks_hz": self.peaks_hz(),
             "amplitude_v": self.amplitude_v,
             "fs_hz": self.fs,
+            "noise_floor_v_per_v": None if self.noise_floor is None
+            else [float(v) for v in self.noise_floor],
         }
 
 
@@ -97,12 +110,15 @@ def find_peaks(f: np.ndarray, mag: np.ndarray, min_rel: float = 0.05,
     return out
 
 
-def _fit_sin(x: np.ndarray, t: np.ndarray, f: float) -> complex:
-    """Complex amplitude c with x ~ Re(c e^{j 2 pi f t}) + const (least squares)."""
+def _fit_sin(x: np.ndarray, t: np.ndarray, f: float) -> tuple[complex, float]:
+    """Complex amplitude c with x ~ Re(c e^{j 2 pi f t}) + const (least squares), and the
+    standard error of |c| from the residual (rms residual x sqrt(2/N) over whole periods)."""
     w = 2 * np.pi * f * t
     A = np.column_stack([np.cos(w), -np.sin(w), np.ones_like(t)])
     sol, *_ = np.linalg.lstsq(A, x, rcond=None)
-    return complex(sol[0], sol[1])
+    resid = x - A @ sol
+    dof = max(1, x.size - 3)
+    return complex(sol[0], sol[1]), float(np.sqrt(resid @ resid / dof) * math.sqrt(2.0 / x.size))
 
 
 def measure(params: Params | None = None, *, input: str = "1x", output: str = "1x",
@@ -136,6 +152,7 @@ def measure(params: Params | None = None, *, input: str = "1x", output: str = "1
     plant = Plant(params, fs=fs, rpm=0.0, imbalance="none", seed=seed, noise=noise)
     plant.warmup()
     h = np.empty(freqs.size, dtype=np.complex128)
+    floor = np.empty(freqs.size)
     tick = 0
     for j, f in enumerate(freqs):
         n_settle = int(math.ceil(max(SETTLE_S, SETTLE_CYCLES / f) * fs))
@@ -149,32 +166,84 @@ def measure(params: Params | None = None, *, input: str = "1x", output: str = "1
         plant.run(u, smp, np.zeros((n, AUX_LEN)))
         # sample k is taken at the end of tick k: t = (tick + k + 1)/fs
         ts = smp[n_settle:, S.T]
-        y = _fit_sin(smp[n_settle:, S.SENSOR + ao], ts, f)
-        uin = _fit_sin(u[n_settle:, ai], tk[n_settle:], f)
+        y, y_err = _fit_sin(smp[n_settle:, S.SENSOR + ao], ts, f)
+        uin, _ = _fit_sin(u[n_settle:, ai], tk[n_settle:], f)
         h[j] = y / uin
+        floor[j] = y_err / abs(uin)
         tick += n
-    return FRF(input, output, freqs, h, float(amplitude), float(fs))
+    return FRF(input, output, freqs, h, float(amplitude), float(fs), floor)
 
 
-def plot(frf: FRF, path) -> None:
-    """Magnitude and phase against frequency (paper Fig. 6 style), PNG."""
+def plot(frf: FRF, path) -> dict:
+    """Magnitude and phase against frequency (paper Fig. 6 style), PNG.  The noise floor of
+    |H| is drawn; the phase is blanked where |H| is below SNR_MIN x that floor; each resolved
+    peak is labelled beside its point, inside the axes (never on the frame or on another
+    label).  Returns the panels' description (:func:`hil_sim.plotdesc.figure`) with the
+    labels' pixel boxes."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    a1.loglog(frf.freq_hz, frf.mag, ".-", lw=1)
-    for p in frf.peaks_hz():
+    from .plotdesc import figure
+
+    ok = frf.resolved
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6.5), sharex=True, dpi=100)
+    a1.loglog(frf.freq_hz, frf.mag, ".-", lw=1, label="|H|")
+    if frf.noise_floor is not None:
+        a1.loglog(frf.freq_hz, frf.noise_floor, "-", color="0.6", lw=1,
+                  label="noise floor (fit residual)")
+    peaks = [p for p in frf.peaks_hz() if ok[int(np.argmin(np.abs(frf.freq_hz - p)))]]
+    top = float(np.nanmax(frf.mag))
+    lo = float(np.nanmin(np.concatenate([frf.mag[frf.mag > 0], [top]])))
+    if frf.noise_floor is not None:
+        lo = min(lo, float(np.nanmin(frf.noise_floor[frf.noise_floor > 0]))) if \
+            np.any(frf.noise_floor > 0) else lo
+    a1.set_ylim(lo / 2, top * 6)         # head room: the peak labels sit above the curve
+    labels = []
+    for k, p in enumerate(peaks):
+        m = float(np.interp(np.log(p), np.log(frf.freq_hz), frf.mag))
         a1.axvline(p, color="r", lw=0.6, ls="--")
-        a1.annotate(f"{p:.1f} Hz", (p, frf.mag.max()), fontsize=8, color="r")
+        labels.append(a1.annotate(f"{p:.1f} Hz", (p, m), xytext=(3, 6 + 11 * (k % 2)),
+                                  textcoords="offset points", fontsize=8, color="r",
+                                  bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none",
+                                            alpha=0.85)))
     a1.set_ylabel("|H| (V/V)")
     a1.grid(True, which="both", alpha=0.3)
-    a2.semilogx(frf.freq_hz, frf.phase_deg, ".-", lw=1)
+    a1.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, fontsize=8, frameon=False,
+              borderaxespad=0.2)          # above the axes, off the data
+    ph = np.where(ok, frf.phase_deg, np.nan)
+    wrap = np.flatnonzero(np.abs(np.diff(ph)) > 180.0) + 1     # no line across a ±180° wrap
+    a2.semilogx(np.insert(frf.freq_hz, wrap, np.nan), np.insert(ph, wrap, np.nan), ".-", lw=1)
+    a2.set_ylim(-190, 190)
+    a2.set_yticks([-180, -90, 0, 90, 180])
+    if not ok.all():
+        a2.set_title(f"phase blanked where |H| < {SNR_MIN:g}x the noise floor "
+                     f"({int((~ok).sum())} of {ok.size} points)", fontsize=8)
     a2.set_ylabel("phase (deg)")
     a2.set_xlabel("frequency (Hz)")
     a2.grid(True, which="both", alpha=0.3)
     fig.suptitle(f"FRF correction {frf.input} -> sensor {frf.output} (stepped sine, {frf.amplitude_v:g} V, PIDs closed)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    # a label that would leave the axes or touch another moves left of its line / down
+    fig.canvas.draw()
+    box = a1.get_window_extent()
+    placed = []
+    for lab in labels:
+        for dx, dy in ((3, 6), (3, 17), (-40, 6), (-40, 17), (3, -14), (-40, -14)):
+            lab.set_position((dx, dy))
+            bb = lab.get_window_extent()
+            inside = bb.x0 > box.x0 + 1 and bb.x1 < box.x1 - 1 and bb.y0 > box.y0 + 1 \
+                and bb.y1 < box.y1 - 1
+            if inside and not any(bb.overlaps(o) for o in placed):
+                break
+        placed.append(lab.get_window_extent())
+    desc = figure(fig, {"magnitude": a1, "phase": a2})
+    h = fig.bbox.height
+    desc["peak_labels"] = [{"text": lab.get_text(),
+                            "bbox_px": [bb.x0, h - bb.y1, bb.x1, h - bb.y0]}
+                           for lab, bb in ((lab, lab.get_window_extent()) for lab in labels)]
+    desc["phase_blanked"] = int((~ok).sum())
+    fig.savefig(path, dpi=fig.dpi)
     plt.close(fig)
+    return desc

@@ -159,6 +159,40 @@ def test_simulate_plot_without_lms(tmp_path, capsys, monkeypatch):
     assert d["legend"] == ["bearing 1 (1X, 1Y)", "bearing 2 (2X, 2Y)"]
 
 
+@pytest.mark.parametrize("output", ["1x", "2y"])
+def test_frf_plot_labels_inside_and_phase_blanked_below_the_noise_floor(tmp_path, capsys,
+                                                                         monkeypatch, output):
+    """`amb-hil frf --plot`: each peak label beside its peak, inside the magnitude axes (not
+    on the frame, not on another label); the phase not drawn where |H| is below 3x the noise
+    floor (1x -> 2y: almost everywhere; 1x -> 1x: only at the top of the band)."""
+    from hil_sim import frf
+    got = _spy(monkeypatch, frf, "plot")
+    png = tmp_path / "frf.png"
+    code, out, err = _run(capsys, "frf", "--input", "1x", "--output", output, "--fmin", "5",
+                          "--fmax", "1000", "--points", "60", "--json", "--plot", str(png))
+    assert code == 0, err
+    j = json.loads(out)
+    d = got["desc"]
+    _png(png, d, empty=("phase",) if output == "2y" else ())
+    p = {q["name"]: q for q in d["panels"]}
+    mx0, my0, mx1, my1 = p["magnitude"]["bbox_px"]
+    boxes = [lab["bbox_px"] for lab in d["peak_labels"]]
+    for (x0, y0, x1, y1), lab in zip(boxes, d["peak_labels"]):
+        assert mx0 < x0 and x1 < mx1 and my0 < y0 and y1 < my1, lab
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1:]:
+            assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (a, b)
+    mag, floor = np.array(j["mag_v_per_v"]), np.array(j["noise_floor_v_per_v"])
+    below = mag < frf.SNR_MIN * floor
+    assert d["phase_blanked"] == int(below.sum())
+    if output == "2y":          # no path from 1x to 2y above the noise: the phase is not shown
+        assert below.mean() > 0.8
+        assert "phase blanked where |H| < 3x the noise floor" in p["phase"]["title"]
+    else:                       # the direct path: resolved up to where it falls into the noise
+        assert not below[:40].any() and len(d["peak_labels"]) == 2
+        assert [lab["text"] for lab in d["peak_labels"]] == [f"{f:.1f} Hz" for f in j["peaks_hz"]]
+
+
 def test_record_writer_streams_and_marks_gaps(tmp_path):
     p = tmp_path / "tele.csv"
     with RecordWriter(p, [Column("seq", "1", "sequence"), ("v", "V", "a voltage")], {"who": "test"}) as w:
