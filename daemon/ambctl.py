@@ -9,14 +9,17 @@
     ambctl enable|disable|reset [AXIS ...]     default: every axis
     ambctl identify                            secondary-path identification (takes a while)
     ambctl watch [--interval S] [--once | --count N] [--json]
-    ambctl record FILE --seconds N [--json]    the daemon records full-rate telemetry to FILE
+    ambctl record FILE --seconds N [--mkdir] [--json]
+                                               the daemon records full-rate telemetry to FILE
+                                               (relative to its telemetry.record_dir)
     ambctl record --stop                       stop a running recording
     ambctl plot FILE [-o PNG] [--json]         Fig. 11-style displacement, orbits, spectrum
     ambctl version [--json]
 
-Exit codes (scriptable): 0 ok; 1 the daemon refused the request (its message on stderr);
-2 usage error (argparse: names the argument); 3 cannot connect to or talk with the daemon (names
-the socket path and why); 4 a local file could not be read or written (plot).
+Exit codes (scriptable): 0 ok; 1 the daemon refused the request (its message on stderr), or a
+recording ended incomplete (ticks missing); 2 usage error (argparse: names the argument); 3
+cannot connect to or talk with the daemon (names the socket path and why); 4 a local file
+could not be read or written (plot).
 
 The socket: ``--socket``, else ``$AMBD_SOCKET``, else ``/run/ambd/control.sock`` if it exists
 (the systemd service), else the per-user path ``ambd`` uses by default
@@ -553,8 +556,8 @@ def cmd_plot(args, client: None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ambctl", description="Control a running ambd over its control socket.",
-        epilog="Exit codes: 0 ok, 1 the daemon refused, 2 usage error, 3 cannot connect, "
-               "4 local file error.  See docs/operating.md.")
+        epilog="Exit codes: 0 ok, 1 the daemon refused (or a recording is incomplete), 2 usage "
+               "error, 3 cannot connect, 4 local file error.  See docs/operating.md.")
     p.add_argument("--socket", metavar="PATH", default=None,
                    help="control socket (default: $AMBD_SOCKET, /run/ambd/control.sock if it "
                         "exists, else the per-user path ambd prints)")

@@ -275,8 +275,8 @@ class TelemetryConfig:
                           "records need 1).", lo=1, hi=10000)
     subscribe_max_hz: float = opt(100.0, "Highest rate a `subscribe` may ask for.", lo=0.0,
                                   lo_open=True, hi=10000.0)
-    record_dir: str = opt("/tmp", "Directory `record` writes into when given a bare file "
-                          "name; paths outside it are refused.")
+    record_dir: str = opt("/tmp", "Directory `record` writes into: a relative record path is "
+                          "relative to it (no `..`); paths outside it are refused.")
 
 
 @dataclass(frozen=True)

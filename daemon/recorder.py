@@ -42,7 +42,7 @@ COLUMNS = (
     + [Column("tach", "V", "tach level"), Column("rpm", "rpm", "speed estimate"),
        Column("angle", "rad", "rotor angle estimate")]
     + [Column(f"state_{a}", "1", "axis state code (idle 0, converging 1, locked 2, saturated 3, "
-                                 "faulted 4; lms_core.bank ST_*)") for a in AXES]
+                                 "faulted 4; lms_core.bank STATE_*)") for a in AXES]
     + [Column(f"fault_{a}", "1", "axis fault code (lms_core.bank FAULT_*, 0 = none)")
        for a in AXES]
     + [Column("flags", "1", "loop flags: 1 safe (link hold, correction zero), 2 new parameters, "
