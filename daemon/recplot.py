@@ -397,13 +397,10 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
         # the larger trace first, so the smaller one is not hidden under it
         order = sorted((b + plane for b in ("1", "2") if b + plane in disp),
                        key=lambda a: -float(np.nanmax(np.abs(disp[a] - np.nanmean(disp[a])))))
+        idx = np.flatnonzero(br.irregular)
         for a in order:
-            b = a[0]
-            if True:
-                x, y = t_rel.copy(), disp[a].copy()
-                idx = np.flatnonzero(br.irregular)
-                ax.plot(np.insert(x, idx, np.nan), np.insert(y, idx, np.nan), lw=0.5,
-                        label=f"{a.upper()} (bearing {b})")
+            ax.plot(np.insert(t_rel, idx, np.nan), np.insert(disp[a], idx, np.nan), lw=0.5,
+                    label=f"{a.upper()} (bearing {a[0]})")
         for k, (g0, g1) in enumerate(gap_spans):
             # a gap before row i spans from the previous row to row i
             i = int(np.searchsorted(t_rel, g0))
@@ -446,9 +443,7 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
                     ha="center", va="center", transform=ax.transAxes, fontsize=8)
         else:
             i0, i1, revs = w
-            nrev = None
-            if spr is not None:
-                nrev = revs
+            nrev = revs if spr is not None else None
             ax.plot(x[i0:i1], y[i0:i1], ".", ms=2.5, color=color, alpha=0.7,
                     label=f"samples, {nrev} rev" if nrev else "samples")
             ang = _angle(rec, t, i0, i1, rpm_col, rpm)
@@ -518,7 +513,7 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
     return {"png": out, "png_size": size, "rows": n, "gaps": br.gap_rows,
             "missing_ticks": br.missing_ticks, "missed_samples": br.missed_samples,
             "missing_samples": br.missing_samples,
-            "seconds": round(span, 6), "fs_hz": fs, "rpm": rpm, "source": source,
+            "seconds": round(span, 6), "fs_hz": round(fs, 6), "rpm": rpm, "source": source,
             "window_s": None if run_w is None else round((run_w[1] - run_w[0]) / fs, 6),
             "runout_window": run_info, "runout_method": method, "runout_um": runout,
             "lms_on_s": [{"axes": a, "t_s": tt} for a, tt in on], "faults": faults,
