@@ -45,8 +45,9 @@ COLUMNS = (
                                  "faulted 4; lms_core.bank STATE_*)") for a in AXES]
     + [Column(f"fault_{a}", "1", "axis fault code (lms_core.bank FAULT_*, 0 = none)")
        for a in AXES]
-    + [Column("flags", "1", "loop flags: 1 safe (link hold, correction zero), 2 new parameters, "
-                            "4 board sequence gap, 8 deadline miss")]
+    + [Column("flags", "1", "loop flags (daemon.shm F_*): 1 safe (link hold, correction zero), "
+                            "2 new parameters, 4 board sequence gap, 8 deadline miss, 16 the "
+                            "period was bridged by the board's prediction, 32 unbridged")]
 )
 _IDX = ([shm.R_TICK, shm.R_BSEQ, shm.R_T]
         + list(range(shm.R_SENSOR, shm.R_SENSOR + 4))
