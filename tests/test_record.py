@@ -323,6 +323,7 @@ def ambctl_run(ls, *argv, cwd=None, timeout=120):
     return r, time.monotonic() - t0
 
 
+@pytest.mark.needs_jit          # lockstep at the JIT's pace: the stall must overrun the ring
 @pytest.mark.timeout(900)      # the first one starts ambd (a cold numba cache compiles)
 def test_ambctl_record_twice_in_a_row(lockstep):
     """The second ``ambctl record`` right after the first is not refused; each recording
@@ -340,6 +341,7 @@ def test_ambctl_record_twice_in_a_row(lockstep):
     assert st["active"] is False and st["path"].endswith("r2.csv")      # stop is idempotent
 
 
+@pytest.mark.needs_jit          # lockstep at the JIT's pace: the stall must overrun the ring
 @pytest.mark.timeout(900)      # the first one starts ambd (a cold numba cache compiles)
 def test_stalled_supervisor_loses_telemetry_and_the_sidecar_counts_it(lockstep):
     """SIGSTOP the supervisor right after the recording starts: the loop runs on (lockstep:
@@ -373,6 +375,7 @@ def test_stalled_supervisor_loses_telemetry_and_the_sidecar_counts_it(lockstep):
     assert took < 60                     # ended at its span, not at ambctl's deadline (32 s)
 
 
+@pytest.mark.needs_jit          # lockstep at the JIT's pace: the stall must overrun the ring
 @pytest.mark.timeout(900)      # the first one starts ambd (a cold numba cache compiles)
 def test_record_paths_through_ambctl(lockstep, tmp_path):
     base = lockstep["dir"]
