@@ -617,6 +617,8 @@ def _rand_request_obj(rng: random.Random) -> dict:
             obj["path"] = rng.choice(_STRINGS[8:16]) if rng.random() < 0.8 else _rand_value(rng)
         if rng.random() < 0.5:
             obj["seconds"] = rng.choice([10, 0.5, 0, -3, math.nan, "5", None])
+        if rng.random() < 0.2:
+            obj["mkdir"] = rng.choice([True, False, "yes", 1, None])
     if rng.random() < 0.1:
         obj[rng.choice(["extra", "mu", "Cmd", "id "])] = _rand_value(rng)
     return obj
@@ -751,7 +753,7 @@ class _FuzzAPI:
         from daemon.errors import ControlError
         raise ControlError("subscribe is not part of this fuzz run")
 
-    def record(self, action, path, seconds, peer):
+    def record(self, action, path, seconds, peer, mkdir=False):
         return {"action": action}
 
     def version(self):

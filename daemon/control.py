@@ -237,7 +237,7 @@ def _parse_args(cmd: str, obj: dict) -> dict:
             raise ValueError(f"record mkdir must be true or false, got {_type_name(mkdir)} "
                              f"{_short(mkdir)}")
         if mkdir and action != "start":
-            raise ValueError(f"mkdir only goes with record start, not {action}")
+            raise ValueError(f"record mkdir only goes with start, not {action}")
         return {"action": action, "path": path, "seconds": seconds, "mkdir": mkdir}
     raise AssertionError(cmd)  # pragma: no cover - guarded by the caller
 
