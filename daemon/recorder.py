@@ -5,11 +5,11 @@ Runs in the supervisor (file I/O; never the hard loop).  The supervisor drains t
 ring (``daemon/shm.py``) and hands every block to :meth:`TelemetryRecorder.add`, oldest first.
 
 * **The span.**  A recording of ``seconds`` covers the loop ticks ``[first, first + N)``,
-  ``N = round(seconds * fs)``, ``first`` = the loop's next tick when the recording was asked
-  for (``start_tick``; without one, the first tick drained).  Records of earlier ticks still
-  in the ring are not part of it; lost ticks at its start are missing like any others.  It
-  ends at the span's end whether or not that tick's telemetry arrived: the first record
-  drained at or past the end closes it.  Without ``seconds`` it runs until ``stop``.
+  ``N = round(seconds * fs)``, ``first`` = the first tick drained after the start (the
+  oldest record the supervisor had not taken from the ring yet: up to a ring's worth before
+  the request; the fault matrix's record relies on it to hold the ticks before its enable).  It ends at
+  the span's end whether or not that tick's telemetry arrived: the first record drained at or
+  past the end closes it.  Without ``seconds`` it runs until ``stop``.
 * **Gaps.**  Ticks whose telemetry the ring lost (a slow supervisor: the tick numbers jump)
   are *missing ticks*; board samples the loop never received (the board sequence jumps by more
   than the tick) are *missed samples* — they were never ticks.  The row after either carries
@@ -110,8 +110,7 @@ def resolve_path(path, record_dir: str, mkdir: bool = False) -> str:
 class TelemetryRecorder:
     """One recording: ``add(block)`` per drained ring block, ``finish(why)``; ``status()``."""
 
-    def __init__(self, path: str, seconds: float | None, fs: float, meta: dict | None = None,
-                 start_tick: int | None = None):
+    def __init__(self, path: str, seconds: float | None, fs: float, meta: dict | None = None):
         self.seconds = seconds
         self.span_ticks = None if seconds is None else max(1, int(round(seconds * fs)))
         meta = {"source": "ambd", "fs_hz": fs, "asked_seconds": seconds,
@@ -134,14 +133,6 @@ class TelemetryRecorder:
         self.complete: bool | None = None
         self._last_tick: int | None = None
         self._last_seq: int | None = None
-        if start_tick is not None:
-            self._begin(int(start_tick))
-            self._last_tick = self.first - 1     # ticks missing from the start are counted
-
-    def _begin(self, first: int) -> None:
-        self.first = first
-        if self.span_ticks is not None:
-            self.end = first + self.span_ticks
 
     # -- feeding -------------------------------------------------------------------------
     def add(self, blk: np.ndarray) -> None:
@@ -150,12 +141,9 @@ class TelemetryRecorder:
             return
         ticks = blk[:, shm.R_TICK].astype(np.int64)
         if self.first is None:
-            self._begin(int(ticks[0]))
-        elif ticks[0] < self.first:              # drained now, but from before the start
-            k = int(np.searchsorted(ticks, self.first))
-            blk, ticks = blk[k:], ticks[k:]
-            if not len(blk):
-                return
+            self.first = int(ticks[0])
+            if self.span_ticks is not None:
+                self.end = self.first + self.span_ticks
         reached = False
         if self.end is not None:
             k = int(np.searchsorted(ticks, self.end))
@@ -171,11 +159,10 @@ class TelemetryRecorder:
         prev_t = np.empty_like(ticks)
         prev_s = np.empty_like(seq)
         prev_t[1:], prev_s[1:] = ticks[:-1], seq[:-1]
-        prev_t[0] = ticks[0] - 1 if self._last_tick is None else self._last_tick
-        if self._last_seq is None:               # the first row: no board sample before it
-            prev_s[0] = seq[0] - (ticks[0] - prev_t[0])
+        if self._last_tick is None:              # the first row: nothing before it to miss
+            prev_t[0], prev_s[0] = ticks[0] - 1, seq[0] - 1
         else:
-            prev_s[0] = self._last_seq
+            prev_t[0], prev_s[0] = self._last_tick, self._last_seq
         dt = ticks - prev_t                      # >= 1: the ring keeps the order
         ds = (seq - prev_s) % SEQ_MOD            # a wrap of the uint32 counts as a step of 1
         restart = (ds == 0) | (ds >= SEQ_MOD // 2)   # backwards or repeated: the board restarted
@@ -207,7 +194,7 @@ class TelemetryRecorder:
         self.done = True
         self.ended = why
         self.error = error
-        if why == ENDED_SPAN and self._last_tick < self.end - 1:
+        if why == ENDED_SPAN and self._last_tick is not None and self._last_tick < self.end - 1:
             # the telemetry of the span's last ticks was lost: count them, and end the file
             # at the span's end with a marker row (tick = end, gap = 1, nothing else)
             self._lost(self._last_tick + 1, self.end - 1)
@@ -218,8 +205,9 @@ class TelemetryRecorder:
             except (OSError, RecordError) as exc:
                 self.error = self.error or str(exc)
         if self.end is None or why != ENDED_SPAN:
-            # unbounded, or ended early: the span ends with the last row
-            span_end = None if self.first is None else max(self.first, self._last_tick + 1)
+            # unbounded, or ended early: the span is what was recorded
+            recorded_end = self.first if self._last_tick is None else self._last_tick + 1
+            span_end = recorded_end
         else:
             span_end = self.end
         reached = self.span_ticks is None or why == ENDED_SPAN

@@ -1154,11 +1154,8 @@ class Supervisor:
                 if not (math.isfinite(seconds) and seconds > 0):
                     raise ControlError(f"seconds {seconds!r}: expected a finite number > 0")
             try:
-                # the span starts at the loop's next tick: records of earlier ticks the
-                # monitor has yet to drain are not part of it
                 self._recorder = R.TelemetryRecorder(
-                    full, seconds, self.cfg.fs, {"driver": self.cfg.driver.kind},
-                    start_tick=int(self.status_blk.get(shm.S_TICKS)))
+                    full, seconds, self.cfg.fs, {"driver": self.cfg.driver.kind})
             except Exception as exc:  # noqa: BLE001 - RecordError, OSError
                 raise ControlError(f"record start: {exc}") from None
             log.info("record_started", path=full, seconds=seconds, **self._peer_fields(peer))

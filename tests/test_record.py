@@ -56,15 +56,13 @@ def ring_rows(ticks, seq=None, fs=FS, rpm=RPM, amp_um=(75.0, 75.0, 20.0, 20.0), 
     return blk
 
 
-def expected_lost(tick, first, end=None):
-    """The runs of missing ticks a CSV's tick column shows from the span's ``first`` tick
-    (plus the tail up to ``end``)."""
+def expected_lost(tick, end=None):
+    """The runs of missing ticks a CSV's tick column shows (plus the tail up to ``end``)."""
     runs = [{"first_tick": int(a) + 1, "last_tick": int(b) - 1, "ticks": int(b - a - 1)}
-            for a, b in zip(np.concatenate(([first - 1], tick[:-1])), tick) if b - a > 1]
-    last = tick[-1] if len(tick) else first - 1
-    if end is not None and last < end - 1:
-        runs.append({"first_tick": int(last) + 1, "last_tick": int(end) - 1,
-                     "ticks": int(end - 1 - last)})
+            for a, b in zip(tick[:-1], tick[1:]) if b - a > 1]
+    if end is not None and tick[-1] < end - 1:
+        runs.append({"first_tick": int(tick[-1]) + 1, "last_tick": int(end) - 1,
+                     "ticks": int(end - 1 - tick[-1])})
     return runs
 
 
@@ -76,26 +74,23 @@ def check_record(path, status=None):
     tick, seq, gap = rec["tick"], rec["seq"], rec["gap"]
     span = meta["span"]
     assert side["closed"] is True
-    first, end = span["first_tick"], span["end_tick"]
-    assert np.all(tick >= first)
-    assert span["ticks"] == end - first
-    last = tick[-1] if len(tick) else first - 1
+    assert len(tick) and tick[0] == span["first_tick"]
+    end = span["end_tick"]
+    assert span["ticks"] == end - span["first_tick"]
     if rec.end_marker_tick is not None:        # the span's last ticks were lost
-        assert rec.end_marker_tick == end and last < end - 1 and meta["end_marker"]
+        assert rec.end_marker_tick == end and tick[-1] < end - 1 and meta["end_marker"]
         assert side["rows"] == len(tick) + 1
     else:
         assert side["rows"] == len(tick) and not meta["end_marker"]
         if meta["ended"] == "span end":
-            assert last == end - 1             # the recording ends at its span's end
-    assert np.all(np.diff(tick) >= 1) and last < end
-    lost = expected_lost(tick, first, end if meta["ended"] == "span end" else None)
+            assert tick[-1] == end - 1         # the recording ends at its span's end
+    assert np.all(np.diff(tick) >= 1) and tick[-1] < end
+    lost = expected_lost(tick, end if meta["ended"] == "span end" else None)
     assert meta["lost"] == lost and meta["lost_runs"] == len(lost)
     missing = sum(r["ticks"] for r in lost)
     assert meta["missing_ticks"] == missing == span["ticks"] - len(tick)
     d, ds = np.diff(tick), np.diff(seq) % (1 << 32)
-    assert np.array_equal(gap[1:] != 0, (d != 1) | (ds != 1))
-    if len(tick):
-        assert gap[0] == (tick[0] > first)           # the span's first ticks were lost
+    assert np.array_equal(gap[1:] != 0, (d != 1) | (ds != 1)) and gap[0] == 0
     assert meta["gaps"] == int(gap.sum()) + (rec.end_marker_tick is not None)
     fwd = (ds >= 1) & (ds < 1 << 31)
     assert meta["missed_samples"] == int(np.sum(np.where(fwd & (ds > d), ds - d, 0)))
@@ -147,29 +142,6 @@ def test_ring_loss_past_the_end_closes_at_the_span_end_and_counts_the_tail(tmp_p
     # what pandas / MATLAB see: the last CSV line is the end marker (tick, gap, NaN)
     last = path.read_text().splitlines()[-1].split(",")
     assert last[:2] == ["1", "2100"] and set(last[2:]) == {"NaN"}
-
-
-def test_the_span_starts_when_asked(tmp_path):
-    """Records of ticks before the request, drained late, are not part of the recording; the
-    span's first ticks lost by the ring are counted like any others."""
-    r = R.TelemetryRecorder(str(tmp_path / "s.csv"), 0.5, FS, start_tick=5000)
-    r.add(ring_rows(np.arange(4000, 5000)))              # before the start: not recorded
-    r.add(ring_rows(np.arange(4900, 5300)))
-    r.add(ring_rows(np.arange(5300, 6500)))
-    rec, meta = check_record(tmp_path / "s.csv", r.status())
-    assert rec["tick"][0] == 5000 and rec["tick"][-1] == 5999 and r.complete
-    r = R.TelemetryRecorder(str(tmp_path / "h.csv"), 0.5, FS, start_tick=5000)
-    r.add(ring_rows(np.arange(5250, 7000)))              # the ring lost 5000..5249
-    rec, meta = check_record(tmp_path / "h.csv", r.status())
-    assert meta["lost"] == [{"first_tick": 5000, "last_tick": 5249, "ticks": 250}]
-    assert rec["gap"][0] == 1 and r.complete is False and meta["span"]["first_tick"] == 5000
-    # everything lost: the recording still ends at its span, all of it missing
-    r = R.TelemetryRecorder(str(tmp_path / "a.csv"), 0.5, FS, start_tick=5000)
-    r.add(ring_rows(np.arange(7000, 7100)))
-    assert r.done and r.rows == 0 and r.missing_ticks == 1000 and r.complete is False
-    side = read_record(tmp_path / "a.csv").sidecar
-    assert side["metadata"]["lost"] == [{"first_tick": 5000, "last_tick": 5999, "ticks": 1000}]
-    assert side["rows"] == 1                              # the end marker alone
 
 
 def test_missed_board_samples_and_a_board_restart_are_gaps_not_missing_ticks(tmp_path):
