@@ -254,12 +254,14 @@ def test_record_paths_stay_inside_the_record_dir(tmp_path):
 @pytest.fixture(scope="module")
 def lockstep(tmp_path_factory):
     """``ambd --sim --lockstep`` with its records in a temporary directory and a small
-    telemetry ring (1024 records), so a stalled supervisor overruns it within a second."""
+    telemetry ring (256 records: 13 ms of a 19 kHz lockstep loop, several of the supervisor's
+    5 ms drains), so a supervisor stalled for 1.5 s overruns it even if a loaded machine slows
+    the loop to 200 Hz."""
     d = tmp_path_factory.mktemp("rec")
     rec_dir = d / "records"
     rec_dir.mkdir()
     cfg = d / "ambd.yaml"
-    cfg.write_text(f"telemetry: {{ring_records: 1024, record_dir: '{rec_dir}'}}\n"
+    cfg.write_text(f"telemetry: {{ring_records: 256, record_dir: '{rec_dir}'}}\n"
                    # a cold numba cache on a loaded machine: allow the compile its time
                    "loop: {priority: 0, mlockall: false, ready_timeout_s: 600}\n")
     sock = str(d / "c.sock")
@@ -285,6 +287,23 @@ def lockstep(tmp_path_factory):
     finally:
         terminate(proc, 30)
         err.close()
+
+
+def _loop_pid(sup: int) -> int:
+    """The hard-loop process: the supervisor's multiprocessing (spawn) child."""
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as fh:
+                ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{d}/cmdline", "rb") as fh:
+                cmdline = fh.read()
+        except OSError:
+            continue
+        if ppid == sup and b"spawn_main" in cmdline:
+            return int(d)
+    raise AssertionError(f"no loop process under the supervisor {sup}")
 
 
 def ambctl_run(ls, *argv, cwd=None, timeout=120):
@@ -316,24 +335,35 @@ def test_ambctl_record_twice_in_a_row(lockstep):
 @pytest.mark.needs_jit          # lockstep at the JIT's pace: the stall must overrun the ring
 @pytest.mark.timeout(900)      # the first one starts ambd (a cold numba cache compiles)
 def test_stalled_supervisor_loses_telemetry_and_the_sidecar_counts_it(lockstep):
-    """SIGSTOP the supervisor right after the recording starts: the loop runs on (lockstep:
-    as fast as it can) and overruns the ring past the span's end.  The recording still ends
-    at its span's end — promptly, not at ambctl's timeout — marked incomplete, the lost ticks
-    counted exactly, and ``ambctl record`` exits 1 saying so."""
+    """The supervisor stalls (SIGSTOP) while the loop runs on (lockstep: as fast as it can)
+    and overruns the ring inside the recording's span.  The recording still ends at its span's
+    end — promptly, not at ambctl's timeout — marked incomplete, the lost ticks counted
+    exactly, and ``ambctl record`` exits 1 saying so.  The loop is held (SIGSTOP) until the
+    recording has started, so its span cannot be over before the supervisor stalls, however
+    fast the loop runs on this machine at the moment."""
     sup = lockstep["proc"].pid
+    loop = _loop_pid(sup)
     path = lockstep["dir"] / "stalled.csv"
     t0 = time.monotonic()
-    cmd = subprocess.Popen([sys.executable, "-m", "daemon.ambctl", "--socket", lockstep["sock"],
-                            "record", "stalled.csv", "--seconds", "2"], cwd=ROOT,
-                           env=lockstep["env"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True)
+    os.kill(loop, signal.SIGSTOP)
     try:
+        cmd = subprocess.Popen([sys.executable, "-m", "daemon.ambctl", "--socket",
+                                lockstep["sock"], "record", "stalled.csv", "--seconds", "5"],
+                               cwd=ROOT, env=lockstep["env"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
         while not sidecar_path(path).exists():
             assert time.monotonic() - t0 < 60 and cmd.poll() is None, cmd.communicate()
-            time.sleep(0.002)
+            time.sleep(0.01)
+        from daemon import ambctl
+        with ambctl.Client(lockstep["sock"], timeout=10).connect() as c:
+            os.kill(loop, signal.SIGCONT)
+            # the first rows drained fix the span's start; stall the supervisor right then
+            while c.call("record", action="status")["rows"] == 0:
+                assert time.monotonic() - t0 < 60
         os.kill(sup, signal.SIGSTOP)
-        time.sleep(1.0)
+        time.sleep(1.5)                  # 256 records: overrun at any loop rate above 171 Hz
     finally:
+        os.kill(loop, signal.SIGCONT)
         os.kill(sup, signal.SIGCONT)
     out, err = cmd.communicate(timeout=120)
     took = time.monotonic() - t0
@@ -343,7 +373,7 @@ def test_stalled_supervisor_loses_telemetry_and_the_sidecar_counts_it(lockstep):
     assert meta["missing_ticks"] > 0 and rec.sidecar["complete"] is False
     assert meta["ended"] == "span end"
     assert cmd.returncode == 1 and "incomplete" in err
-    assert f"{meta['missing_ticks']} of 4000 ticks have no row" in err
+    assert f"{meta['missing_ticks']} of 10000 ticks have no row" in err
     assert took < 60                     # ended at its span, not at ambctl's deadline (32 s)
 
 
