@@ -94,6 +94,12 @@ class DriverConfig:
     sim: SimConfig = opt(factory=SimConfig, doc="Settings of `kind: sim`.")
     serial: SerialConfig = opt(factory=SerialConfig, doc="Settings of `kind: serial`.")
     can: CanConfig = opt(factory=CanConfig, doc="Settings of `kind: can`.")
+    board_lockstep: bool = opt(
+        False, "`serial`/`can` only: the board on the other end runs in lockstep (`amb-hil serve "
+        "--lockstep`: its plant advances only when a command answers its sample), so a tick has "
+        "no wall-clock deadline: ambd neither counts nor logs deadline misses and stalls, and "
+        "`ambctl status` says `lockstep: no deadline`.  The embedded sim's lockstep is "
+        "`driver.sim.mode`.")
 
 
 @dataclass(frozen=True)
@@ -334,6 +340,13 @@ class Config:
     @property
     def period(self) -> float:
         return 1.0 / self.fs
+
+    @property
+    def lockstep(self) -> bool:
+        """Ticks follow the plant, not the wall clock (no deadline): ``driver.sim.mode:
+        lockstep`` for the sim, ``driver.board_lockstep`` for a serial or CAN board."""
+        d = self.driver
+        return d.sim.mode == "lockstep" if d.kind == "sim" else d.board_lockstep
 
     def driver_kwargs(self) -> dict:
         """Keyword arguments for ``drivers.open_driver(self.driver.kind, **kwargs)``."""
@@ -698,8 +711,10 @@ def _set_path(raw: dict, parts: list[str], value, path: str, errs: _Errors, sour
     d[parts[-1]] = value
 
 
-def _expand_axes(raw: dict, errs: _Errors) -> dict:
-    """``axes: {default: {...}, 1x: {...}}`` → one full mapping per axis."""
+def _expand_axes(raw: dict, errs: _Errors, inherited: set | None = None) -> dict:
+    """``axes: {default: {...}, 1x: {...}}`` → one full mapping per axis.  ``inherited`` gets
+    the (axis, key) pairs whose value came from ``default`` (errors name ``axes.default.KEY``,
+    the key the user wrote)."""
     axes = raw.get("axes")
     if axes is None:
         return raw
@@ -726,6 +741,8 @@ def _expand_axes(raw: dict, errs: _Errors) -> dict:
         out[k] = {**default, **v}
     for a in AXES:
         out.setdefault(a, dict(default))
+        if inherited is not None:
+            inherited.update((a, key) for key in default if key not in (axes.get(a) or {}))
     raw = dict(raw)
     raw["axes"] = out
     return raw
@@ -753,7 +770,8 @@ def build_config(raw: Mapping | None, overrides: list[_Override] = ()) -> Config
     if not isinstance(raw, dict):
         errs.add("<top level>", raw, "a mapping of top-level keys (fs, driver, loop, axes, ...)")
         raise ConfigError("invalid configuration:\n  " + "\n  ".join(errs.items))
-    raw = _expand_axes(raw, errs)
+    inherited: set = set()
+    raw = _expand_axes(raw, errs, inherited)
     sources: dict[str, str] = {}
     text_paths: set[str] = set()
     for ov in overrides:
@@ -762,6 +780,8 @@ def build_config(raw: Mapping | None, overrides: list[_Override] = ()) -> Config
         if len(parts) >= 3 and parts[0] == "axes" and parts[1] == "all":
             targets = [["axes", a] + parts[2:] for a in AXES]
         for t in targets:
+            if len(t) >= 3 and t[0] == "axes":
+                inherited.discard((t[1], t[2]))     # this axis's value is the override's now
             p = ".".join(t)
             _set_path(raw, t, ov.value, p, errs, ov.source)
             sources[p] = ov.source
@@ -781,8 +801,36 @@ def build_config(raw: Mapping | None, overrides: list[_Override] = ()) -> Config
         if not any(r == path or r.startswith(group + ".") for r in reported):
             errs.items.append(ln)
     if errs.items:
-        raise ConfigError("invalid configuration:\n  " + "\n  ".join(errs.items))
+        raise ConfigError("invalid configuration:\n  "
+                          + "\n  ".join(_name_defaults(errs.items, inherited)))
     return cfg
+
+
+def _name_defaults(items: list[str], inherited: set) -> list[str]:
+    """Errors about a value an axis took from ``axes.default`` are reported once, under
+    ``axes.default.KEY`` (the key the user wrote), not once per axis; ``(for 1x, 2y)`` follows
+    when the default applies to some axes only (the others give their own value)."""
+    out: list[str | None] = []
+    merged: dict[str, tuple[int, list[str]]] = {}
+    for ln in items:
+        path, sep, rest = ln.partition(":")
+        parts = path.split(".")
+        if sep and len(parts) >= 3 and parts[0] == "axes" and \
+                (parts[1], parts[2].split("[", 1)[0]) in inherited:
+            dpath = ".".join(["axes", "default"] + parts[2:])
+            key = dpath + ":" + rest
+            if key in merged:
+                merged[key][1].append(parts[1])
+            else:
+                merged[key] = (len(out), [parts[1]])
+                out.append(None)
+            continue
+        out.append(ln)
+    for key, (i, axes) in merged.items():
+        dpath, _, rest = key.partition(":")
+        who = "" if len(axes) == len(AXES) else f" (for {', '.join(axes)})"
+        out[i] = f"{dpath}{who}:{rest}"
+    return [ln for ln in out if ln is not None]
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: list[_Override] = (),
@@ -794,7 +842,13 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[_Override
     if path is not None:
         try:
             with open(path, encoding="utf-8") as fh:
-                raw = yaml.safe_load(fh)
+                text = fh.read()
+            dups = duplicate_keys(text)
+            if dups:
+                raise ConfigError(f"config file {os.fspath(path)!r}: "
+                                  + ("; ".join(dups) if len(dups) == 1
+                                     else "\n  " + "\n  ".join(dups)))
+            raw = yaml.safe_load(text)
         except FileNotFoundError:
             raise ConfigError(f"config file {os.fspath(path)!r}: no such file") from None
         except (OSError, UnicodeDecodeError) as exc:
@@ -810,6 +864,52 @@ def load_config(path: str | os.PathLike | None = None, overrides: list[_Override
             raise ConfigError(f"config file {os.fspath(path)!r}: top level: got {_fmt(raw)}; "
                               "expected a mapping of keys (fs, driver, loop, axes, ...)")
     return build_config(raw, list(env_overrides(environ)) + list(overrides))
+
+
+def duplicate_keys(text: str) -> list[str]:
+    """Keys given twice in one YAML mapping, which ``yaml.safe_load`` would let pass (the last
+    wins): ``"duplicate key axes.1x.mu at line 9 (first at line 4) ..."`` for each.  The text is
+    composed (parsed into nodes, nothing constructed); a YAML syntax error is left for the
+    loader to report."""
+    try:
+        loader = yaml.SafeLoader(text)
+        try:
+            root = loader.get_single_node()
+        finally:
+            loader.dispose()
+    except yaml.YAMLError:
+        return []
+    out: list[str] = []
+    seen_nodes: set[int] = set()
+
+    def walk(node, path: str) -> None:
+        if node is None or id(node) in seen_nodes:
+            return
+        seen_nodes.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            first: dict[str, int] = {}
+            for knode, vnode in node.value:
+                if not isinstance(knode, yaml.ScalarNode):
+                    continue
+                key = knode.value
+                if key == "<<":                 # a merge key: its mappings are walked alone
+                    walk(vnode, path)
+                    continue
+                kpath = f"{path}.{key}" if path else key
+                line = knode.start_mark.line + 1
+                if key in first:
+                    out.append(f"duplicate key {kpath} at line {line} (first at line "
+                               f"{first[key]}); expected each key once in a mapping (YAML "
+                               "would keep the last one silently)")
+                else:
+                    first[key] = line
+                walk(vnode, kpath)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                walk(item, f"{path}[{i}]")
+
+    walk(root, "")
+    return out
 
 
 def default_socket_path(environ: Mapping[str, str] | None = None) -> str:

@@ -77,7 +77,7 @@ BAD = [
     ({"bogus": 1}, "bogus", "1", "allowed here: fs, driver"),
     ({"axes": {"3x": {}}}, "axes.3x", "{}", "default, 1x, 1y, 2x, 2y"),
     ({"axes": {"1x": {"mu": 0.5}}}, "axes.1x.mu", "0.5", "[mu_min, mu_max] = [0, 0.1]"),
-    ({"axes": {"default": {"mu": -0.1}}}, "axes.2y.mu", "-0.1", ">= 0"),
+    ({"axes": {"default": {"mu": -0.1}}}, "axes.default.mu", "-0.1", ">= 0"),
     ({"axes": {"1y": {"mu_min": 0.2, "mu_max": 0.1}}}, "axes.1y.mu_min", "0.2", "<= axes.1y.mu_max"),
     ({"axes": {"2x": {"taps": 0}}}, "axes.2x.taps", "0", "[1, 512]"),
     ({"axes": {"1x": {"leakage": 1.0}}}, "axes.1x.leakage", "1.0", "[0, 1)"),
@@ -222,3 +222,72 @@ def test_arbitrary_input_gives_config_or_config_error(raw):
             assert "expected" in line
     else:
         assert isinstance(cfg, Config)
+
+
+# ------------------------------------------------------------------------------------------
+# what the user typed: duplicate keys, errors in axes.default (issue 11)
+
+def _ambd(*argv):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, "-m", "daemon.cli", *argv], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+
+
+def test_duplicate_keys_are_refused_naming_the_key_and_both_lines(tmp_path):
+    f = tmp_path / "dup.yaml"
+    f.write_text("fs: 2000\n"                # 1
+                 "axes:\n"                   # 2
+                 "  1x:\n"                   # 3
+                 "    mu: 0.01\n"            # 4
+                 "    mu: 0.02\n"            # 5
+                 "driver:\n"                 # 6
+                 "  kind: sim\n"             # 7
+                 "axes:\n"                   # 8
+                 "  default: {mu: 0.03}\n")  # 9
+    r = _ambd("--check-config", "--config", str(f))
+    print(r.stderr)
+    assert r.returncode == 2 and r.stdout == ""
+    assert "duplicate key axes at line 8 (first at line 2)" in r.stderr
+    assert "duplicate key axes.1x.mu at line 5 (first at line 4)" in r.stderr
+    assert str(f) in r.stderr
+    # the same file without the repeats loads
+    f.write_text("fs: 2000\naxes:\n  1x:\n    mu: 0.02\ndriver:\n  kind: sim\n")
+    assert load_config(f, environ={}).axes["1x"].mu == 0.02
+    # the same key in two different mappings is no duplicate
+    f.write_text("axes:\n  1x: {mu: 0.02}\n  2x: {mu: 0.02}\n")
+    assert load_config(f, environ={}).axes["2x"].mu == 0.02
+
+
+def test_a_bad_default_is_reported_once_under_the_key_written(tmp_path):
+    f = tmp_path / "default.yaml"
+    f.write_text("axes:\n  default: {mu: 0.5}\n")
+    r = _ambd("--check-config", "--config", str(f))
+    print(r.stderr)
+    assert r.returncode == 2
+    lines = [ln.strip() for ln in r.stderr.splitlines() if ".mu" in ln]
+    assert lines == ["axes.default.mu: got 0.5; expected a number in [mu_min, mu_max] = "
+                     "[0, 0.1]"], r.stderr
+    # an axis giving its own value is not covered by the default's error
+    msg = errors_of({"axes": {"default": {"mu": 0.5}, "2x": {"mu": 0.01}}})
+    assert "axes.default.mu (for 1x, 1y, 2y): got 0.5" in msg and "2x" not in msg.replace(
+        "1x, 1y, 2y", "")
+    # an error in the axis's own key keeps the axis's path
+    msg = errors_of({"axes": {"default": {"mu": 0.01}, "1y": {"taps": 0}}})
+    assert "axes.1y.taps: got 0" in msg and "default" not in msg
+    # an override of every axis is no longer the default's value
+    msg = errors_of({"axes": {"default": {"mu": -1}}}, [override("axes.1x.mu", 0.02)])
+    assert "axes.default.mu (for 1y, 2x, 2y): got -1" in msg
+
+
+def test_board_lockstep_is_what_makes_a_serial_or_can_driver_lockstep():
+    assert not build_config({}).lockstep
+    assert build_config({"driver": {"sim": {"mode": "lockstep"}}}).lockstep
+    can = {"kind": "can", "can": {"bus": {"interface": "virtual"}}}
+    assert not build_config({"driver": can}).lockstep
+    assert build_config({"driver": {**can, "board_lockstep": True}}).lockstep
+    # --lockstep on the command line says both
+    r = _ambd("--check-config", "--driver", "can", "--can-interface", "virtual", "--lockstep")
+    assert r.returncode == 0, r.stderr
+    import json
+    assert json.loads(r.stdout)["driver"]["board_lockstep"] is True
