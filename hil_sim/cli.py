@@ -22,10 +22,11 @@ import argparse
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 from drivers.sample import AXES
-from lms_core.cli_args import OneLineParser, nonneg, number, positive
+from lms_core.cli_args import OneLineParser, add_version, nonneg, number, positive
 
 
 _Parser = OneLineParser   # one-line error (no usage block), exit status 2
@@ -52,6 +53,7 @@ def _params_arg(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="amb-hil", description="MBC500 hardware-in-the-loop model (hil_sim)")
+    add_version(ap)
     sub = ap.add_subparsers(dest="cmd", metavar="{frf,simulate,sweep,serve}", parser_class=_Parser)
     sub.required = True
 
@@ -193,8 +195,27 @@ def _cmd_frf(args) -> int:
     except ParamError as exc:
         return _fail(args, f"argument --params: {exc}")
     amp = args.amplitude if args.amplitude is not None else frf.DEFAULT_AMPLITUDE_V
+    top = frf.NYQUIST_MARGIN * args.fs / 2
+    if args.fmax > top:
+        # said whatever the output mode: the table's last row is not the frequency asked for
+        print(f"amb-hil frf: note: --fmax {args.fmax:g} Hz is at the Nyquist frequency, where a "
+              f"sine is sampled at its zeros; the top point is measured at {top:g} Hz "
+              f"({frf.NYQUIST_MARGIN:g} fs/2)", file=sys.stderr)
+    from lms_core.cli_progress import Progress
+    bar = Progress("frf", args.points, "frequencies", enabled=sys.stderr.isatty() and not args.json)
+    t0 = time.monotonic()
+    bar.note("amb-hil frf: compiling the plant model (numba; cached after the first run) ...")
+
+    def progress(done: int, total: int) -> None:
+        if done == 0:
+            bar.note(f"amb-hil frf: plant model ready in {time.monotonic() - t0:.1f} s; "
+                     f"stepping {total} frequencies")
+        bar.update(done, total)
+
     r = frf.measure(params, input=args.input, output=args.output, fmin=args.fmin, fmax=args.fmax,
-                    points=args.points, fs=args.fs, amplitude=amp, seed=args.seed, noise=not args.no_noise)
+                    points=args.points, fs=args.fs, amplitude=amp, seed=args.seed,
+                    noise=not args.no_noise, progress=progress)
+    bar.close(f"amb-hil frf: {r.freq_hz.size} frequencies in {time.monotonic() - t0:.1f} s")
     if args.plot:
         _mkparent(args.plot)
         frf.plot(r, args.plot)

@@ -108,8 +108,11 @@ def _fit_sin(x: np.ndarray, t: np.ndarray, f: float) -> complex:
 def measure(params: Params | None = None, *, input: str = "1x", output: str = "1x",
             fmin: float = 5.0, fmax: float = 1000.0, points: int = 80, fs: float = 2000.0,
             amplitude: float = DEFAULT_AMPLITUDE_V, seed: int = 0, noise: bool = True,
-            freqs: np.ndarray | None = None) -> FRF:
-    """Stepped-sine FRF ``input`` correction voltage -> ``output`` sensor voltage (V/V)."""
+            freqs: np.ndarray | None = None, progress=None) -> FRF:
+    """Stepped-sine FRF ``input`` correction voltage -> ``output`` sensor voltage (V/V).
+
+    ``progress(done, total)``, if given, is called with 0 once the plant model is compiled and
+    warmed up, then after each frequency."""
     if input not in S.AXES:
         raise ValueError(f"input: got {input!r}; expected one of {S.AXES}")
     if output not in S.AXES:
@@ -137,6 +140,8 @@ def measure(params: Params | None = None, *, input: str = "1x", output: str = "1
     plant.warmup()
     h = np.empty(freqs.size, dtype=np.complex128)
     tick = 0
+    if progress is not None:
+        progress(0, freqs.size)
     for j, f in enumerate(freqs):
         n_settle = int(math.ceil(max(SETTLE_S, SETTLE_CYCLES / f) * fs))
         cycles = max(MEASURE_CYCLES, math.ceil(MEASURE_S * f))
@@ -153,6 +158,8 @@ def measure(params: Params | None = None, *, input: str = "1x", output: str = "1
         uin = _fit_sin(u[n_settle:, ai], tk[n_settle:], f)
         h[j] = y / uin
         tick += n
+        if progress is not None:
+            progress(j + 1, freqs.size)
     return FRF(input, output, freqs, h, float(amplitude), float(fs))
 
 

@@ -12,6 +12,9 @@ as typed, e.g. ``"{text!r}: expected a number > 0"``), so each command line keep
 wording.  argparse prefixes the argument's name (``argument --rpm: ...``).
 ``OneLineParser``: bad arguments print one line ``PROG: error: MESSAGE`` (no usage block) and
 exit with status 2.
+``package_version()``: the installed distribution's version (``importlib.metadata``, the one
+place it is written is pyproject.toml); ``add_version(parser)``: ``--version`` printing
+``PROG VERSION``.
 """
 
 from __future__ import annotations
@@ -47,6 +50,25 @@ def positive(v: float) -> bool:
 def nonneg(v: float) -> bool:
     """Finite and >= 0 (NaN and infinities are refused)."""
     return math.isfinite(v) and v >= 0
+
+
+DIST = "ambalance"
+
+
+def package_version() -> str:
+    """The version of the installed ``ambalance`` distribution (pyproject.toml's, through the
+    package metadata); ``"unknown"`` when the tree is imported without being installed."""
+    from importlib import metadata
+    try:
+        return metadata.version(DIST)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def add_version(parser: argparse.ArgumentParser) -> None:
+    """``--version``: print ``PROG VERSION`` and exit 0."""
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}",
+                        help="print the version and exit")
 
 
 class OneLineParser(argparse.ArgumentParser):
