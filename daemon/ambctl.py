@@ -68,6 +68,22 @@ def default_socket_path(env: dict | None = None) -> str:
 # ------------------------------------------------------------------------------------------
 # the client
 
+def _refused_why(path: str) -> str:
+    """Why a connect() to ``path`` was refused: a socket nobody listens on (stale), or a path
+    that is not a socket at all (the kernel refuses both alike)."""
+    import stat
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        mode = None
+    if mode is not None and not stat.S_ISSOCK(mode):
+        kind = ("a regular file" if stat.S_ISREG(mode) else "a directory" if stat.S_ISDIR(mode)
+                else "not a socket")
+        return (f"connection refused: it is {kind}, not a socket (give --socket the path ambd "
+                "prints at start, or set AMBD_SOCKET)")
+    return "connection refused (a stale socket: ambd is not running)"
+
+
 class CannotConnect(Exception):
     """The daemon could not be reached or stopped answering (exit 3)."""
 
@@ -102,8 +118,8 @@ class Client:
                                 "admits root, the daemon's user and its group; are you in it?)") from None
         except ConnectionRefusedError:
             sock.close()
-            raise CannotConnect(f"cannot connect to {self.path}: connection refused (a stale "
-                                "socket: ambd is not running)") from None
+            raise CannotConnect(f"cannot connect to {self.path}: {_refused_why(self.path)}") \
+                from None
         except socket.timeout:
             sock.close()
             raise CannotConnect(f"cannot connect to {self.path}: timed out after "
@@ -295,6 +311,11 @@ def render_status(st: dict) -> str:
         lines.append(f"auto reset of {faults} after {_fmt(ar.get('after_s'), 'g')} s, at most "
                      f"{_fmt(ar.get('max_resets'))} per {_fmt(ar.get('window_s'), 'g')} s: "
                      + ", ".join(parts))
+    ident = st.get("identify")
+    if isinstance(ident, dict) and ident.get("running"):
+        lines.append("")
+        lines.append(f"identify: {_fmt(ident.get('phase'))}, {_fmt(ident.get('ticks'))}/"
+                     f"{_fmt(ident.get('ticks_total'))} probe ticks")
     return "\n".join(lines)
 
 
@@ -410,7 +431,12 @@ def _cmd_axes(name: str):
 
 
 def cmd_identify(args, client: Client) -> int:
-    res = client.call("identify", timeout=args.wait)
+    from lms_core.cli_progress import Progress
+    bar = Progress("identify", 0, "ticks", enabled=sys.stderr.isatty() and not args.json)
+    if bar.enabled:
+        res = _identify_with_progress(args, client, bar)
+    else:
+        res = client.call("identify", timeout=args.wait)
     if args.json:
         _print_json(res)
     else:
@@ -418,13 +444,71 @@ def cmd_identify(args, client: Client) -> int:
     return EXIT_OK
 
 
-def cmd_version(args, client: Client | None) -> int:
-    from importlib import metadata
+_IDENT_PHASES = {"fading": "fading the balancer out on every axis",
+                 "probing": "probing the secondary path (stepped sine, one axis at a time)",
+                 "fitting": "probe done; fitting the table",
+                 "loading": "storing the table and loading it into the bank"}
+
+
+def _identify_with_progress(args, client: Client, bar) -> dict:
+    """``identify`` on ``client`` in a thread while a second connection polls the daemon's
+    ``status.identify`` (the loop's probe tick count) for the bar.  Terminal only."""
+    import threading
+    box: dict = {}
+
+    def work() -> None:
+        try:
+            box["res"] = client.call("identify", timeout=args.wait)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+            box["exc"] = exc
+
+    th = threading.Thread(target=work, name="ambctl-identify", daemon=True)
+    th.start()
+    phase = None
+    poll = Client(client.path, timeout=min(args.timeout, 5.0))
     try:
-        mine = metadata.version("ambalance")
-    except metadata.PackageNotFoundError:     # pragma: no cover - running from a bare tree
-        mine = "unknown"
-    res = client.call("version")
+        while th.is_alive():
+            th.join(0.25)
+            if not th.is_alive():
+                break
+            try:
+                ident = poll.call("status").get("identify")
+            except (CannotConnect, Refused):
+                poll.close()
+                continue
+            if not isinstance(ident, dict) or not ident.get("running"):
+                continue
+            if ident.get("phase") != phase:
+                phase = ident.get("phase")
+                if phase == "probing" and ident.get("probe_s") is not None:
+                    bar.note(f"identify: {_IDENT_PHASES[phase]}, {ident['probe_s']:g} s of loop "
+                             "time")
+                else:
+                    bar.note(f"identify: {_IDENT_PHASES.get(phase, phase)}")
+            if phase == "probing":
+                bar.update(int(ident.get("ticks") or 0), int(ident.get("ticks_total") or 0))
+    finally:
+        poll.close()
+        bar.close()
+    if "exc" in box:
+        raise box["exc"]
+    return box["res"]
+
+
+def cmd_version(args, client: None) -> int:
+    """ambctl's own version always; the daemon's when one answers (exit 3 when none does)."""
+    from lms_core.cli_args import package_version
+    mine = package_version()
+    try:
+        with Client(args.socket_path, timeout=args.timeout) as c:
+            res = c.call("version")
+    except CannotConnect as exc:
+        if args.json:
+            _print_json({"ambctl": mine, "daemon": None, "error": str(exc)})
+        else:
+            print(f"ambctl {mine}")
+        print(f"ambctl: no daemon version: {exc}", file=sys.stderr)
+        return EXIT_CONNECT
     if args.json:
         _print_json({"ambctl": mine, "daemon": res})
     else:
@@ -806,6 +890,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ambctl", description="Control a running ambd over its control socket.",
         epilog="Exit codes: 0 ok, 1 the daemon refused, 2 usage error, 3 cannot connect, "
                "4 local file error.  See docs/operating.md.")
+    from lms_core.cli_args import add_version
+    add_version(p)
     p.add_argument("--socket", metavar="PATH", default=None,
                    help="control socket (default: $AMBD_SOCKET, /run/ambd/control.sock if it "
                         "exists, else the per-user path ambd prints)")
@@ -870,23 +956,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", metavar="PNG", default=None, help="default: FILE with .png")
     s.set_defaults(func=cmd_plot, local=True)
 
-    s = sub.add_parser("version", parents=[jp], help="ambctl and daemon versions")
-    s.set_defaults(func=cmd_version)
+    s = sub.add_parser("version", parents=[jp], help="ambctl's version, and the daemon's "
+                       "when one answers")
+    s.set_defaults(func=cmd_version, local=True)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("timeout", "interval"):
+    for name in ("timeout", "interval", "wait"):
         val = getattr(args, name, None)
         if val is not None and not (math.isfinite(val) and val > 0):
             parser.error(f"argument --{name}: must be a number > 0, got {val}")
     if getattr(args, "count", None) is not None and args.count < 1:
         parser.error(f"argument --count: must be >= 1, got {args.count}")
-    if getattr(args, "local", False):
-        return args.func(args, None)
     path = args.socket or default_socket_path()
+    args.socket_path = path
+    if getattr(args, "local", False):
+        try:
+            return args.func(args, None)
+        except BrokenPipeError:      # stdout closed (| head)
+            return EXIT_OK
     client = Client(path, timeout=args.timeout)
     try:
         with client:
