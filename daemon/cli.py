@@ -9,7 +9,9 @@ The command line overrides the environment (``AMBD_*``), which overrides the fil
 overrides the defaults (docs/config.md).  ``--config`` may also come from ``$AMBD_CONFIG``.
 With ``--summary-json`` stdout carries exactly one JSON object at exit and the log goes to
 stderr; otherwise the log goes to stdout (JSON lines when it is not a terminal, for journald).
-The control socket's path is printed on stderr at start.
+Two lines on stderr say how start-up goes: one when the loop process starts (the driver is
+opened and the kernels compiled: a minute or more on a cold numba cache), one when the loop
+ticks, with the time it took and the control socket's path (the socket answers from then on).
 ``--probe-host`` measures the host's wake-up latency as ``cyclictest -m -p<loop.priority>
 -i<1/fs>`` does (daemon/hostprobe.py), prints p50/p99/p99.9/max in µs and exits 0.
 
@@ -23,10 +25,11 @@ import argparse
 import json
 import os
 import sys
+import time
 
 from daemon.config import AXES, default_socket_path, load_config, override
 from daemon.errors import ConfigError
-from lms_core.cli_args import OneLineParser, nonneg, number, positive
+from lms_core.cli_args import OneLineParser, add_version, nonneg, number, positive
 
 
 def _axes_list(text: str) -> list[str]:
@@ -58,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(supervisor + 2 kHz hard loop).",
         epilog="Precedence: command line > AMBD_* environment > config file > defaults "
                "(docs/config.md).")
+    add_version(ap)
     ap.add_argument("--config", metavar="FILE", help="YAML config file (default: $AMBD_CONFIG, "
                     "else the built-in defaults)")
     ap.add_argument("--sim", action="store_true", help="run on the embedded simulated rig "
@@ -67,7 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--can-interface", metavar="I", help="driver.can.bus.interface")
     ap.add_argument("--can-channel", metavar="C", help="driver.can.bus.channel")
     ap.add_argument("--rpm", type=_nonneg, help="driver.sim.rpm (sim only)")
-    ap.add_argument("--lockstep", action="store_true", help="driver.sim.mode=lockstep")
+    ap.add_argument("--lockstep", action="store_true", help="driver.sim.mode=lockstep (sim) and "
+                    "driver.board_lockstep=true (serial, CAN: a board run with amb-hil serve "
+                    "--lockstep); no wall-clock deadline")
     ap.add_argument("--socket", metavar="PATH", help="control.socket")
     ap.add_argument("--no-control", action="store_true", help="do not serve the control socket")
     ap.add_argument("--seconds", type=_positive, metavar="N", help="stop after N s of ticking")
@@ -109,6 +115,7 @@ def overrides_from_args(args) -> list:
         ov.append(override("driver.sim.rpm", args.rpm, "command line --rpm"))
     if args.lockstep:
         ov.append(override("driver.sim.mode", "lockstep", "command line --lockstep"))
+        ov.append(override("driver.board_lockstep", True, "command line --lockstep"))
     if args.socket:
         ov.append(override("control.socket", args.socket, "command line --socket"))
     if args.priority is not None:
@@ -163,11 +170,13 @@ def main(argv=None) -> int:
                      serve_control=not args.no_control)
     log.info("starting", config=path, driver=cfg.driver.kind, fs=cfg.fs,
              rpm=cfg.driver.sim.rpm if cfg.driver.kind == "sim" else None)
-    if not args.no_control:
-        print(f"ambd: control socket {sock}", file=sys.stderr, flush=True)
     try:
         from daemon.supervisor import StopRequested
         sup.install_signals()
+        t_start = time.monotonic()
+        print(f"ambd: starting the loop ({cfg.driver.kind} driver, {cfg.fs:g} Hz): opening the "
+              "driver and compiling the kernels (a cold numba cache takes a minute or more)",
+              file=sys.stderr, flush=True)
         try:
             sup.start()
         except StopRequested as exc:
@@ -184,6 +193,9 @@ def main(argv=None) -> int:
             print(f"ambd: error: {type(exc).__name__}: {exc}", file=sys.stderr)
             sup.shutdown()
             return 1
+        took = time.monotonic() - t_start
+        where = "no control socket (--no-control)" if args.no_control else f"control socket {sock}"
+        print(f"ambd: loop ready after {took:.1f} s; {where}", file=sys.stderr, flush=True)
         code = sup.run(seconds=args.seconds, enable_at=args.enable_at, enable_axes=args.axes)
         if args.summary_json:
             print(json.dumps(sup.summary()), flush=True)

@@ -40,6 +40,7 @@ from daemon.config import AXES, AxisConfig, Config, ConfigError, _convert, _Erro
 from daemon.errors import ControlError
 from daemon.logsetup import RateLimiter
 from daemon.loop import N_AXES, loop_main, param_layout
+from lms_core.cli_args import package_version
 
 try:  # written by the service engineer; the daemon runs without it
     from daemon import notify as _notify
@@ -48,7 +49,7 @@ except Exception:  # pragma: no cover - missing module
 
 log = structlog.get_logger("ambd")
 
-VERSION = "0.1.0"
+VERSION = package_version()     # pyproject.toml, through the installed package metadata
 RUNOUT_WINDOW_S = 0.2
 
 #: settable key -> AxisConfig field (aliases as the control protocol names them)
@@ -61,6 +62,24 @@ SETTABLE = {
 #: keys that need a restart (they size the loop's memory or pick its hardware)
 RESTART_KEYS = ("fs", "driver", "loop", "telemetry.ring_records", "telemetry.decimation",
                 "control", "axes.taps")
+
+
+def _why_not_settable(key) -> str:
+    """What to do instead for a key ``set`` does not take live ('' for an unknown key)."""
+    if not isinstance(key, str):
+        return ""
+    k = key.removeprefix("axes.").split(".")[-1] if key.startswith("axes.") else key
+    if k == "taps" or any(key == r or key.startswith(r + ".") for r in RESTART_KEYS):
+        where = f"axes.<axis>.{k}" if k == "taps" else key
+        return (f": it is fixed while ambd runs (it sizes the loop's memory or picks its "
+                f"hardware); change {where} in the config file and restart ambd "
+                "(systemctl restart ambd)")
+    if k in ("mu_min", "mu_max"):
+        return (f": the range a live set may choose comes from the config; change "
+                f"axes.<axis>.{k} in the file and reload (systemctl reload ambd, or SIGHUP)")
+    if k == "enabled":
+        return ": use enable / disable"
+    return ""
 
 
 def _axes_arg(axes) -> list[str]:
@@ -270,6 +289,7 @@ class Supervisor:
         self._ident_blk = None
         self._ident_busy = threading.Lock()     # one identification at a time
         self._identifying = False
+        self._ident_phase: str | None = None    # status.identify: fading/probing/fitting/loading
         self._loop_cfg = cfg                     # the config the loop (and its probe) runs with
         self.path_file = None                    # the table the bank runs with (None: shipped)
         self._path_mismatch = None               # why the LMS may not be enabled (path fs)
@@ -640,7 +660,21 @@ class Supervisor:
             "tach": TACH_STATE_NAMES[tcode] if 0 <= tcode < len(TACH_STATE_NAMES) else str(tcode),
             "axes": axes,
             "loop": self.loop_stats(),
+            "identify": self._identify_status(),
         }
+
+    def _identify_status(self) -> dict:
+        """``status.identify``: whether an identification runs, its phase and the probe ticks
+        the loop has recorded (its own count, ``H_PROGRESS``) of the schedule's total."""
+        from daemon import identify as I
+        blk, phase = self._ident_blk, self._ident_phase
+        if blk is None:
+            return {"running": False, "phase": None, "ticks": 0, "ticks_total": 0,
+                    "probe_s": None}
+        done = {"probing": int(blk.hdr[I.H_PROGRESS]), "fitting": blk.ticks,
+                "loading": blk.ticks}.get(phase, 0)
+        return {"running": phase is not None, "phase": phase, "ticks": min(done, blk.ticks),
+                "ticks_total": blk.ticks, "probe_s": round(blk.ticks / self._loop_cfg.fs, 3)}
 
     def _safety_status(self) -> dict:
         """The daemon-level safe state and why (docs/safety.md): ``samples_lost`` (reads time
@@ -805,7 +839,7 @@ class Supervisor:
 
     def set(self, key: str, value, axes=None, peer: dict | None = None) -> dict:
         if not isinstance(key, str) or key not in SETTABLE:
-            raise ControlError(f"cannot set {key!r}; settable keys: "
+            raise ControlError(f"cannot set {key!r}{_why_not_settable(key)}; settable keys: "
                                + ", ".join(sorted(set(SETTABLE))))
         field = SETTABLE[key]
         axes = _axes_arg(axes)
@@ -858,7 +892,27 @@ class Supervisor:
         return result
 
     def enable(self, axes=None, peer: dict | None = None) -> dict:
-        return self._set_enabled(_axes_arg(axes), True, peer)
+        axes = _axes_arg(axes)
+        self._check_tach_for_enable(axes)
+        return self._set_enabled(axes, True, peer)
+
+    def _check_tach_for_enable(self, axes) -> None:
+        """Refuse ``enable`` at once while the tach has no speed (none, lost, implausible): the
+        balancer cancels the running speed's harmonics, and an axis switched on then would only
+        fault ``tach_lost``.  ``acquiring`` (edges seen, not locked yet) is let through."""
+        from lms_core.tach import TACH_IMPLAUSIBLE, TACH_LOST, TACH_NONE, TACH_STATE_NAMES
+        if not self._have_last or all(self._enabled[a] for a in axes):
+            return          # no record yet to judge by, or nothing would change
+        tcode = int(self._last[shm.R_TACH_STATE])
+        if tcode in (TACH_NONE, TACH_LOST, TACH_IMPLAUSIBLE):
+            rpm = float(self._last[shm.R_RPM])
+            why = {TACH_NONE: "no edge seen", TACH_LOST: "edges stopped",
+                   TACH_IMPLAUSIBLE: "speed out of range"}[tcode]
+            raise ControlError(f"enable: no locked tach (state {TACH_STATE_NAMES[tcode]}: {why}; "
+                               f"{rpm:.0f} rpm): the balancer cancels the rotor speed's harmonics "
+                               "and needs a locked tach at a running speed, an axis switched on "
+                               "now would only fault tach_lost; spin the rotor up first (nothing "
+                               "was enabled)")
 
     def disable(self, axes=None, peer: dict | None = None) -> dict:
         return self._set_enabled(_axes_arg(axes), False, peer)
@@ -983,6 +1037,7 @@ class Supervisor:
         with self._lock:
             was = dict(self._enabled)
             self._identifying = True
+            self._ident_phase = "fading"
             for a in AXES:
                 self._enabled[a] = False
             try:
@@ -990,13 +1045,16 @@ class Supervisor:
             except ControlError:
                 self._enabled = was
                 self._identifying = False
+                self._ident_phase = None
                 raise
         seq = int(hdr[I.H_REQ]) + 1
         try:
             # the balancer fades out (bank fade), then the probe runs alone
             self._wait_loop_ticks(int(math.ceil(max(ax.fade_s for ax in self._axes.values())
                                                 * cfg.fs)) + 4, "fading the balancer out")
+            hdr[I.H_PROGRESS] = 0      # the last run's count until the loop starts this one
             hdr[I.H_REQ] = seq
+            self._ident_phase = "probing"
             progress, t_prog = -1, time.monotonic()
             while int(hdr[I.H_DONE]) != seq:
                 if int(hdr[I.H_ABORT]) == seq:
@@ -1016,6 +1074,7 @@ class Supervisor:
                                        f"{blk.ticks} ticks); nothing was stored")
                 time.sleep(0.02)
             gaps = int(hdr[I.H_GAPS])
+            self._ident_phase = "fitting"
             # the fit (numpy, here in the supervisor; the loop only recorded)
             ident = I.build_identifier(cfg)
             ident.finish_from(blk.data)
@@ -1047,6 +1106,7 @@ class Supervisor:
                 raise ControlError(f"identify: cannot store the table at {path} "
                                    f"(lms.secondary_path_file): {exc.strerror or exc}") from None
             # hand it to the bank: the loop swaps it in at a tick boundary and acknowledges
+            self._ident_phase = "loading"
             flat = sp.to_flat()
             blk.path[:flat.size] = flat
             hdr[I.H_PATH_LEN] = flat.size
@@ -1064,6 +1124,7 @@ class Supervisor:
             with self._lock:
                 self._enabled = was
                 self._identifying = False
+                self._ident_phase = None
                 try:
                     self._publish()
                 except ControlError as exc:
@@ -1355,8 +1416,11 @@ class Supervisor:
                 now_ns = time.monotonic_ns()
                 alive_ns = st.get(shm.S_ALIVE_NS)
                 proc_alive = self._proc.is_alive()
-                stalled = (not proc_alive) or (now_ns - alive_ns > stall_ns)
-                if stalled and not self._stalled:
+                # no deadlines (lockstep, the loop's S_DEADLINES_ON): ticks follow the plant,
+                # not the wall clock, so a slow tick is no stall; a dead loop still is one
+                timed = bool(st.get(shm.S_DEADLINES_ON))
+                stalled = (not proc_alive) or (timed and now_ns - alive_ns > stall_ns)
+                if stalled and not self._stalled and timed:
                     log.error("loop_stalled", ms_since_tick=round((now_ns - alive_ns) / 1e6, 1),
                               process_alive=proc_alive, exitcode=self._proc.exitcode,
                               loop_state=st.state)

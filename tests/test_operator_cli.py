@@ -42,9 +42,16 @@ def test_each_cli_prints_its_version(prog):
     assert r.stdout.strip() == f"{prog} {_metadata_version()}"
 
 
-def test_the_daemon_reports_the_package_version():
-    from daemon import supervisor
-    assert supervisor.VERSION == _metadata_version()
+def test_the_daemon_reports_the_package_version_not_a_copy_of_it():
+    """The daemon's ``version`` reply comes from the package metadata: with the metadata
+    saying 9.9.9 (patched before the import), so does the supervisor."""
+    probe = ("import importlib.metadata as m; real = m.version; "
+             "m.version = lambda d: '9.9.9' if d == 'ambalance' else real(d); "
+             "from daemon import supervisor; print(supervisor.VERSION)")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                       timeout=120, env=ENV, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "9.9.9"
 
 
 def test_ambctl_version_without_a_daemon_still_prints_its_own(tmp_path):
