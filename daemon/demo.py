@@ -7,7 +7,15 @@ the runout before/after per axis (measured as ``amb-hil simulate`` does) and the
 and writes ``out/demo.png``: X/Y displacement at both bearings against time, control off then on
 (paper Fig. 11 style).
 
-Options: ``--seconds``, ``--enable-at``, ``--rpm``, ``--out DIR``, ``--json``.
+It states plainly whether it balanced: the attenuation on every axis against the target
+(``--target``, 500× on all four axes), and when it did not, exit status 1 and the reasons
+(an axis not locked or faulted, μ = 0, the loop losing samples because the host stalled, link
+holds, samples missed).  Exit status 2 for bad arguments or a bad ``--config``; the daemon's
+own code when it failed.
+
+Options: ``--seconds``, ``--enable-at``, ``--rpm``, ``--config FILE`` (an ``ambd`` config; the
+demo still runs the embedded sim at ``--rpm`` and records into ``--out``), ``--target X``,
+``--out DIR``, ``--json``.
 """
 
 from __future__ import annotations
@@ -16,7 +24,10 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
+
+TARGET_X = 500.0      # attenuation the demo must reach on all four axes to call it balanced
 
 
 def _plot(csv: Path, png: Path, enable_at_t: float | None, cfg, title: str) -> None:
@@ -56,11 +67,18 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--enable-at", type=float, default=0.5)
     ap.add_argument("--rpm", type=float, default=12000.0)
+    ap.add_argument("--config", metavar="FILE", default=None,
+                    help="an ambd config file (the demo still forces the embedded sim at --rpm "
+                         "and records into --out)")
+    ap.add_argument("--target", type=float, default=TARGET_X, metavar="X",
+                    help=f"attenuation to reach on all four axes (default {TARGET_X:g}x)")
     ap.add_argument("--out", default="out")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON")
     args = ap.parse_args(argv)
     if not (0 <= args.enable_at < args.seconds):
         ap.error(f"argument --enable-at: {args.enable_at} must be in [0, --seconds)")
+    if not args.target > 1:
+        ap.error(f"argument --target: {args.target} must be a number > 1 (an attenuation, x)")
 
     from daemon import logsetup
     from daemon.config import ConfigError, load_config, override
@@ -69,7 +87,7 @@ def main(argv=None) -> int:
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        cfg = load_config(None, [override("driver.kind", "sim"),
+        cfg = load_config(args.config, [override("driver.kind", "sim"),
                                  override("driver.sim.rpm", float(args.rpm)),
                                  override("telemetry.record_dir", str(out))], environ={})
     except ConfigError as exc:
@@ -83,18 +101,24 @@ def main(argv=None) -> int:
     csv = out / "demo-telemetry.csv"
     try:
         sup.install_signals()
+        t0 = time.monotonic()
         sup.start()
+        if not args.json:
+            print(f"loop ready after {time.monotonic() - t0:.1f} s; running {args.seconds:g} s",
+                  flush=True)
         sup.record("start", str(csv), None, {"via": "demo"})
         code = sup.run(seconds=args.seconds, enable_at=args.enable_at, enable_axes=None)
         summary = sup.summary()
+        safety = sup.status()["safety"]       # the loop's counters (before the memory goes)
     finally:
         sup.close()
     if code != 0:
         print(f"demo: the daemon stopped with exit code {code}", file=sys.stderr)
         return code
     loop = summary["loop"]
+    verdict = judge(summary, safety, cfg, args.target)
     if args.json:
-        print(json.dumps(summary, indent=1))
+        print(json.dumps({**summary, **verdict}, indent=1))
     else:
         print(f"{'axis':>5} {'before um':>10} {'after um':>9} {'attenuation':>12} {'state':>11}")
         for a, v in summary["axes"].items():
@@ -124,7 +148,52 @@ def main(argv=None) -> int:
         print(f"plot: {png}   telemetry: {csv}")
     except ImportError as exc:
         print(f"demo: no plot ({exc}; install the 'plot' extra)", file=sys.stderr)
-    return 0
+    worst = verdict["worst_attenuation"]
+    worst_txt = "none measured" if worst is None else f"{worst:.1f}x"
+    if verdict["balanced"]:
+        if not args.json:
+            print(f"balanced: every axis at least {args.target:g}x (the target; lowest "
+                  f"{worst_txt})")
+        return 0
+    print(f"demo: NOT balanced: target {args.target:g}x on all four axes, lowest {worst_txt}; "
+          + "; ".join(verdict["reasons"]), file=sys.stderr)
+    return 1
+
+
+def judge(summary: dict, safety: dict, cfg, target: float) -> dict:
+    """Whether the run balanced (every axis's attenuation ≥ ``target``) and, if not, why, from
+    the summary, the loop's safety counters and the config."""
+    axes = summary["axes"]
+    att = {a: v.get("attenuation") for a, v in axes.items()}
+    short = [a for a, x in att.items() if x is None or x < target]
+    reasons = []
+    if short:
+        reasons.append("below target: " + ", ".join(
+            f"{a} {'not measured' if att[a] is None else format(att[a], '.1f') + 'x'}"
+            for a in short))
+    never = [a for a in short if axes[a].get("runout_um_before") is None]
+    if never:
+        reasons.append("the LMS was never switched on for " + ", ".join(never))
+    mu0 = [a for a in short if cfg.axes[a].mu == 0.0]
+    if mu0:
+        reasons.append("mu = 0 on " + ", ".join(mu0) + " (the weights never adapt)")
+    bad = [f"{a} {axes[a]['state']}" + (f" ({axes[a]['fault']})" if axes[a].get("fault") else "")
+           for a in short if axes[a].get("state") != "locked"]
+    if bad:
+        reasons.append("not locked: " + ", ".join(bad))
+    loss = int(safety.get("sample_loss_events") or 0)
+    if loss:
+        reasons.append(f"the loop lost samples {loss} time(s): the host stalled (safe state, "
+                       "weights frozen, correction zero)")
+    holds = int(safety.get("link_holds") or 0)
+    if holds:
+        reasons.append(f"{holds} link hold(s): sequence gaps or bad frames over their limits")
+    missed = int(summary["loop"].get("overruns") or 0)
+    if missed and short:
+        reasons.append(f"{missed} sample(s) missed after late wake-ups")
+    worst = min((x for x in att.values() if x is not None), default=None)
+    return {"balanced": not short, "target": target, "worst_attenuation": worst,
+            "reasons": reasons}
 
 
 if __name__ == "__main__":
