@@ -210,6 +210,7 @@ def _cmd_frf(args) -> int:
         if done == 0:
             bar.note(f"amb-hil frf: plant model ready in {time.monotonic() - t0:.1f} s; "
                      f"stepping {total} frequencies")
+            bar.start(total)
         bar.update(done, total)
 
     r = frf.measure(params, input=args.input, output=args.output, fmin=args.fmin, fmax=args.fmax,

@@ -49,6 +49,12 @@ class Progress:
         self._drawn = False
 
     # ---------------------------------------------------------------------------------------
+    def start(self, total: int | None = None) -> None:
+        """The work starts now, from 0 done (elapsed time and ETA count from here)."""
+        if total is not None:
+            self.total = max(0, int(total))
+        self._t0, self._d0, self.done = time.monotonic(), 0, 0
+
     def note(self, text: str) -> None:
         """A line of its own (above the bar, which is redrawn on the next update)."""
         if not self.enabled:

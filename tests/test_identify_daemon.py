@@ -142,6 +142,7 @@ def test_identify_stores_a_table_close_to_the_plant_and_the_balancer_converges(d
     second = ctl(sock, "identify")
     out, err = first.communicate(timeout=120)
     assert first.returncode == 0, err
+    assert "ETA" not in err and "\r" not in err          # piped: no progress drawn
     assert second.returncode == 1 and "already running" in second.stderr, second
     res = json.loads(out)
     print("identify:", json.dumps({k: res[k] for k in ("path", "points", "rpm", "probe_s",
@@ -197,6 +198,28 @@ def test_identify_stores_a_table_close_to_the_plant_and_the_balancer_converges(d
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["restored"] == ["1x", "1y", "2x", "2y"]
     assert all(v["enabled"] for v in _status(sock)["axes"].values())
+
+
+def test_identify_shows_the_loops_progress_on_a_terminal(daemon):
+    """On a terminal ``ambctl identify`` is not silent: each phase, then a bar of the probe
+    ticks the loop has recorded (the daemon's own count, ``status.identify``) with an ETA."""
+    import re
+
+    from _pty import run_on_pty
+
+    tmp, sock = daemon
+    rc, text = run_on_pty(AMBCTL + ["--socket", sock, "identify"], timeout=300)
+    print(text[-3000:])
+    assert rc == 0
+    # (the fade-out phase lasts fade_s, 50 ms: too short to be seen between two polls)
+    assert "identify: probing the secondary path" in text
+    bars = re.findall(r"identify \[[#.]+\] +(\d+)/(\d+) ticks +\d+% +[\d:]+ +(ETA [\d:-]+|done)",
+                      text)
+    assert len(bars) >= 2, text[-2000:]
+    done = [int(b[0]) for b in bars]
+    assert done == sorted(done) and int(bars[-1][1]) == int(bars[0][1]) > done[0]
+    assert any(b[2].startswith("ETA") and b[2] != "ETA -:--" for b in bars)
+    assert "path:" in text and "secondary_path.json" in text     # the result, as before
 
 
 def test_identify_refused_at_zero_speed_and_a_bad_table_falls_back(tmp_path):
