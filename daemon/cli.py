@@ -60,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ambd", description="Adaptive LMS spindle balancing daemon for the MBC500 "
         "(supervisor + 2 kHz hard loop).",
         epilog="Precedence: command line > AMBD_* environment > config file > defaults "
-               "(docs/config.md).")
+               "(docs/config.md).  Exit status: 0 after a normal stop (SIGTERM, SIGINT, "
+               "--seconds), 1 when the loop could not start or failed while running, 2 for bad "
+               "arguments or a bad configuration.")
     add_version(ap)
     ap.add_argument("--config", metavar="FILE", help="YAML config file (default: $AMBD_CONFIG, "
                     "else the built-in defaults)")
