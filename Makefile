@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba-cache
 
-.PHONY: all venv demo test bench soak clean install-service
+.PHONY: all venv demo test bench soak clean install-service install-tools verify-service cli-docs
 
 all: test
 
@@ -35,6 +35,11 @@ soak: $(STAMP)
 clean:
 	rm -rf $(VENV) .numba-cache build *.egg-info .pytest_cache
 
+# man pages and shell completions (share/), generated from the three parsers and checked in
+# (tests/test_cli_docs.py fails when they are stale); shtab comes with the dev extra
+cli-docs: $(STAMP)
+	$(BIN)/python tools/gen_cli_docs.py --write
+
 # --- the systemd service (docs/service.md); run as root: sudo make install-service -----------
 # CONFIG: the example copied to /etc/ambd/ambd.yaml if that does not exist yet (never
 # overwritten): systemd/ambd-sim.yaml (no hardware), ambd-serial.yaml or ambd-can.yaml.
@@ -44,6 +49,13 @@ UNITDIR        ?= /etc/systemd/system
 SYSUSERSDIR    ?= /usr/lib/sysusers.d
 TMPFILESDIR    ?= /usr/lib/tmpfiles.d
 CONFIG         ?= systemd/ambd-sim.yaml
+# the operator's tools: ambd, ambctl, amb-hil linked onto the PATH, their man pages and shell
+# completions (from share/)
+BINDIR         ?= /usr/local/bin
+MANDIR         ?= /usr/local/share/man
+BASHCOMPDIR    ?= /usr/local/share/bash-completion/completions
+ZSHCOMPDIR     ?= /usr/local/share/zsh/site-functions
+TOOLS          := ambd ambctl amb-hil
 # The service's Python must be readable by user ambd and outside /root and /home
 # (ProtectHome=yes hides them): a system Python, not a pyenv/conda one in a home directory.
 SERVICE_PY     ?= /usr/bin/python3
@@ -54,14 +66,7 @@ SYSTEMD_UP     := test -d /run/systemd/system
 install-service:
 	@test "$$(id -u)" = 0 || { echo "install-service: must run as root (sudo make install-service)" >&2; exit 1; }
 	@test -f "$(CONFIG)" || { echo "install-service: CONFIG=$(CONFIG): no such file; expected one of systemd/ambd-*.yaml" >&2; exit 1; }
-	@real=$$(readlink -f "$$(command -v $(SERVICE_PY))") && case "$$real" in /root/*|/home/*|/run/user/*|"") \
-	  echo "install-service: SERVICE_PY=$(SERVICE_PY) is '$$real', hidden from the service by ProtectHome=yes; expected a system python3 >= 3.11 (e.g. SERVICE_PY=/usr/bin/python3)" >&2; exit 1;; esac
-	@$(SERVICE_PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "install-service: SERVICE_PY=$(SERVICE_PY) is older than Python 3.11" >&2; exit 1; }
-	@if [ -e $(SERVICE_VENV)/bin/python ] && case "$$(readlink -f $(SERVICE_VENV)/bin/python)" in /root/*|/home/*) true;; *) false;; esac; then \
-	  echo "install-service: recreating $(SERVICE_VENV) (its Python was under a home directory)"; rm -rf $(SERVICE_VENV); fi
-	$(SERVICE_PY) -m venv $(SERVICE_VENV)
-	$(SERVICE_VENV)/bin/python -m pip install -q --upgrade pip
-	$(SERVICE_VENV)/bin/python -m pip install -q --upgrade '.[can-udp]'
+	@$(MAKE) --no-print-directory install-tools
 	install -D -m 0644 systemd/ambd.sysusers.conf $(SYSUSERSDIR)/ambd.conf
 	install -D -m 0644 systemd/ambd.tmpfiles.conf $(TMPFILESDIR)/ambd.conf
 	systemd-sysusers ambd.conf
@@ -74,11 +79,51 @@ install-service:
 	@if $(SYSTEMD_UP); then systemctl daemon-reload && echo "install-service: done; start with: systemctl enable --now ambd"; \
 	else echo "install-service: systemd is not running here; on the target run: systemctl daemon-reload && systemctl enable --now ambd"; fi
 
+# The package in its own venv (with the plot extra, for `ambctl plot`), world-readable, its
+# three console scripts linked into BINDIR, man pages and completions.  Part of install-service;
+# on its own it needs only write access to the directories (the tests install into a scratch tree).
+install-tools:
+	@real=$$(readlink -f "$$(command -v $(SERVICE_PY))") && case "$$real" in /root/*|/home/*|/run/user/*|"") \
+	  echo "install-service: SERVICE_PY=$(SERVICE_PY) is '$$real', hidden from the service by ProtectHome=yes; expected a system python3 >= 3.11 (e.g. SERVICE_PY=/usr/bin/python3)" >&2; exit 1;; esac
+	@$(SERVICE_PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "install-service: SERVICE_PY=$(SERVICE_PY) is older than Python 3.11" >&2; exit 1; }
+	@if [ -e $(SERVICE_VENV)/bin/python ] && case "$$(readlink -f $(SERVICE_VENV)/bin/python)" in /root/*|/home/*) true;; *) false;; esac; then \
+	  echo "install-service: recreating $(SERVICE_VENV) (its Python was under a home directory)"; rm -rf $(SERVICE_VENV); fi
+	umask 022 && $(SERVICE_PY) -m venv $(SERVICE_VENV)
+	umask 022 && $(SERVICE_VENV)/bin/python -m pip install -q --upgrade pip
+	umask 022 && $(SERVICE_VENV)/bin/python -m pip install -q --upgrade '.[can-udp,plot]'
+	chmod -R go+rX,go-w $(SERVICE_PREFIX)
+	install -d -m 0755 $(BINDIR)
+	for p in $(TOOLS); do ln -sfn $(SERVICE_VENV)/bin/$$p $(BINDIR)/$$p; done
+	install -d -m 0755 $(MANDIR)/man1 $(BASHCOMPDIR) $(ZSHCOMPDIR)
+	install -m 0644 share/man/man1/ambd.1 share/man/man1/ambctl.1 share/man/man1/amb-hil.1 $(MANDIR)/man1/
+	install -m 0644 share/bash-completion/completions/ambd share/bash-completion/completions/ambctl \
+	  share/bash-completion/completions/amb-hil $(BASHCOMPDIR)/
+	install -m 0644 share/zsh/site-functions/_ambd share/zsh/site-functions/_ambctl \
+	  share/zsh/site-functions/_amb-hil $(ZSHCOMPDIR)/
+	@echo "install-tools: $(TOOLS) in $(BINDIR) (-> $(SERVICE_VENV)/bin), man pages in $(MANDIR)/man1, completions for bash and zsh"
+
+# systemd-analyze verify on the unit from the checkout, before anything is installed: a copy
+# whose ExecStart points at an executable that exists (the real one is only there after
+# install-service); fails on any line verify prints (it exits 0 on many invalid values)
+SERVICE_UNIT ?= systemd/ambd.service
+verify-service:
+	@command -v systemd-analyze >/dev/null || { echo "verify-service: systemd-analyze is not installed (Debian: apt-get install systemd)" >&2; exit 1; }
+	@grep -q '^ExecStart=$(SERVICE_VENV)/bin/ambd ' $(SERVICE_UNIT) || { echo "verify-service: $(SERVICE_UNIT): expected ExecStart=$(SERVICE_VENV)/bin/ambd ..." >&2; exit 1; }
+	@tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && \
+	  printf '#!/bin/sh\nexit 0\n' > "$$tmp/ambd" && chmod 0755 "$$tmp/ambd" && \
+	  sed 's|^ExecStart=$(SERVICE_VENV)/bin/ambd |ExecStart='"$$tmp"'/ambd |' $(SERVICE_UNIT) > "$$tmp/ambd.service" && \
+	  out=$$(SYSTEMD_PAGER= SYSTEMD_COLORS=0 systemd-analyze verify --man=no "$$tmp/ambd.service" 2>&1); rc=$$?; \
+	  if [ $$rc -ne 0 ] || [ -n "$$out" ]; then printf '%s\n' "$$out" | sed "s|$$tmp/||g" >&2; \
+	    echo "verify-service: $(SERVICE_UNIT): systemd-analyze verify exit $$rc, $$(printf '%s' "$$out" | grep -c .) line(s)" >&2; exit 1; fi; \
+	  echo "verify-service: $(SERVICE_UNIT): systemd-analyze verify clean"
+
 # Keeps /etc/ambd (config), /var/lib/ambd and /var/log/ambd (recordings) and the ambd user.
 uninstall-service:
 	@test "$$(id -u)" = 0 || { echo "uninstall-service: must run as root" >&2; exit 1; }
 	-@if $(SYSTEMD_UP); then systemctl disable --now ambd.service; fi
 	rm -f $(UNITDIR)/ambd.service $(SYSUSERSDIR)/ambd.conf $(TMPFILESDIR)/ambd.conf
+	for p in $(TOOLS); do if [ "$$(readlink $(BINDIR)/$$p)" = "$(SERVICE_VENV)/bin/$$p" ]; then rm -f $(BINDIR)/$$p; fi; \
+	  rm -f $(MANDIR)/man1/$$p.1 $(BASHCOMPDIR)/$$p $(ZSHCOMPDIR)/_$$p; done
 	rm -rf $(SERVICE_PREFIX) /var/cache/ambd
 	-@if $(SYSTEMD_UP); then systemctl daemon-reload; fi
 	@echo "uninstall-service: kept /etc/ambd, /var/lib/ambd, /var/log/ambd and user ambd (remove by hand: userdel ambd)"

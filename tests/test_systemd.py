@@ -123,6 +123,27 @@ def test_verify_check_catches_an_invalid_value(testable_unit, good, bad):
     assert any("ambd.service" in ln for ln in lines)
 
 
+@needs_analyze
+def test_documented_verify_step_works_from_the_checkout(tmp_path):
+    """`make verify-service` (docs/service.md) verifies the unit before anything is installed
+    (plain `systemd-analyze verify systemd/ambd.service` fails there: ExecStart is not
+    executable yet), prints one clean line, and fails, showing the line, on a broken copy."""
+    make = shutil.which("make")
+    assert make, "make is needed for the documented step"
+    proc = subprocess.run([make, "-s", "-C", str(ROOT), "verify-service"], capture_output=True,
+                          text=True, timeout=120)
+    print(proc.stdout + proc.stderr)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "verify-service: systemd/ambd.service: systemd-analyze verify clean"
+    assert proc.stderr == ""
+    broken = tmp_path / "ambd.service"
+    broken.write_text(UNIT_TEXT.replace("WatchdogSec=3s", "WatchdogSec=three"))
+    proc = subprocess.run([make, "-s", "-C", str(ROOT), "verify-service",
+                           f"SERVICE_UNIT={broken}"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "three" in proc.stderr and "1 line(s)" in proc.stderr, proc.stderr
+
+
 # ------------------------------------------------------------------------------------------
 # systemd-analyze security
 # ------------------------------------------------------------------------------------------
@@ -902,6 +923,105 @@ def _run_installed_service(tmp_path, pw):
     assert pings, "no watchdog pings"
     assert any(m.startswith("STOPPING=1") for _, m in msgs)
     assert rc == 0
+
+
+# ------------------------------------------------------------------------------------------
+# the operator's tools as install-service installs them (install-tools), into a scratch tree
+# ------------------------------------------------------------------------------------------
+
+def _tools_ready() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root (to run the installed tools as an unprivileged user with setpriv)"
+    if shutil.which("setpriv") is None or shutil.which("make") is None:
+        return "needs setpriv and make"
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_tools_ready() is not None, reason=str(_tools_ready()))
+def test_install_gives_an_operator_status_plot_man_and_completion_on_the_path():
+    """`make install-tools` (the part of install-service that installs the package) into a
+    scratch prefix: a user who is not root, with only the socket's group, finds ambctl on the
+    PATH (BINDIR), `ambctl status` answers against a running daemon, `ambctl plot` writes a PNG
+    (the plot extra is installed), and the man pages and completions are in place."""
+    import grp
+    import json
+    import sys
+    import tempfile
+    import time
+
+    tmp = Path(tempfile.mkdtemp(prefix="ambtools", dir="/tmp"))
+    os.chmod(tmp, 0o755)
+    py = "/usr/bin/python3" if os.path.exists("/usr/bin/python3") else shutil.which("python3")
+    dirs = {"SERVICE_PREFIX": tmp / "opt", "BINDIR": tmp / "bin", "MANDIR": tmp / "man",
+            "BASHCOMPDIR": tmp / "bash", "ZSHCOMPDIR": tmp / "zsh"}
+    proc = daemon = None
+    try:
+        t0 = time.monotonic()
+        inst = subprocess.run(["make", "-s", "-C", str(ROOT), "install-tools", f"SERVICE_PY={py}"]
+                              + [f"{k}={v}" for k, v in dirs.items()],
+                              capture_output=True, text=True, timeout=1800)
+        print(f"install-tools: exit {inst.returncode} in {time.monotonic() - t0:.0f} s")
+        assert inst.returncode == 0, inst.stderr[-3000:]
+        for prog in ("ambd", "ambctl", "amb-hil"):
+            assert os.access(dirs["BINDIR"] / prog, os.X_OK)
+            assert (dirs["MANDIR"] / "man1" / f"{prog}.1").read_text().startswith(".TH")
+            assert "complete -o bashdefault -F _shtab_" in (dirs["BASHCOMPDIR"] / prog).read_text()
+            assert (dirs["ZSHCOMPDIR"] / f"_{prog}").exists()
+
+        # a daemon (the checkout's, warm numba cache) whose socket admits group `users`
+        group = grp.getgrgid(100).gr_name if 100 in [g.gr_gid for g in grp.getgrall()] else None
+        assert group, "expected group 100 (users) on this machine"
+        run = tmp / "run"
+        run.mkdir(mode=0o755)
+        os.chmod(run, 0o755)
+        cfg = tmp / "ambd.yaml"
+        cfg.write_text(f"control:\n  socket: {run / 'control.sock'}\n  group: {group}\n"
+                       "loop:\n  priority: 0\n  ready_timeout_s: 300\n")
+        env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
+        env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba-cache"))
+        err = open(tmp / "ambd.err", "w")
+        daemon = subprocess.Popen([sys.executable, "-m", "daemon.cli", "--config", str(cfg),
+                                   "--sim", "--lockstep", "--log-format", "json"],
+                                  stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT, env=env)
+        end = time.monotonic() + 330
+        while "loop ready" not in (tmp / "ambd.err").read_text():
+            assert daemon.poll() is None and time.monotonic() < end, \
+                (tmp / "ambd.err").read_text()[-2000:]
+            time.sleep(0.1)
+        (tmp / "rec").mkdir(mode=0o777)
+        os.chmod(tmp / "rec", 0o777)
+        user = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--groups=100", "env", "-i",
+                f"PATH={dirs['BINDIR']}:/usr/bin:/bin", f"AMBD_SOCKET={run / 'control.sock'}",
+                f"HOME={tmp / 'rec'}", "LANG=C.UTF-8"]
+        st = subprocess.run(user + ["ambctl", "status", "--json"], capture_output=True,
+                            text=True, timeout=60, cwd="/")
+        assert st.returncode == 0, st.stderr
+        assert json.loads(st.stdout)["state"] == "running"
+        rec = subprocess.run(user + ["ambctl", "record", str(tmp / "rec" / "run.csv"),
+                                     "--seconds", "0.5"], capture_output=True, text=True,
+                             timeout=120, cwd="/")
+        assert rec.returncode == 0, rec.stderr
+        for f in (tmp / "rec").iterdir():
+            os.chmod(f, 0o644)
+        plot = subprocess.run(user + ["ambctl", "plot", str(tmp / "rec" / "run.csv"), "-o",
+                                      str(tmp / "rec" / "run.png")], capture_output=True,
+                              text=True, timeout=300, cwd="/")
+        print(st.stderr, rec.stdout, plot.stdout, plot.stderr[-500:])
+        assert plot.returncode == 0, plot.stderr
+        assert (tmp / "rec" / "run.png").read_bytes()[:4] == b"\x89PNG"
+        if shutil.which("man"):
+            man = subprocess.run(user + ["man", "-l", str(dirs["MANDIR"] / "man1" / "ambctl.1")],
+                                 capture_output=True, text=True, timeout=60, cwd="/")
+            assert man.returncode == 0 and "ambctl status" in man.stdout, man.stderr
+    finally:
+        if daemon is not None and daemon.poll() is None:
+            daemon.send_signal(signal.SIGTERM)
+            try:
+                daemon.wait(20)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def test_bad_config_exit_status_is_the_one_restart_skips(tmp_path):
