@@ -73,9 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--can-interface", metavar="I", help="driver.can.bus.interface")
     ap.add_argument("--can-channel", metavar="C", help="driver.can.bus.channel")
     ap.add_argument("--rpm", type=_nonneg, help="driver.sim.rpm (sim only)")
-    ap.add_argument("--lockstep", action="store_true", help="driver.sim.mode=lockstep (sim) and "
-                    "driver.board_lockstep=true (serial, CAN: a board run with amb-hil serve "
-                    "--lockstep); no wall-clock deadline")
+    ap.add_argument("--lockstep", action="store_true", help="driver.sim.mode=lockstep")
     ap.add_argument("--socket", metavar="PATH", help="control.socket")
     ap.add_argument("--no-control", action="store_true", help="do not serve the control socket")
     ap.add_argument("--seconds", type=_positive, metavar="N", help="stop after N s of ticking")
@@ -117,7 +115,6 @@ def overrides_from_args(args) -> list:
         ov.append(override("driver.sim.rpm", args.rpm, "command line --rpm"))
     if args.lockstep:
         ov.append(override("driver.sim.mode", "lockstep", "command line --lockstep"))
-        ov.append(override("driver.board_lockstep", True, "command line --lockstep"))
     if args.socket:
         ov.append(override("control.socket", args.socket, "command line --socket"))
     if args.priority is not None:

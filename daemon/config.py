@@ -94,12 +94,6 @@ class DriverConfig:
     sim: SimConfig = opt(factory=SimConfig, doc="Settings of `kind: sim`.")
     serial: SerialConfig = opt(factory=SerialConfig, doc="Settings of `kind: serial`.")
     can: CanConfig = opt(factory=CanConfig, doc="Settings of `kind: can`.")
-    board_lockstep: bool = opt(
-        False, "`serial`/`can` only: the board on the other end runs in lockstep (`amb-hil serve "
-        "--lockstep`: its plant advances only when a command answers its sample), so a tick has "
-        "no wall-clock deadline: ambd neither counts nor logs deadline misses and stalls, and "
-        "`ambctl status` says `lockstep: no deadline`.  The embedded sim's lockstep is "
-        "`driver.sim.mode`.")
 
 
 @dataclass(frozen=True)
@@ -340,13 +334,6 @@ class Config:
     @property
     def period(self) -> float:
         return 1.0 / self.fs
-
-    @property
-    def lockstep(self) -> bool:
-        """Ticks follow the plant, not the wall clock (no deadline): ``driver.sim.mode:
-        lockstep`` for the sim, ``driver.board_lockstep`` for a serial or CAN board."""
-        d = self.driver
-        return d.sim.mode == "lockstep" if d.kind == "sim" else d.board_lockstep
 
     def driver_kwargs(self) -> dict:
         """Keyword arguments for ``drivers.open_driver(self.driver.kind, **kwargs)``."""

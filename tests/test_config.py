@@ -279,15 +279,3 @@ def test_a_bad_default_is_reported_once_under_the_key_written(tmp_path):
     msg = errors_of({"axes": {"default": {"mu": -1}}}, [override("axes.1x.mu", 0.02)])
     assert "axes.default.mu (for 1y, 2x, 2y): got -1" in msg
 
-
-def test_board_lockstep_is_what_makes_a_serial_or_can_driver_lockstep():
-    assert not build_config({}).lockstep
-    assert build_config({"driver": {"sim": {"mode": "lockstep"}}}).lockstep
-    can = {"kind": "can", "can": {"bus": {"interface": "virtual"}}}
-    assert not build_config({"driver": can}).lockstep
-    assert build_config({"driver": {**can, "board_lockstep": True}}).lockstep
-    # --lockstep on the command line says both
-    r = _ambd("--check-config", "--driver", "can", "--can-interface", "virtual", "--lockstep")
-    assert r.returncode == 0, r.stderr
-    import json
-    assert json.loads(r.stdout)["driver"]["board_lockstep"] is True
