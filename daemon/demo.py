@@ -10,7 +10,7 @@ and writes ``out/demo.png``: X/Y displacement at both bearings against time, con
 It states plainly whether it balanced: the attenuation on every axis against the target
 (``--target``, 500× on all four axes), and when it did not, exit status 1 and the reasons
 (an axis not locked or faulted, μ = 0, the loop losing samples because the host stalled, link
-holds, samples missed).  Exit status 2 for bad arguments or a bad ``--config``; the daemon's
+holds, periods the board could not bridge, samples lost).  Exit status 2 for bad arguments or a bad ``--config``; the daemon's
 own code when it failed.
 
 Options: ``--seconds``, ``--enable-at``, ``--rpm``, ``--config FILE`` (an ``ambd`` config; the
@@ -188,9 +188,14 @@ def judge(summary: dict, safety: dict, cfg, target: float) -> dict:
     holds = int(safety.get("link_holds") or 0)
     if holds:
         reasons.append(f"{holds} link hold(s): sequence gaps or bad frames over their limits")
-    missed = int(summary["loop"].get("overruns") or 0)
-    if missed and short:
-        reasons.append(f"{missed} sample(s) missed after late wake-ups")
+    loop = summary["loop"]
+    unbridged = int(loop.get("periods_unbridged") or 0)
+    if unbridged and short:
+        reasons.append(f"{unbridged} period(s) unbridged: the host stalled past the "
+                       f"{loop.get('horizon_ms')} ms horizon of the board's predictions")
+    lost = int(loop.get("samples_lost") or 0)
+    if lost and short:
+        reasons.append(f"{lost} board sample(s) lost (sequence gaps)")
     worst = min((x for x in att.values() if x is not None), default=None)
     return {"balanced": not short, "target": target, "worst_attenuation": worst,
             "reasons": reasons}
