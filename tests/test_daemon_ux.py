@@ -80,6 +80,17 @@ def test_ambd_says_when_it_compiles_and_when_it_is_ready(lockstep_at_0_rpm):
 
 def test_lockstep_status_says_no_deadline_and_the_log_cries_no_wolf(lockstep_at_0_rpm):
     d = lockstep_at_0_rpm
+    # a loop that pauses (here: SIGSTOP for 0.6 s, beyond loop.stall_ms) is no stall in
+    # lockstep: the plant waits for it
+    loop_pid = next(json.loads(ln)["pid"] for ln in (d["tmp"] / "ambd.log").read_text()
+                    .splitlines() if '"loop_ready"' in ln)
+    os.kill(loop_pid, signal.SIGSTOP)
+    try:
+        time.sleep(0.6)
+        paused = json.loads(ctl(d["sock"], "status", "--json").stdout)["state"]
+    finally:
+        os.kill(loop_pid, signal.SIGCONT)
+    assert paused == "running"
     # let the loop run a few of the monitor's one-second summaries
     time.sleep(max(0.0, 3.5 - (time.monotonic() - d["t_ready"])))
     r = ctl(d["sock"], "status")
