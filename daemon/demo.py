@@ -10,8 +10,8 @@ and writes ``out/demo.png``: X/Y displacement at both bearings against time, con
 It states plainly whether it balanced: the attenuation on every axis against the target
 (``--target``, 500× on all four axes), and when it did not, exit status 1 and the reasons
 (an axis not locked or faulted, μ = 0, the loop losing samples because the host stalled, link
-holds, periods the board could not bridge, samples lost).  Exit status 2 for bad arguments or a bad ``--config``; the daemon's
-own code when it failed.
+holds, periods the board could not bridge, samples lost).  Exit status 2 for bad arguments or
+a bad ``--config``; the daemon's own code when it failed.
 
 Options: ``--seconds``, ``--enable-at``, ``--rpm``, ``--config FILE`` (an ``ambd`` config; the
 demo still runs the embedded sim at ``--rpm`` and records into ``--out``), ``--target X``,
@@ -166,11 +166,12 @@ def judge(summary: dict, safety: dict, cfg, target: float) -> dict:
     axes = summary["axes"]
     att = {a: v.get("attenuation") for a, v in axes.items()}
     short = [a for a, x in att.items() if x is None or x < target]
-    reasons = []
-    if short:
-        reasons.append("below target: " + ", ".join(
+    worst = min((x for x in att.values() if x is not None), default=None)
+    if not short:
+        return {"balanced": True, "target": target, "worst_attenuation": worst, "reasons": []}
+    reasons = ["below target: " + ", ".join(
             f"{a} {'not measured' if att[a] is None else format(att[a], '.1f') + 'x'}"
-            for a in short))
+            for a in short)]
     never = [a for a in short if axes[a].get("runout_um_before") is None]
     if never:
         reasons.append("the LMS was never switched on for " + ", ".join(never))
@@ -183,21 +184,20 @@ def judge(summary: dict, safety: dict, cfg, target: float) -> dict:
         reasons.append("not locked: " + ", ".join(bad))
     loss = int(safety.get("sample_loss_events") or 0)
     if loss:
-        reasons.append(f"the loop lost samples {loss} time(s): the host stalled (safe state, "
-                       "weights frozen, correction zero)")
+        reasons.append(f"the loop lost samples {loss} time(s): the host stalled (safe state: "
+                       "weights frozen, the board faded the correction out)")
     holds = int(safety.get("link_holds") or 0)
     if holds:
         reasons.append(f"{holds} link hold(s): sequence gaps or bad frames over their limits")
     loop = summary["loop"]
     unbridged = int(loop.get("periods_unbridged") or 0)
-    if unbridged and short:
+    if unbridged:
         reasons.append(f"{unbridged} period(s) unbridged: the host stalled past the "
                        f"{loop.get('horizon_ms')} ms horizon of the board's predictions")
     lost = int(loop.get("samples_lost") or 0)
-    if lost and short:
+    if lost:
         reasons.append(f"{lost} board sample(s) lost (sequence gaps)")
-    worst = min((x for x in att.values() if x is not None), default=None)
-    return {"balanced": not short, "target": target, "worst_attenuation": worst,
+    return {"balanced": False, "target": target, "worst_attenuation": worst,
             "reasons": reasons}
 
 
