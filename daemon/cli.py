@@ -9,7 +9,9 @@ The command line overrides the environment (``AMBD_*``), which overrides the fil
 overrides the defaults (docs/config.md).  ``--config`` may also come from ``$AMBD_CONFIG``.
 With ``--summary-json`` stdout carries exactly one JSON object at exit and the log goes to
 stderr; otherwise the log goes to stdout (JSON lines when it is not a terminal, for journald).
-The control socket's path is printed on stderr at start.
+Two lines on stderr say how start-up goes: one when the loop process starts (the driver is
+opened and the kernels compiled: a minute or more on a cold numba cache), one when the loop
+ticks, with the time it took and the control socket's path (the socket answers from then on).
 ``--probe-host`` measures the host's wake-up latency as ``cyclictest -m -p<loop.priority>
 -i<1/fs>`` does (daemon/hostprobe.py), prints p50/p99/p99.9/max in µs and exits 0.
 
@@ -23,10 +25,11 @@ import argparse
 import json
 import os
 import sys
+import time
 
 from daemon.config import AXES, default_socket_path, load_config, override
 from daemon.errors import ConfigError
-from lms_core.cli_args import OneLineParser, nonneg, number, positive
+from lms_core.cli_args import OneLineParser, add_version, nonneg, number, positive
 
 
 def _axes_list(text: str) -> list[str]:
@@ -57,7 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ambd", description="Adaptive LMS spindle balancing daemon for the MBC500 "
         "(supervisor + 2 kHz hard loop).",
         epilog="Precedence: command line > AMBD_* environment > config file > defaults "
-               "(docs/config.md).")
+               "(docs/config.md).  Exit status: 0 after a normal stop (SIGTERM, SIGINT, "
+               "--seconds), 1 when the loop could not start or failed while running, 2 for bad "
+               "arguments or a bad configuration.")
+    add_version(ap)
     ap.add_argument("--config", metavar="FILE", help="YAML config file (default: $AMBD_CONFIG, "
                     "else the built-in defaults)")
     ap.add_argument("--sim", action="store_true", help="run on the embedded simulated rig "
@@ -163,11 +169,13 @@ def main(argv=None) -> int:
                      serve_control=not args.no_control)
     log.info("starting", config=path, driver=cfg.driver.kind, fs=cfg.fs,
              rpm=cfg.driver.sim.rpm if cfg.driver.kind == "sim" else None)
-    if not args.no_control:
-        print(f"ambd: control socket {sock}", file=sys.stderr, flush=True)
     try:
         from daemon.supervisor import StopRequested
         sup.install_signals()
+        t_start = time.monotonic()
+        print(f"ambd: starting the loop ({cfg.driver.kind} driver, {cfg.fs:g} Hz): opening the "
+              "driver and compiling the kernels (a cold numba cache takes a minute or more)",
+              file=sys.stderr, flush=True)
         try:
             sup.start()
         except StopRequested as exc:
@@ -184,6 +192,9 @@ def main(argv=None) -> int:
             print(f"ambd: error: {type(exc).__name__}: {exc}", file=sys.stderr)
             sup.shutdown()
             return 1
+        took = time.monotonic() - t_start
+        where = "no control socket (--no-control)" if args.no_control else f"control socket {sock}"
+        print(f"ambd: loop ready after {took:.1f} s; {where}", file=sys.stderr, flush=True)
         code = sup.run(seconds=args.seconds, enable_at=args.enable_at, enable_axes=args.axes)
         if args.summary_json:
             print(json.dumps(sup.summary()), flush=True)
