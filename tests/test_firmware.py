@@ -1,0 +1,430 @@
+"""Conformance: the board's C firmware core (firmware/core, through hil_sim.cboard) against the
+Python board model (drivers.protocol.BoardWatchdog / StreamParser / codecs, hil_sim.board.Board).
+
+On the worked examples of docs/protocol.md both produce the same bytes and the same decoded
+records; on randomized sequences (fresh, late and stale commands, look-ahead rows at random
+leads, v1/v2/v3 frames, stalls past the watchdog, ARM/DISARM, re-evaluations and skipped
+periods) both give the same flags and counters exactly and the same outputs within float32
+rounding (the core computes in float32, the model in float64).
+"""
+
+from __future__ import annotations
+
+import ctypes as ct
+import math
+import random
+
+import numpy as np
+import pytest
+
+from drivers import protocol as P
+from drivers import sample as S
+from hil_sim import board as B
+from hil_sim import cboard as C
+
+# the worked examples of docs/protocol.md (serial bytes)
+SAMPLE_EX = bytes.fromhex(
+    "a55a015307000000e067350000000000cdcccc3dcdcc4cbe9a99993ecdccccbe"
+    "0000803f0000004000004040000080400000a0406f12833a030001009f7c")
+CMD_EX1 = bytes.fromhex(
+    "a55a0343070000000000003f000080be0000000000000000010050c32003a8fd"
+    "00000000f40144fd0000000000800080008000800080008000800080bd1b4f3fbb73")
+CMD_EX2 = bytes.fromhex(
+    "a55a034308000000cdcccc3e9a9999be000000000000000000240000fa0018fc"
+    "000000007d0095fc0000000000800080008000800080008000800080bd1b4f3f8f78")
+CMD_EX_V2 = bytes.fromhex(
+    "a55a0243070000000000003f000080be0000000000000000010050c32003a8fd"
+    "00000000f40144fd0000000000800080008000800080008000800080bd1b4f3f6708")
+CMD_EX_V1 = bytes.fromhex("a55a0143070000000000003f000080be0000000000000000010050c340a3")
+CMD_EXAMPLES = (CMD_EX1, CMD_EX2, CMD_EX_V2, CMD_EX_V1)
+
+# float32 rounding, propagated: the outputs of both boards agree within this (V); the largest
+# difference seen is printed by the randomized tests
+TOL_V = 1e-4
+
+
+def _rec():
+    return np.zeros(P.COMMAND_REC_LEN)
+
+
+def _same_rec(a, b) -> bool:
+    return bool(np.array_equal(a, b, equal_nan=True))
+
+
+# --- codec -------------------------------------------------------------------------------------
+def test_crc_matches_the_reference():
+    assert C.crc16(b"123456789") == P.CRC16_CHECK == 0x29B1
+    rng = random.Random(1)
+    for _ in range(200):
+        data = bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 80)))
+        assert C.crc16(data) == P.crc16_ccitt(data)
+
+
+def test_worked_example_sample_frame_is_byte_identical():
+    s = S.new_sample()
+    s[S.SEQ], s[S.T] = 7, 0.0035
+    s[S.SENSOR:S.SENSOR + 4] = [0.1, -0.2, 0.3, -0.4]
+    s[S.CONTROL:S.CONTROL + 4] = [1, 2, 3, 4]
+    s[S.TACH], s[S.TACH_EDGE_AGE], s[S.TACH_EDGES], s[S.FLAGS] = 5.0, 0.001, 3, 1
+    bp, bc = bytearray(62), bytearray(62)
+    assert P.encode_sample_into(bp, s) == C.encode_sample_into(bc, s) == 62
+    assert bytes(bc) == bytes(bp) == SAMPLE_EX
+    bp, bc = bytearray(62), bytearray(62)
+    assert P.encode_sample_into(bp, s, sync=False) == C.encode_sample_into(bc, s, sync=False) == 60
+    assert bytes(bc[:60]) == bytes(bp[:60]) == SAMPLE_EX[2:]
+
+
+@pytest.mark.parametrize("frame", CMD_EXAMPLES, ids=("v3", "v3-lead37", "v2", "v1"))
+def test_worked_example_commands_decode_identically(frame):
+    a, b = _rec(), _rec()
+    assert P.decode_command_frame(frame, a) == C.decode_command_frame(frame, b) == P.OK
+    assert _same_rec(a, b)
+    data = frame[2:] + bytes((64 if len(frame) == 66 else 32) - (len(frame) - 2))
+    a2, b2 = _rec(), _rec()
+    assert P.decode_command_can(data, a2) == C.decode_command_can(data, b2) == P.OK
+    assert _same_rec(a2, b2) and _same_rec(a, a2)
+
+
+def test_worked_example_queue_after_both_commands():
+    """docs/protocol.md: after both answers the queue holds sample 9's row of the first and
+    45, 46 of the second; the answer to 9 late -> BRIDGED in sample 10, on both boards."""
+    res = []
+    for wd in (P.BoardWatchdog(), C.CWatchdog()):
+        rec = _rec()
+        wd.output_for(7)
+        P.decode_command_frame(CMD_EX1, rec)
+        wd.command_rec(rec, 0.0036)
+        wd.output_for(8)
+        P.decode_command_frame(CMD_EX2, rec)
+        wd.command_rec(rec, 0.0041)
+        q = [[wd.queued(n, a) for a in range(4)] for n in (9, 45, 46, 47)]
+        out9 = list(wd.output_for(9))
+        res.append((q, out9, wd.flags()))
+    (qp, op, fp), (qc, oc, fc) = res
+    raw_p, raw_c = np.rint(np.array(qp) * 2000), np.rint(np.array(qc) * 2000)   # 0.5 mV steps
+    np.testing.assert_array_equal(raw_p, raw_c)
+    assert raw_p[0].tolist() == [500, -700, 0, 0] and raw_p[1][:2].tolist() == [250, -1000]
+    assert raw_p[2][:2].tolist() == [125, -875] and np.all(np.isnan(raw_p[3]))
+    assert fp == fc == S.FLAG_WATCHDOG_ARMED | S.FLAG_BRIDGED
+    np.testing.assert_allclose(oc, op, atol=1e-7)
+
+
+# --- randomized sequences against BoardWatchdog ------------------------------------------------
+def _random_frame(rng: random.Random, seq: int, flags: int, wd_us: int) -> bytes:
+    buf = bytearray(P.COMMAND_FRAME_LEN)
+    c = [rng.uniform(-3.0, 3.0) for _ in range(4)]
+    r = rng.random()
+    if r < 0.08:
+        n = P.encode_command_into(buf, seq, *c, flags=flags, wd_us=wd_us, version=1)
+        return bytes(buf[:n])
+    ahead = S.new_ahead()
+    for j in range(S.AHEAD):
+        for i in range(S.N_AXES):
+            ahead[j, i] = math.nan if rng.random() < 0.2 else rng.uniform(-3.0, 3.0)
+    rot = math.nan if rng.random() < 0.15 else rng.choice(
+        [rng.uniform(-1.0, 1.0), math.cos(2 * math.pi * 200 / 2000), 1.0, -1.0, 0.99999])
+    if r < 0.16:
+        n = P.encode_command_into(buf, seq, *c, flags=flags, wd_us=wd_us, ahead=ahead, rot=rot,
+                                  version=2)
+    else:
+        lead = rng.choice([1, 1, 2, 3, 37, 100, 251, 252, rng.randint(1, 252)])
+        n = P.encode_command_into(buf, seq, *c, flags=flags, wd_us=wd_us, ahead=ahead, rot=rot,
+                                  lead=lead)
+    return bytes(buf[:n])
+
+
+def _scenario(rng: random.Random, periods: int, fs: float):
+    """Events per period n: ('check', t), ('out', n), ('cmd', frame, t).  The PC answers most
+    samples, some late (1..6 periods), some stale, now and then a stall longer than the
+    watchdog, an ARM (with a random wd_us or 0), a DISARM; and the board re-evaluates a period
+    or skips a few."""
+    ev = []
+    n = 100 + rng.randrange(0, 1 << 20)
+    if rng.random() < 0.2:
+        n = (1 << 32) - 60 - rng.randrange(0, 40)          # the sequence wraps inside the run
+    stall = 0
+    pending = []                                           # (due period, frame)
+    ev.append(("out", n))
+    arm = _random_frame(rng, n & 0xFFFFFFFF, P.CMD_ARM, rng.choice([0, 5000, 20000]))
+    ev.append(("cmd", arm, (n + 0.3) / fs))
+    for _ in range(periods):
+        step = 1 if rng.random() < 0.97 else rng.randint(2, 5)
+        n += step
+        t = n / fs
+        ev.append(("check", t + rng.uniform(0.0, 0.2) / fs))
+        ev.append(("out", n))
+        if stall:
+            stall -= 1
+            continue
+        r = rng.random()
+        if r < 0.01:
+            stall = rng.randint(5, 150)                    # 2.5 .. 75 ms at 2 kHz
+            continue
+        if r < 0.02:
+            ev.append(("cmd", _random_frame(rng, n & 0xFFFFFFFF, P.CMD_ARM,
+                                            rng.choice([0, 3000, 30000])), t + 0.4 / fs))
+            continue
+        if r < 0.025:
+            ev.append(("cmd", _random_frame(rng, n & 0xFFFFFFFF, P.CMD_DISARM, 0), t + 0.4 / fs))
+            continue
+        if r < 0.2:
+            pending.append((n + rng.randint(1, 6), _random_frame(rng, n & 0xFFFFFFFF, 0, 0)))
+        elif r < 0.25:
+            ev.append(("cmd", _random_frame(rng, (n - rng.randint(1, 300)) & 0xFFFFFFFF, 0, 0),
+                       t + 0.5 / fs))
+        else:
+            ev.append(("cmd", _random_frame(rng, n & 0xFFFFFFFF, 0, 0), t + rng.uniform(0.3, 0.9) / fs))
+            if rng.random() < 0.1:
+                ev.append(("out", n))          # re-evaluate the running period
+        for due, f in [p for p in pending if p[0] <= n]:
+            ev.append(("cmd", f, t + 0.8 / fs))
+        pending = [p for p in pending if p[0] > n]
+    return ev
+
+
+_COUNTERS = ("armed", "tripped", "fading", "trips", "trip_fades", "periods_fresh",
+             "periods_bridged", "periods_unbridged", "extrapolated", "late_periods", "cmd_seq",
+             "lead")
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_random_sequences_both_boards_agree(seed):
+    rng = random.Random(1000 + seed)
+    fs = rng.choice([2000.0, 2000.0, 10000.0, 500.0])
+    timeout = rng.choice([0.05, 0.005, 0.02])
+    fade = rng.choice([0.02, 0.0, 0.005])
+    py, c = P.BoardWatchdog(timeout, fade, fs), C.CWatchdog(timeout, fade, fs)
+    rec = _rec()
+    worst = 0.0
+    counts = {"cmd": 0, "out": 0, "trips": 0}
+    for e in _scenario(rng, 3000, fs):
+        if e[0] == "check":
+            assert py.check(e[1]) == c.check(e[1])
+        elif e[0] == "cmd":
+            st = P.decode_command_frame(e[1], rec)
+            assert st == P.OK
+            py.command_rec(rec, e[2])
+            c.command_rec(rec, e[2])
+            counts["cmd"] += 1
+        else:
+            op, oc = list(py.output_for(e[1])), list(c.output_for(e[1]))
+            d = max(abs(a - b) for a, b in zip(op, oc))
+            worst = max(worst, d)
+            assert d <= TOL_V, f"period {e[1]}: python {op} c {oc}"
+            assert py.flags() == c.flags(), f"period {e[1]}"
+            counts["out"] += 1
+        for k in _COUNTERS:
+            assert getattr(py, k) == getattr(c, k), k
+    counts["trips"] = py.trips
+    print(f"seed {seed}: fs {fs:g}, {counts}, fresh {py.periods_fresh} bridged "
+          f"{py.periods_bridged} unbridged {py.periods_unbridged}; worst |py - c| {worst:.3g} V")
+    assert py.periods_bridged and py.periods_unbridged and py.periods_fresh
+
+
+def test_stall_continuation_and_fade_agree_within_float32():
+    """A converged 200 Hz correction, the PC silent: predictions, then the continuation for
+    the rest of the 50 ms, then the 20 ms fade to exactly 0 V, on both boards."""
+    fs = 2000.0
+    rot = math.cos(2 * math.pi * 200 / fs)
+    py, c = P.BoardWatchdog(0.05, 0.02, fs), C.CWatchdog(0.05, 0.02, fs)
+    rec = _rec()
+    buf = bytearray(66)
+    for n in range(0, 400):
+        t = n / fs
+        for w in (py, c):
+            w.check(t)
+        op, oc = py.output_for(n), c.output_for(n)
+        assert max(abs(a - b) for a, b in zip(op, oc)) <= TOL_V
+        assert py.flags() == c.flags()
+        if n < 200:
+            ahead = np.array([[0.96 * math.sin(2 * math.pi * 200 * (n + 1 + j) / fs + k)
+                               for k in range(4)] for j in range(4)])
+            P.encode_command_into(buf, n, *(0.96 * math.sin(2 * math.pi * 200 * n / fs + k)
+                                            for k in range(4)),
+                                  flags=P.CMD_ARM if n == 0 else 0, ahead=ahead, rot=rot)
+            P.decode_command_frame(buf, rec)
+            py.command_rec(rec, t + 0.0002)
+            c.command_rec(rec, t + 0.0002)
+    assert py.trips == c.trips == 1 and py.trip_fades == c.trip_fades == 1
+    assert py.periods_bridged == c.periods_bridged == 199 + 4     # each answer came after its period's start
+    assert py.periods_unbridged == c.periods_unbridged > 90
+    assert list(c.out) == [0.0] * 4 and not c.fading
+
+
+# --- the stream parser -------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", range(4))
+def test_stream_parser_status_for_status(seed):
+    rng = random.Random(77 + seed)
+    py, c = P.StreamParser("command", capacity=C.CStreamParser.capacity), C.CStreamParser()
+    ra, rb = _rec(), _rec()
+    n_ok = 0
+    for i in range(1500):
+        f = bytearray(_random_frame(rng, rng.getrandbits(32), rng.getrandbits(2), 0))
+        r = rng.random()
+        if r < 0.15:
+            f[rng.randrange(len(f))] ^= 1 << rng.randrange(8)
+        elif r < 0.25:
+            f = f[:rng.randrange(len(f))]
+        elif r < 0.3:
+            f = bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 90)))
+        elif r < 0.33:
+            f = bytes(f) + bytes(f)
+        data = bytes(f)
+        while data:
+            k = rng.randint(1, 80)
+            chunk, data = data[:k], data[k:]
+            if rng.random() < 0.5:
+                assert py.feed(chunk) == c.feed(chunk)
+            else:
+                for p in (py, c):
+                    w = p.writable()
+                    m = min(len(w), len(chunk))
+                    w[:m] = chunk[:m]
+                    p.commit(m)
+            while True:
+                sa, sb = py.next_into(ra), c.next_into(rb)
+                assert sa == sb, f"input {i}"
+                if sa == P.OK:
+                    assert _same_rec(ra, rb)
+                    n_ok += 1
+                if sa == P.NEED_MORE:
+                    break
+            assert (py.bytes_in, py.bytes_skipped, py.buffered) == (c.bytes_in, c.bytes_skipped,
+                                                                    c.buffered)
+        if rng.random() < 0.01:
+            py.reset()
+            c.reset()
+    assert n_ok > 800
+
+
+# --- the board around a plant: hil_sim.board.Board vs CBoard ----------------------------------
+class _FakePlant:
+    """Deterministic: the sensors follow the correction and a 200 Hz tone."""
+
+    def __init__(self):
+        self.k = 0
+
+    def step(self, u, s):
+        self.k += 1
+        for i in range(4):
+            s[S.SENSOR + i] = 0.5 * u[i] + 0.3 * math.sin(0.6283 * self.k + i)
+            s[S.CONTROL + i] = u[i] + 0.1
+        s[S.TACH] = 5.0 if self.k % 10 < 5 else 0.0
+        s[S.TACH_EDGE_AGE] = (self.k % 10) * 5e-4
+        s[S.TACH_EDGES] = self.k // 10
+        s[S.FLAGS] = 0
+
+
+def test_board_and_cboard_same_samples_and_summary():
+    rng = random.Random(5)
+    fs = 2000.0
+    boards = [B.Board(_FakePlant(), fs), C.CBoard(_FakePlant(), fs)]
+    assert isinstance(boards[1].wd, C.CWatchdog)
+    frames = [[], []]
+    buf = bytearray(66)
+    silent = 0
+    for k in range(1200):
+        for b in boards:
+            b.tick()
+        sp, sc = boards[0].sample, boards[1].sample
+        assert sp[S.FLAGS] == sc[S.FLAGS] and sp[S.SEQ] == sc[S.SEQ]
+        np.testing.assert_allclose(sc, sp, atol=TOL_V)
+        for i, (b, enc) in enumerate(zip(boards, (P.encode_sample_into, C.encode_sample_into))):
+            fb = bytearray(62)
+            enc(fb, b.sample)
+            frames[i].append(bytes(fb))
+        if silent:
+            silent -= 1
+            continue
+        if rng.random() < 0.005:
+            silent = rng.randint(10, 200)
+            continue
+        n = boards[0].n
+        flags = P.CMD_ARM if k == 0 or rng.random() < 0.003 else 0
+        ahead = np.array([[rng.uniform(-1, 1) for _ in range(4)] for _ in range(4)])
+        P.encode_command_into(buf, n, *(rng.uniform(-1, 1) for _ in range(4)), flags=flags,
+                              ahead=ahead, rot=0.8090169943749475, lead=rng.choice([1, 2, 37]))
+        if rng.random() < 0.15:
+            continue                                       # this answer is lost
+        for b in boards:
+            b.on_status(P.decode_command_frame(buf, b.rec), b.t + 0.0001)
+    # the C encoder makes the same frame from the Python board's sample
+    same = sum(C.encode_sample_into(bytearray(62), s) is not None for s in [boards[0].sample])
+    assert same == 1
+    fp = bytearray(62)
+    fc = bytearray(62)
+    P.encode_sample_into(fp, boards[0].sample)
+    C.encode_sample_into(fc, boards[0].sample)
+    assert fp == fc
+    wp, wc = boards[0].wd, boards[1].wd
+    for key in _COUNTERS:
+        assert getattr(wp, key) == getattr(wc, key), key
+    assert wp.trips >= 1 and wp.periods_bridged and wp.periods_unbridged
+    assert (boards[0].cmds_in, boards[0].answers, boards[0].cmds_stale) == \
+           (boards[1].cmds_in, boards[1].answers, boards[1].cmds_stale)
+    # frame for frame: equal where the float32 values are, which is everywhere the outputs
+    # were fresh or predicted (the continuation differs in the last float32 bits)
+    equal = sum(a == b for a, b in zip(*frames))
+    print(f"board vs cboard: {equal}/{len(frames[0])} sample frames byte-identical, "
+          f"trips {wp.trips}, bridged {wp.periods_bridged}, unbridged {wp.periods_unbridged}")
+    assert equal > len(frames[0]) // 2
+
+
+# --- the firmware glue (amb_fw.c) on the host HAL ---------------------------------------------
+def _lib():
+    lib = C.load()
+    lib.amb_fw_init.argtypes = [ct.c_void_p, ct.c_float, ct.c_int64, ct.c_float, ct.c_int,
+                                ct.c_uint32]
+    for f in ("amb_fw_on_sample_clock", "amb_fw_pump_tx"):
+        getattr(lib, f).argtypes = [ct.c_void_p]
+    lib.amb_fw_on_rx.argtypes = [ct.c_void_p, ct.c_char_p, ct.c_size_t]
+    lib.amb_host_fw_health.argtypes = [ct.c_void_p, ct.c_void_p]
+    return lib
+
+
+def test_firmware_loop_on_the_host_hal():
+    """amb_fw.c as the MCU runs it: sample clock -> frames out; command bytes in -> DAC; the PC
+    silent -> trip, fade along the continuation, 0 V; health counters."""
+    lib = _lib()
+    fw = (ct.c_uint8 * lib.amb_host_sizeof(3))()
+    fs = 2000.0
+    lib.amb_fw_init(fw, fs, 50_000_000, 0.02, 0, 0x100)
+    now = ct.c_int64.in_dll(lib, "amb_host_now_ns")
+    adc = (ct.c_float * 9).in_dll(lib, "amb_host_adc")
+    dac = (ct.c_float * 4).in_dll(lib, "amb_host_dac")
+    txlen = ct.c_size_t.in_dll(lib, "amb_host_tx_len")
+    tx = (ct.c_uint8 * 8192).in_dll(lib, "amb_host_tx")
+    txlen.value = 0
+    out = S.new_sample()
+    buf = bytearray(66)
+    rot = math.cos(2 * math.pi * 200 / fs)
+    dacs, flags = [], []
+    for n in range(300):
+        now.value = int(n * 1e9 / fs)
+        for i in range(9):
+            adc[i] = 0.01 * i + 0.001 * n
+        lib.amb_fw_on_sample_clock(fw)
+        lib.amb_fw_pump_tx(fw)
+        assert txlen.value == 62
+        assert P.decode_sample_frame(bytes(tx[:62]), out) == P.OK
+        txlen.value = 0
+        assert out[S.SEQ] == n and out[S.T] == pytest.approx(n / fs)
+        assert out[S.SENSOR] == pytest.approx(0.001 * n, abs=1e-6)
+        flags.append(int(out[S.FLAGS]))
+        if n < 100:                                   # answer, then go silent for good
+            c = [math.sin(2 * math.pi * 200 * n / fs + k) for k in range(4)]
+            P.encode_command_into(buf, n, *c, flags=P.CMD_ARM if n == 0 else 0, rot=rot)
+            now.value += 100_000
+            lib.amb_fw_on_rx(fw, bytes(buf), 66)
+            np.testing.assert_allclose(list(dac), np.float32(c), atol=1e-6)
+        dacs.append(list(dac))
+    h = (ct.c_uint32 * 20)()
+    lib.amb_host_fw_health(fw, h)
+    assert h[0] == 300 and h[1] == 300 and h[3] == 100 and h[4] == 100 and h[7] == 1
+    trip = next(i for i, f in enumerate(flags) if f & S.FLAG_WATCHDOG_TRIPPED)
+    assert 99 + 100 <= trip <= 99 + 102                # 50 ms after the last command
+    assert all(f & S.FLAG_UNBRIDGED for f in flags[101:trip])
+    late = h[9 + 9]
+    assert late == trip - 100                         # every armed period after the last answer
+    amp = [max(abs(x) for x in d) for d in dacs]
+    assert amp[trip + 40] == 0.0 and amp[trip + 20] < 0.6 * max(amp[trip - 5:trip])
