@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba-cache
 
-.PHONY: all venv demo test bench soak clean install-service
+.PHONY: all venv demo test bench soak clean install-service firmware-host firmware firmware-tools qemu-smoke
 
 all: test
 
@@ -20,8 +20,13 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m daemon.demo
 
-test: $(STAMP)
+test: $(STAMP) firmware-host
 	$(BIN)/python -m pytest -q
+
+# --- firmware/ (docs/firmware.md) ----------------------------------------------------------------
+# the C core as a shared library for amb-hil serve --board c and the conformance tests (system cc)
+firmware-host:
+	$(MAKE) -s -C firmware host
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
@@ -33,7 +38,7 @@ soak: $(STAMP)
 	$(BIN)/python -m bench.soak --minutes $(SOAK_MINUTES)
 
 clean:
-	rm -rf $(VENV) .numba-cache build *.egg-info .pytest_cache
+	rm -rf $(VENV) .numba-cache build *.egg-info .pytest_cache firmware/build
 
 # --- the systemd service (docs/service.md); run as root: sudo make install-service -----------
 # CONFIG: the example copied to /etc/ambd/ambd.yaml if that does not exist yet (never

@@ -376,6 +376,7 @@ class Bench:
         wd = b.wd
         return {
             "transport": link.kind,
+            "board": getattr(b, "kind", "py"),
             "link": link.describe(),
             "mode": "lockstep" if self.lockstep else "realtime",
             "fs": b.fs,
@@ -451,6 +452,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fault KIND@START[+DUR][:K=V,...] (repeatable; see hil_sim/inject.py)")
     p.add_argument("--rt-priority", type=int, default=0,
                    help="SCHED_FIFO priority for the bench (0 = normal scheduling)")
+    p.add_argument("--board", choices=("py", "c"), default="py",
+                   help="the board logic: py (the Python model, hil_sim/board.py; default) or c "
+                        "(the firmware's C core, firmware/core via hil_sim/cboard.py: watchdog, "
+                        "queue, continuation, fade and, on serial, the command parser)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at exit")
 
 
@@ -548,8 +553,19 @@ def run_serve(args: argparse.Namespace, *, plant=None, bus=None, ready=None, ben
             print(f"amb-hil serve: warning: SCHED_FIFO {args.rt_priority} not permitted ({e}); "
                   "running with normal scheduling", file=sys.stderr)
 
-    board = Board(plant, args.fs, args.watchdog_ms, injector if injector else None,
-                  args.trip_fade_ms)
+    board_cls = Board
+    if getattr(args, "board", "py") == "c":
+        from hil_sim import cboard
+        try:
+            cboard.load()
+        except (cboard.CBoardError, OSError) as e:
+            link.close()
+            return _fail(f"--board c: {e}")
+        board_cls = cboard.CBoard
+        if args.transport == "serial":
+            link.parser = cboard.CStreamParser()         # the firmware's parser on the pty
+    board = board_cls(plant, args.fs, args.watchdog_ms, injector if injector else None,
+                      args.trip_fade_ms)
     bench = Bench(board, link, lockstep=args.lockstep, seconds=args.seconds,
                   lockstep_timeout=args.lockstep_timeout)
     if bench_out is not None:
