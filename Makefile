@@ -28,6 +28,20 @@ test: $(STAMP) firmware-host
 firmware-host:
 	$(MAKE) -s -C firmware host
 
+# the cross toolchain and QEMU from the OS packages (CI: a fresh Debian machine, as root);
+# nothing is installed when both are already there
+FIRMWARE_TOOLS := gcc-arm-none-eabi qemu-system-arm
+firmware-tools:
+	@if command -v arm-none-eabi-gcc >/dev/null && command -v qemu-system-arm >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "firmware-tools: apt-get install $(FIRMWARE_TOOLS)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(FIRMWARE_TOOLS) >/dev/null; \
+	else echo "firmware-tools: arm-none-eabi-gcc or qemu-system-arm missing; install $(FIRMWARE_TOOLS) (apt-get, as root)" >&2; exit 1; fi
+
+# the STM32G474 image (.elf, .bin, sizes, cycle budget per sample)
+firmware: firmware-tools
+	$(MAKE) -s -C firmware firmware
+
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
 

@@ -13,6 +13,18 @@ HOST_CFLAGS := $(CSTD) $(WARN) -O2 -fPIC -Icore
 
 .PHONY: host fuzz firmware qemu clean
 
+# --- cross build (arm-none-eabi-gcc): a Cortex-M4F, no libc (the core needs only the compiler) ---
+ARM_CC   ?= arm-none-eabi-gcc
+ARM_SIZE ?= arm-none-eabi-size
+ARM_OBJCOPY ?= arm-none-eabi-objcopy
+ARM_FLAGS := -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard $(CSTD) -O2 -g \
+             -ffreestanding -fno-builtin-printf -ffunction-sections -fdata-sections $(WARN) \
+             -Wno-double-promotion -Icore -Icortexm
+ARM_LD    = -nostdlib -Wl,--gc-sections -Wl,-Map=$(basename $@).map -Lcortexm -lgcc
+F_CPU_HZ := 170000000
+G474_SRC := $(CORE) cortexm/crt.c stm32g474/hal_stm32g474.c stm32g474/main.c
+G474_ELF := $(BUILD)/ambalance-g474.elf
+
 host: $(BUILD)/libambcore.so
 
 $(BUILD)/libambcore.so: $(CORE) $(CORE_H) host/hal_host.c host/host_api.c | $(BUILD)
@@ -23,6 +35,15 @@ fuzz: $(BUILD)/fuzz_parser
 $(BUILD)/fuzz_parser: $(CORE) $(CORE_H) host/hal_host.c host/fuzz_parser.c | $(BUILD)
 	$(CC) $(CSTD) $(WARN) -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
 	  -fno-sanitize-recover=all -Icore -o $@ $(CORE) host/hal_host.c host/fuzz_parser.c -lm
+
+firmware: $(G474_ELF)
+	$(ARM_OBJCOPY) -O binary $(G474_ELF) $(BUILD)/ambalance-g474.bin
+	@$(ARM_SIZE) $(G474_ELF)
+	@echo "ambalance-g474.bin: $$(stat -c %s $(BUILD)/ambalance-g474.bin) bytes (flash 524288)"
+	@echo "cycle budget per sample at $(F_CPU_HZ) Hz: 2 kHz $$(( $(F_CPU_HZ) / 2000 )) cycles (500 us), 20 kHz $$(( $(F_CPU_HZ) / 20000 )) cycles (50 us)"
+
+$(G474_ELF): $(G474_SRC) $(CORE_H) stm32g474/regs.h stm32g474/hal_stm32g474.h cortexm/cm4.h stm32g474/stm32g474re.ld cortexm/cortexm.ld | $(BUILD)
+	$(ARM_CC) $(ARM_FLAGS) -Istm32g474 -Tstm32g474/stm32g474re.ld -o $@ $(G474_SRC) $(ARM_LD)
 
 $(BUILD):
 	mkdir -p $@

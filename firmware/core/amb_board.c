@@ -3,7 +3,6 @@
  * here in float32, with the same order of operations. */
 #include "amb_board.h"
 
-#include <math.h>
 #include <string.h>
 
 #define QMASK (AMB_QLEN - 1u)
@@ -19,7 +18,7 @@ void amb_wd_init(amb_wd_t *wd, int64_t default_timeout_ns, int32_t fade_n)
     memset(wd, 0, sizeof *wd);
     wd->default_timeout_ns = wd->timeout_ns = default_timeout_ns;
     wd->fade_n = fade_n > 0 ? fade_n : 0;
-    wd->rot = NAN;
+    wd->rot = AMB_NANF;
     wd->lead = 1;
     wd->trip_time_ns = -1;
 }
@@ -63,7 +62,7 @@ void amb_wd_command(amb_wd_t *wd, const amb_cmd_t *cmd, int64_t now_ns)
     copy4(wd->out, cmd->corr);
     wd->cmd_seq = cmd->seq;
     wd->seq_known = 1;
-    wd->rot = (cmd->rot >= -1.0f && cmd->rot <= 1.0f) ? cmd->rot : NAN;
+    wd->rot = (cmd->rot >= -1.0f && cmd->rot <= 1.0f) ? cmd->rot : AMB_NANF;
     wd->lead = (cmd->lead >= 1 && cmd->lead <= AMB_MAX_LEAD) ? cmd->lead : 0;
     if (!wd->lead)
         return;

@@ -2,7 +2,6 @@
  * ("Board-side loop (sketch)"), on the port's HAL. */
 #include "amb_fw.h"
 
-#include <math.h>
 #include <string.h>
 
 #include "amb_hal.h"
@@ -11,19 +10,19 @@ void amb_fw_init(amb_fw_t *fw, float fs, int64_t default_timeout_ns, float fade_
                  uint32_t can_id_base)
 {
     memset(fw, 0, sizeof *fw);
-    int32_t fade_n = (int32_t)lrintf(fade_s * fs);
+    int32_t fade_n = (int32_t)(fade_s * fs + 0.5f);     /* fade_s, fs > 0 */
     amb_wd_init(&fw->wd, default_timeout_ns, fade_n);
     amb_parser_init(&fw->parser);
     amb_fifo_init(&fw->fifo);
     fw->link = (uint8_t)link;
     fw->can_id_base = can_id_base;
-    fw->period_ns = (int64_t)llrintf(1e9f / fs);
+    fw->period_ns = (int64_t)(1e9f / fs + 0.5f);
 }
 
 static float edge_age_s(int64_t now, int64_t edge)
 {
     if (edge < 0)
-        return NAN;
+        return AMB_NANF;
     float a = (float)(now - edge) * 1e-9f;
     return a > 60.0f ? 60.0f : a < 0.0f ? 0.0f : a;   /* docs: saturate at 60 s */
 }

@@ -2,7 +2,6 @@
  * Mirrors drivers/protocol.py (the reference) rule for rule; see amb_wire.h. */
 #include "amb_wire.h"
 
-#include <math.h>
 #include <string.h>
 
 /* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor (check 0x29B1). */
@@ -90,7 +89,7 @@ static int store_command(const uint8_t *d, amb_cmd_t *cmd)
         if (!(c[i] >= -AMB_COMMAND_VOLT_LIMIT && c[i] <= AMB_COMMAND_VOLT_LIMIT))
             return AMB_BAD_VALUE;                       /* NaN fails too */
     }
-    float rot = NAN;
+    float rot = AMB_NANF;
     int full = version != 1;
     if (full) {
         rot = rdf(d + 58);
@@ -182,7 +181,7 @@ void amb_cmd_to_rec(const amb_cmd_t *cmd, double *rec)
     rec[6] = cmd->wd_us;
     rec[7] = cmd->version;
     for (int i = 0; i < AMB_N_AHEAD; i++)
-        rec[8 + i] = cmd->ahead[i] == AMB_AHEAD_NONE ? (double)NAN : cmd->ahead[i] * 0.0005;
+        rec[8 + i] = cmd->ahead[i] == AMB_AHEAD_NONE ? (double)AMB_NANF : cmd->ahead[i] * 0.0005;
     rec[24] = cmd->rot;
     rec[25] = cmd->lead;
 }

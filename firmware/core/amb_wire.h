@@ -33,6 +33,7 @@
 #define AMB_AHEAD_NONE (-32768)
 #define AMB_AHEAD_RAW_LIMIT 20000
 #define AMB_COMMAND_VOLT_LIMIT 10.0f
+#define AMB_NANF (__builtin_nanf(""))   /* no libm: the core needs only the compiler */
 
 /* decode status, the same numbers as drivers.protocol */
 enum {

@@ -1,0 +1,8 @@
+/* STM32G474RE: 512 KiB flash at 0x08000000, SRAM1 + SRAM2 96 KiB at 0x20000000 (RM0440 2.2). */
+ENTRY(Reset_Handler)
+MEMORY
+{
+    FLASH (rx)  : ORIGIN = 0x08000000, LENGTH = 512K
+    RAM   (rwx) : ORIGIN = 0x20000000, LENGTH = 96K
+}
+INCLUDE cortexm.ld
