@@ -20,7 +20,7 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m daemon.demo
 
-test: $(STAMP) firmware-host
+test: $(STAMP) firmware-host firmware-tools
 	$(BIN)/python -m pytest -q
 
 # --- firmware/ (docs/firmware.md) ----------------------------------------------------------------

@@ -45,6 +45,16 @@ firmware: $(G474_ELF)
 $(G474_ELF): $(G474_SRC) $(CORE_H) stm32g474/regs.h stm32g474/hal_stm32g474.h cortexm/cm4.h stm32g474/stm32g474re.ld cortexm/cortexm.ld | $(BUILD)
 	$(ARM_CC) $(ARM_FLAGS) -Istm32g474 -Tstm32g474/stm32g474re.ld -o $@ $(G474_SRC) $(ARM_LD)
 
+QEMU_SRC := $(CORE) cortexm/crt.c qemu/main.c
+QEMU_ELF := $(BUILD)/ambalance-qemu-$(QEMU_FS)hz.elf
+QEMU_FS  ?= 2000
+
+qemu: $(QEMU_ELF)
+	@$(ARM_SIZE) $(QEMU_ELF)
+
+$(QEMU_ELF): $(QEMU_SRC) $(CORE_H) cortexm/cm4.h qemu/lm3s6965.ld cortexm/cortexm.ld | $(BUILD)
+	$(ARM_CC) $(ARM_FLAGS) -DAMB_FS=$(QEMU_FS)u -Tqemu/lm3s6965.ld -o $@ $(QEMU_SRC) $(ARM_LD)
+
 $(BUILD):
 	mkdir -p $@
 
