@@ -1,12 +1,15 @@
 /* host_api.c - the flat accessors hil_sim/cboard.py (ctypes) needs beside the core's own
  * functions: struct sizes and the watchdog's state as two arrays (no struct mirroring in
  * Python, so the layout may change freely). */
+#define _POSIX_C_SOURCE 199309L
 #include <math.h>
 #include <stddef.h>
+#include <time.h>
 
 #include "amb_board.h"
 #include "amb_fw.h"
 #include "amb_wire.h"
+#include <string.h>
 
 size_t amb_host_sizeof(int which)
 {
@@ -98,4 +101,40 @@ void amb_host_cmd_from_rec(const double *rec, amb_cmd_t *cmd)
     }
     cmd->rot = (float)rec[24];
     cmd->lead = (uint16_t)rec[25];
+}
+
+/* The core's cost per sample on this host (bench/bench_firmware.py): n periods of check +
+ * output_for, a command answering most of them (every 10th late, a stall of 200 periods every
+ * 5,000 with the re-arm after it); returns the elapsed ns (CLOCK_MONOTONIC). */
+int64_t amb_host_bench_core(uint32_t n, float fs)
+{
+    static amb_wd_t wd;
+    amb_wd_init(&wd, AMB_WATCHDOG_DEFAULT_NS, (int32_t)(0.020f * fs + 0.5f));
+    amb_cmd_t c;
+    memset(&c, 0, sizeof c);
+    c.version = 3;
+    c.lead = 1;
+    c.rot = 0.809017f;
+    for (int i = 0; i < AMB_N_AHEAD; i++)
+        c.ahead[i] = (int16_t)(100 * i - 700);
+    int64_t period = (int64_t)(1e9f / fs);
+    struct timespec t0, t1;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    volatile float sink = 0.0f;
+    for (uint32_t k = 0; k < n; k++) {
+        int64_t now = (int64_t)k * period;
+        amb_wd_check(&wd, now);
+        const float *o = amb_wd_output_for(&wd, k);
+        sink += o[0];
+        uint32_t phase = k % 5000u;
+        if (phase >= 4800u || k % 10u == 9u)
+            continue;                       /* late, or the PC stalled */
+        c.seq = k;
+        c.flags = phase == 0 ? AMB_CMD_ARM : 0;
+        c.corr[0] = (float)(k & 63u) * 0.01f;
+        amb_wd_command(&wd, &c, now + period / 2);
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    (void)sink;
+    return (int64_t)(t1.tv_sec - t0.tv_sec) * 1000000000ll + (t1.tv_nsec - t0.tv_nsec);
 }
