@@ -13,32 +13,20 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import time
 
 import pytest
 import test_e2e_transports as E
+from _procs import ServeProc
 
 pytestmark = E.pytestmark
 
 
-class CBench(E.Bench):
-    """``amb-hil serve --board c --transport serial --json`` (stderr in a file)."""
-
-    def __init__(self, tmp, name: str, link: str):     # noqa: D401 - same fields as E.Bench
-        self.err_path = tmp / f"{name}.err"
-        self.err = open(self.err_path, "w")
-        cmd = [E.PY, "-m", "hil_sim.serve", "--transport", "serial", "--link", link, "--json",
-               "--rt-priority", E.BENCH_PRIO, "--board", "c"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.err, text=True,
-                                     env=E._env(), cwd=E.ROOT)
-        self.summary = None
-
-
 @pytest.mark.slow
-def test_serial_daemon_against_the_c_board_converges_and_trips_when_killed(tmp_path):
+def test_serial_daemon_against_the_c_board_converges_and_trips_when_killed(tmp_path, cpu_noise):
     link = str(tmp_path / "board")
-    bench = CBench(tmp_path, "cbench", link)
+    bench = ServeProc(tmp_path, "cbench", "serial", link=link, priority=E.BENCH_PRIO,
+                      args=("--board", "c"))
     d = None
     try:
         bench.wait_ready()
@@ -49,11 +37,11 @@ def test_serial_daemon_against_the_c_board_converges_and_trips_when_killed(tmp_p
         end = time.monotonic() + E.CONVERGE_S + 4.0
         while time.monotonic() < end and t20 is None:
             time.sleep(0.1)
-            t20, _ = E._first_20db(d.poller.obs, t_on)
-        st = d.poller.obs[-1][1]
+            t20 = E._first_20db(d.poller.obs, t_on, axes=("1x",))["1x"]
+        st = d.poller.latest()
         assert t20 is not None and t20 <= E.CONVERGE_S, \
             f"1x did not reach 20 dB within {E.CONVERGE_S} s on the C board: {st['axes']['1x']}"
-        loop_pid = next(e["pid"] for e in d.events() if e["event"] == "loop_starting")
+        loop_pid = d.loop_pid()
         d.poller.stop_evt.set()
         d.poller.join(5)
         os.kill(d.proc.pid, signal.SIGKILL)

@@ -20,6 +20,7 @@ import time
 
 import pytest
 import test_e2e_transports as E
+from _procs import AmbdProc
 
 from hil_sim import cboard as C
 
@@ -30,27 +31,6 @@ QEMU = "qemu-system-arm"
 # at 2 kHz; 250 Hz (16.5 kB/s each way) fits.  The core is the same at any fs.
 FS = 250
 LOG_RE = re.compile(r"^amb t_ms=(\d+)(.*)$")
-
-
-class QDaemon(E.Daemon):
-    """``ambd --driver serial`` on the QEMU board's pty, at the board's ``fs``.  No axis is
-    switched on: the shipped secondary path is for 2 kHz, so at this rate the daemon sends its
-    (zero) corrections, arms and feeds the board, which is what this test is about."""
-
-    def __init__(self, tmp, name: str, link: str, fs: float, seconds: float):  # noqa: D401
-        self.tmp = tmp
-        self.sock = str(tmp / f"{name}.sock")
-        self.log_path = tmp / f"{name}.log"
-        self.log = open(self.log_path, "w")
-        cfg = tmp / f"{name}.yaml"
-        cfg.write_text(f"fs: {fs:g}\ntelemetry: {{record_dir: '{tmp}'}}\n"
-                       f"driver: {{kind: serial, serial: {{url: '{link}'}}}}\n")
-        cmd = [E.PY, "-m", "daemon.cli", "--config", str(cfg), "--socket", self.sock,
-               "--seconds", str(seconds), "--summary-json", "--log-format", "json",
-               "--priority", E.LOOP_PRIO]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True,
-                                     env=E._env(), cwd=E.ROOT)
-        self.poller = None
 
 
 def _build() -> str:
@@ -154,7 +134,10 @@ def _attempt(elf: str, tmp_path) -> list[str]:
         assert m, f"qemu did not report its pty: {first!r}"
         pts = m.group(1)
         _wait_line(log, lambda x: x["samples"] > 0, 30, "samples made")
-        d = QDaemon(tmp_path, "ambd", pts, FS, seconds=60.0)
+        # no axis switched on: the shipped secondary path is for 2 kHz, so at this rate the
+        # daemon sends (zero) corrections, arms and feeds the board: what this test is about
+        d = AmbdProc(tmp_path, "ambd", "serial", link=pts, seconds=60.0, enable_at=None,
+                     priority=E.LOOP_PRIO, config=f"fs: {FS:g}\n")
         d.wait_ready()
         ours = {os.getpid(), qemu.pid} | _descendants(d.proc.pid)
         live = _wait_line(log, lambda x: x["armed"] and x["applied"] > 2 * FS, 90,
