@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba-cache
 
-.PHONY: all venv demo test bench soak clean install-service install-tools verify-service cli-docs
+.PHONY: all venv demo test bench soak clean install-service install-tools verify-service cli-docs firmware-host firmware firmware-tools qemu-smoke
 
 all: test
 
@@ -20,8 +20,27 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m daemon.demo
 
-test: $(STAMP)
+test: $(STAMP) firmware-host firmware-tools
 	$(BIN)/python -m pytest -q
+
+# --- firmware/ (docs/firmware.md) ----------------------------------------------------------------
+# the C core as a shared library for amb-hil serve --board c and the conformance tests (system cc)
+firmware-host:
+	$(MAKE) -s -C firmware host
+
+# the cross toolchain and QEMU from the OS packages (CI: a fresh Debian machine, as root);
+# nothing is installed when both are already there
+FIRMWARE_TOOLS := gcc-arm-none-eabi qemu-system-arm
+firmware-tools:
+	@if command -v arm-none-eabi-gcc >/dev/null && command -v qemu-system-arm >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "firmware-tools: apt-get install $(FIRMWARE_TOOLS)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(FIRMWARE_TOOLS) >/dev/null; \
+	else echo "firmware-tools: arm-none-eabi-gcc or qemu-system-arm missing; install $(FIRMWARE_TOOLS) (apt-get, as root)" >&2; exit 1; fi
+
+# the STM32G474 image (.elf, .bin, sizes, cycle budget per sample)
+firmware: firmware-tools
+	$(MAKE) -s -C firmware firmware
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.run
@@ -33,7 +52,7 @@ soak: $(STAMP)
 	$(BIN)/python -m bench.soak --minutes $(SOAK_MINUTES)
 
 clean:
-	rm -rf $(VENV) .numba-cache build *.egg-info .pytest_cache
+	rm -rf $(VENV) .numba-cache build *.egg-info .pytest_cache firmware/build
 
 # man pages and shell completions (share/), generated from the three parsers and checked in
 # (tests/test_cli_docs.py fails when they are stale); shtab comes with the dev extra

@@ -1,0 +1,62 @@
+# firmware/: the board's end of the wire in C (docs/firmware.md).
+#   make -C firmware host      build/libambcore.so (the core for amb-hil serve --board c)
+#   make -C firmware fuzz      build/fuzz_parser (ASan + UBSan)
+#   make -C firmware firmware  the STM32G474 .elf/.bin (needs arm-none-eabi-gcc)
+#   make -C firmware qemu      the mps2-an386 smoke-test image
+CC       ?= cc
+BUILD    ?= build
+CORE     := core/amb_wire.c core/amb_board.c core/amb_fw.c
+CORE_H   := core/amb_wire.h core/amb_board.h core/amb_fw.h core/amb_hal.h
+WARN     := -Wall -Wextra -Werror -Wshadow -Wdouble-promotion -Wconversion -Wno-sign-conversion
+CSTD     := -std=c11 -ffp-contract=off
+HOST_CFLAGS := $(CSTD) $(WARN) -O2 -fPIC -Icore
+
+.PHONY: host fuzz firmware qemu clean
+
+# --- cross build (arm-none-eabi-gcc): a Cortex-M4F, no libc (the core needs only the compiler) ---
+ARM_CC   ?= arm-none-eabi-gcc
+ARM_SIZE ?= arm-none-eabi-size
+ARM_OBJCOPY ?= arm-none-eabi-objcopy
+ARM_FLAGS := -mcpu=cortex-m4 -mthumb -mfpu=fpv4-sp-d16 -mfloat-abi=hard $(CSTD) -O2 -g \
+             -ffreestanding -fno-builtin-printf -ffunction-sections -fdata-sections $(WARN) \
+             -Wno-double-promotion -Icore -Icortexm
+ARM_LD    = -nostdlib -Wl,--gc-sections -Wl,-Map=$(basename $@).map -Lcortexm -lgcc
+F_CPU_HZ := 170000000
+G474_SRC := $(CORE) cortexm/crt.c stm32g474/hal_stm32g474.c stm32g474/main.c
+G474_ELF := $(BUILD)/ambalance-g474.elf
+
+host: $(BUILD)/libambcore.so
+
+$(BUILD)/libambcore.so: $(CORE) $(CORE_H) host/hal_host.c host/host_api.c | $(BUILD)
+	$(CC) $(HOST_CFLAGS) -shared -o $@ $(CORE) host/hal_host.c host/host_api.c -lm
+
+fuzz: $(BUILD)/fuzz_parser
+
+$(BUILD)/fuzz_parser: $(CORE) $(CORE_H) host/hal_host.c host/fuzz_parser.c | $(BUILD)
+	$(CC) $(CSTD) $(WARN) -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
+	  -fno-sanitize-recover=all -Icore -o $@ $(CORE) host/hal_host.c host/fuzz_parser.c -lm
+
+firmware: $(G474_ELF)
+	$(ARM_OBJCOPY) -O binary $(G474_ELF) $(BUILD)/ambalance-g474.bin
+	@$(ARM_SIZE) $(G474_ELF)
+	@echo "ambalance-g474.bin: $$(stat -c %s $(BUILD)/ambalance-g474.bin) bytes (flash 524288)"
+	@echo "cycle budget per sample at $(F_CPU_HZ) Hz: 2 kHz $$(( $(F_CPU_HZ) / 2000 )) cycles (500 us), 20 kHz $$(( $(F_CPU_HZ) / 20000 )) cycles (50 us)"
+
+$(G474_ELF): $(G474_SRC) $(CORE_H) stm32g474/regs.h stm32g474/hal_stm32g474.h cortexm/cm4.h stm32g474/stm32g474re.ld cortexm/cortexm.ld | $(BUILD)
+	$(ARM_CC) $(ARM_FLAGS) -Istm32g474 -Tstm32g474/stm32g474re.ld -o $@ $(G474_SRC) $(ARM_LD)
+
+QEMU_SRC := $(CORE) cortexm/crt.c qemu/main.c
+QEMU_ELF := $(BUILD)/ambalance-qemu-$(QEMU_FS)hz.elf
+QEMU_FS  ?= 2000
+
+qemu: $(QEMU_ELF)
+	@$(ARM_SIZE) $(QEMU_ELF)
+
+$(QEMU_ELF): $(QEMU_SRC) $(CORE_H) cortexm/cm4.h qemu/lm3s6965.ld cortexm/cortexm.ld | $(BUILD)
+	$(ARM_CC) $(ARM_FLAGS) -DAMB_FS=$(QEMU_FS)u -Tqemu/lm3s6965.ld -o $@ $(QEMU_SRC) $(ARM_LD)
+
+$(BUILD):
+	mkdir -p $@
+
+clean:
+	rm -rf $(BUILD)
