@@ -128,7 +128,7 @@ class LoopConfig:
     probe_host_s: float = opt(2.0, "At start-up, measure the host's wake-up latency for this "
                               "long (as cyclictest does) and warn when the horizon does not "
                               "cover its p99.9; 0 = skip.", lo=0.0, hi=60.0)
-    ready_timeout_s: float = opt(600.0, "Longest wait for the loop to report ready (driver "
+    ready_timeout_s: float = opt(300.0, "Longest wait for the loop to report ready (driver "
                                  "open, kernels compiled, ticking); a cold numba cache is slow.",
                                  lo=1.0, hi=3600.0)
 

@@ -178,7 +178,7 @@ def test_sim_realtime_late_reader_steps_on_the_predictions():
         n = drv.read_block(block, 0.05)
         assert n >= 1 + S.AHEAD, n
         np.testing.assert_array_equal(block[:n, S.SEQ], np.arange(seq + 1, seq + 1 + n))
-        steps = plant.u_log[n_before:]
+        steps = plant.u_log[seq:]                   # u_log[k]: the output over period k
         # the answered period got cmd -- or, had the write come after that period ended (a
         # loaded host), the ARM's zero; either way the next ones got the look-ahead rows
         assert np.array_equal(steps[0], cmd) or not np.any(steps[0]), steps[0]
