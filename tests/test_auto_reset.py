@@ -46,12 +46,12 @@ def kick_driver(**kw):
             self.n_silent = 0
             self.zero = np.zeros(4)
 
-        def read(self, sample, timeout_s, latest=False):
+        def read_block(self, block, timeout_s):
             if 0 <= self.silent_at <= self.n_writes and self.n_silent < self.silent_reads:
                 self.n_silent += 1          # the board fell silent: a read timeout each time
                 time.sleep(timeout_s)
-                return False
-            return super().read(sample, timeout_s, latest)
+                return 0
+            return super().read_block(block, timeout_s)
 
         def write(self, cmd, *more, **kw):
             n = self.n_writes
@@ -184,10 +184,10 @@ def test_displacement_fault_is_reset_automatically_then_the_budget_runs_out(monk
 @pytest.mark.needs_jit
 def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
     """One kick; the operator disables 1x while its fault waits; the board then falls silent
-    (samples_lost) for 0.5 s of wall time.  1x is never reset automatically; the other
+    (samples_lost) for 0.5 s of wall time (5 read timeouts of 0.1 s).  1x is never reset automatically; the other
     latched axes are, but only after the samples are back."""
     sup, log = _supervisor(monkeypatch, {"auto_reset": {"after_s": 2.0}},
-                           KICK_AT="8000", KICK_TICKS=6, SILENT_AT=8300, SILENT_READS=50)
+                           KICK_AT="8000", KICK_TICKS=6, SILENT_AT=8300, SILENT_READS=5)
     seen = {"disabled": False, "safe_wall": []}
 
     def watch(st):

@@ -250,22 +250,24 @@ def gappy_driver(**kw):
             self.n_log = 0
             self.silent = False
 
-        def read(self, sample, timeout_s, latest=False):
+        def read_block(self, block, timeout_s):
             self.n_reads += 1
             self.silent = self.loss_from <= self.n_reads < self.loss_from + self.loss_reads
             if self.silent:
+                # the link is dead (the board's samples never arrive): drop what it made meanwhile
                 time.sleep(timeout_s)
-                return False
-            return super().read(sample, timeout_s, latest)
+                self._board.fifo.clear()
+                return 0
+            return super().read_block(block, timeout_s)
 
-        def write(self, cmd, ahead=None, rot=None, lead=1):
+        def write(self, cmd, ahead=None, rot=None, lead=1, *, seq=None):
             if self.n_log < len(self.log):
                 row = self.log[self.n_log]
                 row[0] = time.monotonic()
                 row[1] = 1.0 if self.silent else 0.0
                 row[2:6] = cmd
                 self.n_log += 1
-            super().write(cmd, ahead, rot, lead)
+            super().write(cmd, ahead, rot, lead, seq=seq)
 
         def close(self):
             np.save(os.environ["GAPPY_OUT"], self.log[:self.n_log])
@@ -312,17 +314,17 @@ def test_loss_of_samples_safe_state_and_recovery(tmp_path, monkeypatch, cpu_nois
     finally:
         sup.close()
     log = np.load(out)
-    silent = log[:, 1] == 1.0
-    assert silent.sum() >= 20
-    i0 = int(np.argmax(silent))
-    # before the loss the correction was live; the first write after the board fell silent is
-    # zero, within 20 ms of the last good sample, and every write while silent is zero
+    # nothing is written while no sample comes (a command answers a sample; the board's
+    # watchdog fades a silent PC out): the writes stop for the whole silence ...
+    assert not np.any(log[:, 1] == 1.0), "a command was written while the board was silent"
+    gaps = np.diff(log[:, 0])
+    i0 = int(np.argmax(gaps)) + 1
+    assert gaps[i0 - 1] >= 0.15, gaps.max()
+    # ... before it the correction was live; after it the correction does not jump back: the
+    # board tripped (silent > watchdog), the loop re-arms it and the correction fades in, and
+    # it is live again at the end on the axes without a fault
     assert np.abs(log[i0 - 50:i0, 2:6]).max() > 0.01
-    assert np.all(log[silent, 2:6] == 0.0)
-    assert log[i0, 0] - log[i0 - 1, 0] < 0.020
-    # after it: the correction does not jump back, it fades in (the bank re-acquires the tach
-    # first), and it is live again at the end on the axes without a fault
-    after = log[~silent][i0:]
+    after = log[i0:]
     assert np.abs(after[:2, 2:6]).max() < 0.5 * np.abs(log[i0 - 50:i0, 2:6]).max()
     live = [i for i, a in enumerate(("1x", "1y", "2x", "2y")) if axes_end[a][1] is None]
     assert live, axes_end

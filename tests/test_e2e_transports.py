@@ -50,7 +50,7 @@ ENABLE_AT = 0.5                # s after the loop ticks
 RUN_S = 8.0                    # a convergence run: 0.5 s uncontrolled, 7.5 s balancing
 CONVERGE_S = 4.0               # every axis must reach 20 dB within this long after the enable
 ATT_DB = 20.0
-DETECT_S = 0.020               # loss of samples detected within 20 ms
+DETECT_S = 0.5                 # silence reported within sample_timeout_s (0.1 s) + status polling
 
 pytestmark = [
     pytest.mark.realtime,
@@ -289,10 +289,11 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_bench_killed_safe_within_20ms_keeps_running_and_recovers(tmp_path, cpu_noise):
+def test_bench_killed_safe_nothing_sent_keeps_running_and_recovers(tmp_path, cpu_noise):
     """CAN FD over udp_multicast, with a third node on the bus listening (kernel timestamps):
-    SIGKILL the bench; the daemon's first zero command follows the last sample within 20 ms; it
-    reports safe/samples_lost, keeps running, and converges again on a new bench."""
+    SIGKILL the bench; the daemon sends nothing after its answer to the last sample (the board's
+    watchdog fades a silent PC out), reports safe/samples_lost, keeps running, and converges
+    again on a new bench."""
     from drivers import protocol as P
     from drivers import sample as S
     group = mcast_group()
@@ -325,14 +326,13 @@ def test_bench_killed_safe_within_20ms_keeps_running_and_recovers(tmp_path, cpu_
         t_safe, st = d.poller.wait_for(lambda s: s["safety"]["reason"] == "samples_lost", 10,
                                        "samples_lost after SIGKILL of the bench", d.proc)
         assert st["state"] == "safe", st
-        assert all(st["axes"][a]["correction_v"] == 0.0 for a in ("1x", "1y", "2x", "2y")), st["axes"]
+        detect = t_safe - (time.monotonic() - (time.time() - t_kill))
         sid = P.CAN_ID_BASE_DEFAULT + P.CAN_ID_SAMPLE_OFFSET
         cid = P.CAN_ID_BASE_DEFAULT + P.CAN_ID_COMMAND_OFFSET
         # the listener may be held off the CPU: wait until it has read 0.3 s of the aftermath
         end = time.monotonic() + 20.0
         while time.monotonic() < end and not (sniffer.frames and sniffer.frames[-1][0] > t_kill + 0.3):
             time.sleep(0.02)
-        # the wire: last sample frame, then the daemon's commands
         frames = [f for f in sniffer.frames if f[0] <= t_kill + 0.3]
         samples = [f for f in frames if f[1] == sid]
         assert samples, "the listener saw no sample frames"
@@ -345,30 +345,21 @@ def test_bench_killed_safe_within_20ms_keeps_running_and_recovers(tmp_path, cpu_
         for t, i, data in frames:
             if i == cid and t > t_last and P.decode_command_can(data, rec) == P.OK:
                 after.append((t, int(rec[P.CMD_SEQ]), rec[P.CMD_CORR:P.CMD_CORR + 4].copy()))
-        # the first command after the last sample answers it; the next one is the loop's
-        # reaction to the loss (a read that timed out)
-        assert len(after) >= 2, f"fewer than 2 commands on the wire after the last sample: {after}"
-        live_answer = after[:1]
-        t_zero, q_zero, c_zero = after[1]
-        assert not np.any(c_zero), after[:3]
-        zeros = after[1:]
-        detect = t_zero - t_last
         print(f"\nbench SIGKILL: last sample seq {last_seq} at kill{(t_last - t_kill) * 1e3:+.2f} ms; "
-              f"answer {[(round((a[0] - t_last) * 1e3, 2), a[2].round(3).tolist()) for a in live_answer]}; "
-              f"first zero command {detect * 1e3:.2f} ms after the last sample "
-              f"(kill{(t_zero - t_kill) * 1e3:+.2f} ms); zero commands in the next 0.3 s: {len(zeros)}; "
-              f"status said samples_lost after {(t_safe - (time.monotonic() - (time.time() - t_kill))) * 1e3:.0f} ms")
+              f"commands after it {[(round((a[0] - t_last) * 1e3, 2), a[1]) for a in after]}; status "
+              f"said samples_lost {detect * 1e3:.0f} ms after the kill")
+        # a command answers a sample: after the last one the daemon sends at most the answer to
+        # it (and an ARM) -- no zero command that would land on a board that is still alive as a
+        # kick; the board's own watchdog fades the correction out (docs/safety.md)
+        assert all(q == last_seq for t, q, c in after), after
+        assert len(after) <= 2, after
         # the correction was live on the wire just before
         before = [c for t, i, data in frames if i == cid and t_last - 0.05 < t <= t_last
                   and P.decode_command_can(data, rec) == P.OK
                   for c in [rec[P.CMD_CORR:P.CMD_CORR + 4].copy()]]
         assert before and max(abs(c[0]) for c in before) > 0.01, before[-5:]
-        # the listener saw every frame up to the end (the daemon answered the sample it saw last)
-        assert q_zero == last_seq, (q_zero, last_seq)
-        assert detect <= DETECT_S, f"loss of samples detected after {detect * 1e3:.2f} ms"
-        assert live_answer[0][1] == last_seq
-        assert all(not np.any(c) for t, q, c in zeros)   # stays zero
-        assert len(zeros) >= 5          # one per read timeout (10 ms): it keeps running
+        # silence is told from a late board within safety.sample_timeout_s (0.1 s) + the poll
+        assert detect <= DETECT_S, f"loss of samples reported after {detect * 1e3:.2f} ms"
         # keeps running, alive and answering
         assert d.proc.poll() is None
         st1 = d.poller.latest()
