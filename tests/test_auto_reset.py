@@ -57,8 +57,10 @@ def kick_driver(**kw):
             n = self.n_writes
             self.n_writes += 1
             if any(k <= n < k + self.kick_ticks for k in self.kick_at):
-                # the output drops to 0 V (and so does anything sent along to stand in for it)
-                more = tuple(np.zeros_like(np.asarray(x, dtype=float)) for x in more)
+                # the output drops to 0 V (and so does anything sent along to stand in for it:
+                # the predictions and the rotation; the lead stays what it was)
+                more = tuple(np.zeros_like(np.asarray(x, dtype=float)) if i < 2 else x
+                             for i, x in enumerate(more))
                 return super().write(self.zero, *more, **kw)
             return super().write(cmd, *more, **kw)
 
