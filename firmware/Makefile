@@ -11,7 +11,7 @@ WARN     := -Wall -Wextra -Werror -Wshadow -Wdouble-promotion -Wconversion -Wno-
 CSTD     := -std=c11 -ffp-contract=off
 HOST_CFLAGS := $(CSTD) $(WARN) -O2 -fPIC -Icore
 
-.PHONY: host fuzz firmware qemu clean
+.PHONY: host fuzz firmware qemu qemu-cost clean
 
 # --- cross build (arm-none-eabi-gcc): a Cortex-M4F, no libc (the core needs only the compiler) ---
 ARM_CC   ?= arm-none-eabi-gcc
@@ -54,6 +54,24 @@ qemu: $(QEMU_ELF)
 
 $(QEMU_ELF): $(QEMU_SRC) $(CORE_H) cortexm/cm4.h qemu/lm3s6965.ld cortexm/cortexm.ld | $(BUILD)
 	$(ARM_CC) $(ARM_FLAGS) -DAMB_FS=$(QEMU_FS)u -Tqemu/lm3s6965.ld -o $@ $(QEMU_SRC) $(ARM_LD)
+
+# instructions per sample on the emulated M4F: the self-test image (a PC inside the firmware)
+# under qemu -icount shift=0 (1 ns of virtual time per instruction; SysTick counts 12 MHz)
+QEMU_COST_S ?= 6
+qemu-cost: | $(BUILD)
+	@for fs in 2000 20000; do \
+	  $(ARM_CC) $(ARM_FLAGS) -DAMB_FS=$${fs}u -DAMB_SELFTEST=1 -Tqemu/lm3s6965.ld \
+	    -o $(BUILD)/ambalance-qemu-cost-$$fs.elf $(QEMU_SRC) -nostdlib -Wl,--gc-sections -Lcortexm -lgcc || exit 1; \
+	  rm -f $(BUILD)/cost-$$fs.log; \
+	  timeout -k 1 $(QEMU_COST_S) qemu-system-arm -M lm3s6965evb -cpu cortex-m4 -icount shift=0 -nographic \
+	    -monitor none -kernel $(BUILD)/ambalance-qemu-cost-$$fs.elf -serial null \
+	    -serial file:$(BUILD)/cost-$$fs.log >/dev/null 2>&1; \
+	  tail -n 1 $(BUILD)/cost-$$fs.log | tr ' ' '\n' | awk -F= -v fs=$$fs ' \
+	    {v[$$1]=$$2} END { k=1e9/12e6; \
+	      if (v["isr_n"] == 0 || v["cmd_n"] == 0) { print "qemu-cost: no samples or no commands at " fs " Hz"; exit 1 } \
+	      printf "qemu-cost %d Hz: sample interrupt %.0f instructions mean, %.0f max (%d samples); command %.0f mean, %.0f max (%d commands); budget at 170 MHz %d cycles\n", \
+	        fs, v["isr_ct_sum"]*k/v["isr_n"], v["isr_ct_max"]*k, v["isr_n"], v["cmd_ct_sum"]*k/v["cmd_n"], v["cmd_ct_max"]*k, v["cmd_n"], 170e6/fs }' || exit 1; \
+	done
 
 $(BUILD):
 	mkdir -p $@

@@ -170,3 +170,24 @@ def _attempt(elf: str, tmp_path) -> list[str]:
             qemu.wait(10)
         except subprocess.TimeoutExpired:
             qemu.kill()
+
+
+COST_RE = re.compile(r"qemu-cost (\d+) Hz: sample interrupt (\d+) instructions mean, (\d+) max "
+                     r"\((\d+) samples\); command (\d+) mean, (\d+) max \((\d+) commands\)")
+
+
+def test_qemu_instructions_per_sample_within_the_budget():
+    """``make -C firmware qemu-cost``: the self-test image (a PC inside the firmware answering
+    9 samples in 10, with a stall and re-arm every 5,000) under ``qemu -icount shift=0``, which
+    counts instructions, not cycles.  The worst sample interrupt plus the worst command must
+    take at most half of the 8,500 cycles a sample has at 20 kHz on a 170 MHz core (room for a
+    CPI of 2 and for the ADC conversions, which QEMU does not model)."""
+    r = subprocess.run(["make", "-s", "-C", C.FIRMWARE_DIR, "qemu-cost"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, f"make -C firmware qemu-cost: {r.stderr}{r.stdout}"
+    print(r.stdout)
+    rows = COST_RE.findall(r.stdout)
+    assert len(rows) == 2, r.stdout
+    for fs, isr_mean, isr_max, n_s, cmd_mean, cmd_max, n_c in (map(int, x) for x in rows):
+        assert n_s > 1000 and n_c > 0.8 * n_s
+        assert int(isr_max) + int(cmd_max) <= 8500 // 2, (fs, isr_max, cmd_max)

@@ -22,6 +22,9 @@
 #ifndef AMB_FS
 #define AMB_FS 2000u
 #endif
+#ifndef AMB_SELFTEST
+#define AMB_SELFTEST 0
+#endif
 #ifndef AMB_SPIN_HZ
 #define AMB_SPIN_HZ 50u                       /* the synthetic rotor: 3,000 rpm */
 #endif
@@ -104,6 +107,7 @@ void hal_adc_read(float sensor[4], float control[4], float *tach)
 }
 
 static float max_out;
+static uint32_t isr_ct_sum, isr_ct_max, isr_n, cmd_ct_sum, cmd_ct_max, cmd_n;
 
 void hal_dac_write(const float corr[4])
 {
@@ -233,16 +237,80 @@ static void report(uint32_t t_ms)
     log_kv("fades", fades);
     log_kv("fading", fading);
     log_kv("out_uv", out_uv);
+    log_kv("isr_n", isr_n);
+    log_kv("isr_ct_sum", isr_ct_sum);
+    log_kv("isr_ct_max", isr_ct_max);
+    log_kv("cmd_n", cmd_n);
+    log_kv("cmd_ct_sum", cmd_ct_sum);
+    log_kv("cmd_ct_max", cmd_ct_max);
     log_str("\n");
 }
 
 /* --- interrupts and the main loop ----------------------------------------------------------- */
+/* cost: SysTick counts (SYSCLK) spent in the sample interrupt and in applying commands.  Under
+ * qemu -icount shift=0 the virtual clock advances 1 ns per instruction, so a count is
+ * 1e9 / SYSCLK instructions (make -C firmware qemu-cost). */
+
+static uint32_t elapsed(uint32_t c0, uint32_t c1)   /* SysTick counts down, reloads at 0 */
+{
+    return c0 >= c1 ? c0 - c1 : c0 + SYST_RVR + 1u - c1;
+}
+
 void SysTick_Handler(void)
 {
+    uint32_t c0 = SYST_CVR;
     ticks++;
     amb_fw_on_sample_clock(&fw);
     amb_fw_pump_tx(&fw);
+    uint32_t d = elapsed(c0, SYST_CVR);
+    isr_ct_sum += d;
+    isr_n++;
+    if (d > isr_ct_max)
+        isr_ct_max = d;
 }
+
+static void apply_timed(const amb_cmd_t *c)
+{
+    irq_off();
+    uint32_t c0 = SYST_CVR;
+    amb_fw_apply(&fw, c, hal_now_ns());
+    uint32_t d = elapsed(c0, SYST_CVR);
+    irq_on();
+    cmd_ct_sum += d;
+    cmd_n++;
+    if (d > cmd_ct_max)
+        cmd_ct_max = d;
+}
+
+#if AMB_SELFTEST
+/* A PC in the firmware: answers each sample with a version-3 command (corrections, 4 rows of
+ * predictions, rot), skips every 10th, is silent for 200 periods every 5,000 (a trip, then a
+ * re-arm): the board's work per sample with commands, for the cost measurement. */
+static void put16(uint8_t *p, uint32_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
+static void put32(uint8_t *p, uint32_t v) { put16(p, v); put16(p + 2, v >> 16); }
+static void putf(uint8_t *p, float f) { uint32_t u; __builtin_memcpy(&u, &f, 4); put32(p, u); }
+
+static void selftest_command(uint32_t n)
+{
+    uint32_t phase = n % 5000u;
+    if (phase >= 4800u || n % 10u == 9u)
+        return;
+    static uint8_t f[AMB_COMMAND_FRAME_LEN];
+    f[0] = 0xA5; f[1] = 0x5A; f[2] = 3; f[3] = AMB_TYPE_COMMAND;
+    put32(f + 4, n);
+    for (int a = 0; a < 4; a++)
+        putf(f + 8 + 4 * a, ph_c * 0.9f);
+    f[24] = phase == 0 ? AMB_CMD_ARM : 0;
+    f[25] = 0;                                /* lead 1 */
+    put16(f + 26, 0);
+    for (int i = 0; i < AMB_N_AHEAD; i++)
+        put16(f + 28 + 2 * i, (uint32_t)(int32_t)(100 * i - 700));
+    putf(f + 60, rot_c);
+    put16(f + 64, amb_crc16(f + 2, 62));
+    amb_parser_feed(&fw.parser, f, sizeof f);
+}
+#endif
+
 
 int main(void)
 {
@@ -279,10 +347,16 @@ int main(void)
                 fw.health.cmds_bad[st]++;
                 continue;
             }
-            irq_off();
-            amb_fw_apply(&fw, &cmd, hal_now_ns());
-            irq_on();
+            apply_timed(&cmd);
         }
+#if AMB_SELFTEST
+        static uint32_t answered = 0xFFFFFFFFu;
+        if (fw.started && fw.n != answered) {
+            answered = fw.n;
+            selftest_command(answered);
+            continue;                         /* parse it now */
+        }
+#endif
         while (tx_tail != tx_head && !(UART_FR(UART0) & UART_FR_TXFF)) {
             UART_DR(UART0) = tx_ring[tx_tail & (RING - 1u)];
             tx_tail++;
