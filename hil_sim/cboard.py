@@ -127,14 +127,6 @@ def _buf(nbytes: int):
     return (ct.c_uint8 * nbytes)()
 
 
-def _addr(buf, offset: int = 0) -> int:
-    """Address of a writable buffer (bytearray, numpy array, ctypes array) plus ``offset``;
-    read-only bytes are copied into a scratch buffer by the caller."""
-    if isinstance(buf, np.ndarray):
-        return buf.ctypes.data + offset
-    return ct.addressof((ct.c_char * len(buf)).from_buffer(buf)) + offset
-
-
 class CWatchdog:
     """``drivers.protocol.BoardWatchdog`` run by the C core (``amb_wd_t``), same interface for
     what ``hil_sim.board.Board`` and ``amb-hil serve`` use: :meth:`command_rec`,

@@ -349,8 +349,6 @@ def test_board_and_cboard_same_samples_and_summary():
         for b in boards:
             b.on_status(P.decode_command_frame(buf, b.rec), b.t + 0.0001)
     # the C encoder makes the same frame from the Python board's sample
-    same = sum(C.encode_sample_into(bytearray(62), s) is not None for s in [boards[0].sample])
-    assert same == 1
     fp = bytearray(62)
     fc = bytearray(62)
     P.encode_sample_into(fp, boards[0].sample)
