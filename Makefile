@@ -38,6 +38,10 @@ firmware-tools:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(FIRMWARE_TOOLS) >/dev/null; \
 	else echo "firmware-tools: arm-none-eabi-gcc or qemu-system-arm missing; install $(FIRMWARE_TOOLS) (apt-get, as root)" >&2; exit 1; fi
 
+# the QEMU smoke test and the instruction count per sample on the emulated M4F (also in make test)
+qemu-smoke: $(STAMP) firmware-host firmware-tools
+	$(BIN)/python -m pytest -q tests/test_firmware_qemu.py
+
 # the STM32G474 image (.elf, .bin, sizes, cycle budget per sample)
 firmware: firmware-tools
 	$(MAKE) -s -C firmware firmware
