@@ -30,6 +30,9 @@ QEMU = "qemu-system-arm"
 # turn of QEMU's event loop: about 24 kB/s on this shared machine, not the 132 kB/s of commands
 # at 2 kHz; 250 Hz (16.5 kB/s each way) fits.  The core is the same at any fs.
 FS = 250
+# QEMU at SCHED_FIFO (root only), below ambd's loop (85) and the benches (84): beside the busy
+# processes of other real-time runs a normal-priority QEMU delivered 142 commands in 90 s
+QEMU_PRIO = os.environ.get("AMB_QEMU_PRIO", "70" if os.geteuid() == 0 else "0")
 LOG_RE = re.compile(r"^amb t_ms=(\d+)(.*)$")
 
 
@@ -124,7 +127,8 @@ def test_qemu_board_armed_by_ambd_then_trips_and_fades_when_ambd_dies(tmp_path):
 def _attempt(elf: str, tmp_path) -> list[str]:
     tmp_path.mkdir()
     log = tmp_path / "board.log"
-    qemu = subprocess.Popen([QEMU, "-M", "lm3s6965evb", "-cpu", "cortex-m4", "-nographic", "-monitor", "none",
+    rt = ["chrt", "-f", QEMU_PRIO] if QEMU_PRIO != "0" else []
+    qemu = subprocess.Popen(rt + [QEMU, "-M", "lm3s6965evb", "-cpu", "cortex-m4", "-nographic", "-monitor", "none",
                              "-kernel", elf, "-serial", "pty", "-serial", f"file:{log}"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     d = None
