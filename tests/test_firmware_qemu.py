@@ -30,6 +30,9 @@ QEMU = "qemu-system-arm"
 # turn of QEMU's event loop: about 24 kB/s on this shared machine, not the 132 kB/s of commands
 # at 2 kHz; 250 Hz (16.5 kB/s each way) fits.  The core is the same at any fs.
 FS = 250
+# QEMU at SCHED_FIFO (root only), below ambd's loop (85) and the benches (84): beside the busy
+# processes of other real-time runs a normal-priority QEMU delivered 142 commands in 90 s
+QEMU_PRIO = os.environ.get("AMB_QEMU_PRIO", "70" if os.geteuid() == 0 else "0")
 LOG_RE = re.compile(r"^amb t_ms=(\d+)(.*)$")
 
 
@@ -124,7 +127,8 @@ def test_qemu_board_armed_by_ambd_then_trips_and_fades_when_ambd_dies(tmp_path):
 def _attempt(elf: str, tmp_path) -> list[str]:
     tmp_path.mkdir()
     log = tmp_path / "board.log"
-    qemu = subprocess.Popen([QEMU, "-M", "lm3s6965evb", "-cpu", "cortex-m4", "-nographic", "-monitor", "none",
+    rt = ["chrt", "-f", QEMU_PRIO] if QEMU_PRIO != "0" else []
+    qemu = subprocess.Popen(rt + [QEMU, "-M", "lm3s6965evb", "-cpu", "cortex-m4", "-nographic", "-monitor", "none",
                              "-kernel", elf, "-serial", "pty", "-serial", f"file:{log}"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     d = None
@@ -170,3 +174,24 @@ def _attempt(elf: str, tmp_path) -> list[str]:
             qemu.wait(10)
         except subprocess.TimeoutExpired:
             qemu.kill()
+
+
+COST_RE = re.compile(r"qemu-cost (\d+) Hz: sample interrupt (\d+) instructions mean, (\d+) max "
+                     r"\((\d+) samples\); command (\d+) mean, (\d+) max \((\d+) commands\)")
+
+
+def test_qemu_instructions_per_sample_within_the_budget():
+    """``make -C firmware qemu-cost``: the self-test image (a PC inside the firmware answering
+    9 samples in 10, with a stall and re-arm every 5,000) under ``qemu -icount shift=0``, which
+    counts instructions, not cycles.  The worst sample interrupt plus the worst command must
+    take at most half of the 8,500 cycles a sample has at 20 kHz on a 170 MHz core (room for a
+    CPI of 2 and for the ADC conversions, which QEMU does not model)."""
+    r = subprocess.run(["make", "-s", "-C", C.FIRMWARE_DIR, "qemu-cost"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, f"make -C firmware qemu-cost: {r.stderr}{r.stdout}"
+    print(r.stdout)
+    rows = COST_RE.findall(r.stdout)
+    assert len(rows) == 2, r.stdout
+    for fs, isr_mean, isr_max, n_s, cmd_mean, cmd_max, n_c in (map(int, x) for x in rows):
+        assert n_s > 1000 and n_c > 0.8 * n_s
+        assert int(isr_max) + int(cmd_max) <= 8500 // 2, (fs, isr_max, cmd_max)
