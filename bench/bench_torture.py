@@ -23,12 +23,14 @@ the end-to-end tests assert (``tests/_figures.py``).  For reference, in the same
 ``ambd --probe-host`` (daemon/hostprobe.py) for the same duration.
 
 ``python -m bench.run --only bench_torture [--quick]`` (about 8 min; ``--quick`` about 4).
-Not real-time code.
+Each run's figures are kept as ``result.json`` beside its logs in the work directory named at
+the end.  Not real-time code.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import tempfile
@@ -197,7 +199,11 @@ def _missed(fails: list[str], f: dict) -> str:
         return "meets the targets"
     s = f["samples"]
     out = []
-    if f["attenuation_min"] < TARGET_ATTENUATION:
+    if any(v is None for v in f["attenuation"].values()):
+        out.append("no attenuation figure on " + ", ".join(a for a, v in f["attenuation"].items()
+                                                          if v is None)
+                   + " (the summary has no uncontrolled runout_um_before)")
+    elif f["attenuation_min"] < TARGET_ATTENUATION:
         out.append(f"attenuation < {TARGET_ATTENUATION:g}×")
     if any(m.startswith("samples") for m in fails):
         out.append(f"processed {100.0 * s['processed'] / max(s['sent'], 1):.2f} % < "
@@ -224,7 +230,8 @@ def _run_rows(res: dict) -> list[str]:
     s = f["samples"]
     label = {"a": "end of run", "c": "end of run", "b": "busy, whole run",
              "none": "quiet, whole run"}[case]
-    rows.append(f"| {case} | {t} | **{label}** | **{f['attenuation_min']:.0f}×** | "
+    att = "—" if any(v is None for v in f["attenuation"].values()) else f"{f['attenuation_min']:.0f}×"
+    rows.append(f"| {case} | {t} | **{label}** | **{att}** | "
                 f"{_fmt(f['worst_runout_um'], '{:.3f}')} (×{_fmt(f['rise_max'], '{:.1f}')}) | "
                 f"{_fmt(s['periods_unbridged'])} | {s['lost']} of {s['sent']} | "
                 f"{_missed(res['failures'], f)} |")
@@ -255,6 +262,7 @@ def run(quick: bool = False) -> str:
             r = {"transport": transport, "case": case, "error": f"{type(exc).__name__}: {exc}"}
         r["took_s"] = time.monotonic() - t0
         results.append(r)
+        (tmp / "result.json").write_text(json.dumps(r, default=str))
     # the host's own limit, in the same run
     ref_s = 5.0 if quick else 15.0
     exe = _ensure_cyclictest()

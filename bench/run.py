@@ -56,15 +56,6 @@ def main(argv: list[str] | None = None) -> int:
         sections[name] = text.rstrip() + f"\n\n_({name} took {dt:.1f} s)_\n"
         print(text, flush=True)
     now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')
-    note = ""
-    if args.update and Path(args.out).exists():
-        old, when = _sections(Path(args.out).read_text())
-        kept = sorted(set(old) - set(sections))
-        for name in kept:
-            sections[name] = old[name]
-        if kept:
-            note = (f"Updated {now} with {', '.join(sorted(set(sections) - set(kept)))} "
-                    f"(`--update`); {', '.join(kept)} from the run {when or 'before'}.\n")
     head = (
         "# Benchmark report\n\n"
         f"Generated {now} by "
@@ -73,21 +64,39 @@ def main(argv: list[str] | None = None) -> int:
         "Figures are measured side by side in this one run; ratios matter, absolute times "
         "depend on the (shared, noisy) machine.\n"
     )
-    Path(args.out).write_text(head + note + "\n" + "\n".join(sections[n] for n in sorted(sections)))
+    if args.update and Path(args.out).exists():
+        text = Path(args.out).read_text()
+        old, when = _sections(text)
+        kept = sorted(set(old) - set(sections))
+        for name in kept:
+            sections[name] = old[name]
+        if kept:    # the old head (when the rest was generated) and a line for this update
+            head = text[:text.find("\n## ") + 1].rstrip("\n") + "\n" + (
+                f"Updated {now} with {', '.join(sorted(set(sections) - set(kept)))} "
+                f"(`python -m bench.run --only ... --update`); {', '.join(kept)} from the run "
+                f"{when or 'before'} and after.\n")
+    Path(args.out).write_text(head + "\n" + "\n".join(sections[n] for n in sorted(sections)))
     print(f"bench: wrote {args.out}")
     return 1 if failed else 0
 
 
 def _sections(text: str) -> tuple[dict, str | None]:
-    """The sections of an existing report by module name (each ends with its ``_(NAME took
-    ...)_`` line) and when that report was generated."""
+    """The sections of an existing report by module name and when that report was generated.
+    A section starts at a ``## `` heading and belongs to the module its closing ``_(bench_NAME
+    ...)_`` line names (``took N s``, or a note such as ``run on its own ...``); a chunk with no
+    such line stays with the section before it."""
     m = re.search(r"^Generated (\S+)", text, re.M)
-    body = text[text.find("\n## "):] if "\n## " in text else ""
-    out = {}
-    for chunk in re.split(r"(?<=s\)_\n)", body):
-        t = re.search(r"^_\((bench_\w+) took [\d.]+ s\)_$", chunk, re.M)
-        if t:
-            out[t.group(1)] = chunk.strip("\n") + "\n"
+    i = text.find("\n## ")
+    chunks = re.split(r"\n(?=## )", text[i + 1:]) if i >= 0 else []
+    out: dict = {}
+    last = None
+    for chunk in chunks:
+        names = re.findall(r"^_\((bench_\w+)\b", chunk, re.M)
+        if names:
+            last = names[-1]
+            out[last] = out.get(last, "") + chunk.strip("\n") + "\n"
+        elif last is not None:
+            out[last] = out[last].rstrip("\n") + "\n\n" + chunk.strip("\n") + "\n"
     return out, m.group(1) if m else None
 
 
