@@ -256,7 +256,8 @@ def gappy_driver(**kw):
             if self.silent:
                 # the link is dead (the board's samples never arrive): drop what it made meanwhile
                 time.sleep(timeout_s)
-                self._board.fifo.clear()
+                self._advance(time.monotonic())     # the board went on making them ...
+                self._board.fifo.clear()            # ... and none arrived
                 return 0
             return super().read_block(block, timeout_s)
 
