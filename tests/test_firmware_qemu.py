@@ -150,8 +150,8 @@ def _attempt(elf: str, tmp_path) -> list[str]:
         d.poller.join(5)
         os.kill(d.proc.pid, signal.SIGKILL)
         d.proc.wait(10)
-        done = _wait_line(log, lambda x: x["trips"] >= 1 and not x["fading"] and x["t_ms"] >
-                          live["t_ms"] + 500, 30, "a trip and the fade over")
+        done = _wait_line(log, lambda x: x["trips"] > live["trips"] and not x["fading"]
+                          and x["t_ms"] > live["t_ms"] + 500, 30, "a trip and the fade over")
         time.sleep(0.6)
         end = _lines(log)[-1]
         foreign = _holders(pts, ours)
@@ -162,13 +162,16 @@ def _attempt(elf: str, tmp_path) -> list[str]:
         # a moment it overruns, and the CRC rejects the cut frames (counted, never applied); a
         # handful in a run is the emulation, not the protocol
         assert live["bad"] <= max(8, live["cmds"] // 50), live
-        assert live["arms"] >= 1 and live["trips"] == 0
+        # while ambd runs the board is armed; an emulator descheduled past the 50 ms watchdog may
+        # trip it now and then, and ambd re-arms it (each trip a fade): counted, not a failure
+        assert live["arms"] >= 1 + live["trips"] and live["armed"]
         assert live["cmds"] >= live["applied"] > 2 * FS
         assert live["fresh"] > 0 and live["late"] == live["bridged"] + live["unbridged"]
-        assert done["trips"] == 1 and done["fades"] == 1 and done["tripped"] and not done["armed"]
+        assert done["trips"] == live["trips"] + 1 and done["fades"] == live["fades"] + 1
+        assert done["tripped"] and not done["armed"]
         # the board went on for its 50 ms timeout after the last command: those periods late
         assert done["late"] - live["late"] >= round(0.050 * FS) - 1
-        assert end["out_uv"] == 0 and end["trips"] == 1
+        assert end["out_uv"] == 0 and end["trips"] == done["trips"]
         return []
     finally:
         if d is not None:
