@@ -13,8 +13,9 @@ class FakePlant:
     """Same contract as ``hil_sim.plant.Plant.step(u, sample)``: a 200 Hz sine plus 0.5 × u on
     every sensor, a tach pulse every 10 periods; logs every ``u`` it is stepped with."""
 
-    def __init__(self, fs=2000.0):
+    def __init__(self, fs=2000.0, flags=0):
         self.fs = fs
+        self.flags = flags        # the plant's own FLAGS bits (the board must keep them)
         self.n = 0
         self.u_log = []
 
@@ -27,7 +28,7 @@ class FakePlant:
         sample[S.TACH] = 5.0 if (self.n % 10) == 0 else 0.0
         sample[S.TACH_EDGE_AGE] = (self.n % 10) / self.fs
         sample[S.TACH_EDGES] = self.n // 10
-        sample[S.FLAGS] = 0
+        sample[S.FLAGS] = self.flags
 
 
 class ListLink:

@@ -14,26 +14,12 @@ import drivers
 from drivers import protocol as P
 from drivers import sample as S
 from drivers.base import DriverConfigError, DriverError
+from tests import _fakes
 
 
-class FakePlant:
-    """Same contract as hil_sim.plant.Plant.step(u, sample): a 200 Hz sine plus 0.5 × u."""
-
-    def __init__(self, fs=2000.0):
-        self.fs = fs
-        self.n = 0
-        self.u_log = []
-
-    def step(self, u, sample):
-        self.n += 1
-        t = self.n / self.fs
-        self.u_log.append(np.array(u))
-        sample[S.SENSOR:S.SENSOR + 4] = 0.3 * math.sin(2 * math.pi * 200 * t) + 0.5 * u
-        sample[S.CONTROL:S.CONTROL + 4] = 1.41 * sample[S.SENSOR:S.SENSOR + 4]
-        sample[S.TACH] = 5.0 if (self.n % 10) == 0 else 0.0
-        sample[S.TACH_EDGE_AGE] = (self.n % 10) / self.fs
-        sample[S.TACH_EDGES] = self.n // 10
-        sample[S.FLAGS] = S.FLAG_PID_OFF_1X   # the plant's own bit must survive
+def FakePlant(fs=2000.0):
+    """tests._fakes.FakePlant with the PID-off bit of 1x set: the plant's own bit must survive."""
+    return _fakes.FakePlant(fs, flags=S.FLAG_PID_OFF_1X)
 
 
 def frame(seq, sensor0=0.1, age=1e-3):

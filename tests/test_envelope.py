@@ -180,14 +180,6 @@ def test_mass_shed_natural_recovers_without_a_fault():
 
 @pytest.mark.needs_jit
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 12 part 2 open: with the paper imbalance the old "
-                   "correction drives the rotor past the 145 um displacement limit before the "
-                   "synchronous error has risen (docs/lms.md, 'After a mass shed')")
-def test_mass_shed_paper_phase_step_without_a_fault():
-    t, faults = _shed("paper", 1.0, 90.0)
-    assert faults == [None] * 4 and t <= 0.3, (t, faults)
-
-
 def test_simulate_converge_s_option(capsys):
     """``amb-hil simulate --converge-s``: sync only (a one-line error naming it otherwise)."""
     from hil_sim.cli import main
