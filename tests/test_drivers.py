@@ -299,8 +299,9 @@ def test_sim_realtime_paces_and_keeps_every_sample_for_a_late_reader():
         time.sleep(0.010)                           # a late reader: ~20 periods
         t0 = time.monotonic()
         n = drv.read_block(block, 0.05)
-        assert time.monotonic() - t0 < 0.005        # the backlog is there at once
+        took = time.monotonic() - t0
         assert n >= 18, n
+        assert took < 0.5 * (n - 1) * period, took     # there at once: paced would take (n-1)/fs
         np.testing.assert_array_equal(block[:n, S.SEQ], np.arange(seqs[-1] + 1, seqs[-1] + 1 + n))
         last = int(block[n - 1, S.SEQ])
         seqs, dt = paced(10)                        # then paced again
