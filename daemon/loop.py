@@ -61,6 +61,7 @@ from daemon.shm import (LS_FAILED, LS_SAFE, LS_STOPPED, LS_STOPPING, LS_TICKING,
                         R_ANGLE, R_BSEQ, R_COMPUTE_NS, R_CONTROL, R_CORR, R_FAULT, R_FLAGS,
                         R_IO_NS, R_MONO_NS, R_RPM, R_RUNOUT, R_SENSOR, R_STATE, R_T, R_TACH,
                         R_TACH_STATE, R_TICK, R_WAKE_NS, R_WNORM, R_WSEQ, R_WSEQ_END, REC_LEN)
+from drivers import protocol as P
 from drivers import sample as S
 
 # parameter block layout (float64): bank settings [4, N_SETTINGS], then per-axis reset counters
@@ -319,6 +320,10 @@ class _HardLoop:
         self.hold_until = 0       # link degraded: hold (fade out, weights frozen) until this tick
         self.hold_on = False      # the bank's hold flag as last set
         self.rearm_at = 0         # monotonic ns before which no new ARM is sent
+        self.arm_pending = False  # the next command written goes with the ARM flag
+        self.trip_run = 0         # tripped samples in a row (the board's trip fade position)
+        self.trip_fade_n = max(1.0, round(P.TRIP_FADE_DEFAULT_S * fs))
+        self.fs = float(fs)
         self.gaps_prev = 0
         self.bad_prev = 0
         self.in_prev = 0
@@ -434,17 +439,11 @@ class _HardLoop:
             if f & S.FLAG_UNBRIDGED:
                 st[shm.S_UNBRIDGED] += 1
                 flags |= shm.F_UNBRIDGED
-            if (f & S.FLAG_WATCHDOG_TRIPPED or not f & S.FLAG_WATCHDOG_ARMED) and \
-                    time.monotonic_ns() >= self.rearm_at:
-                # the board watchdog tripped (its outputs faded to zero), or the board is not
-                # armed at all (it restarted: a power cycle, a crashed bench) and discards every
-                # correction: arm it, and fade the correction back in from zero rather than
-                # stepping it back on.  At most every REARM_NS of wall time: the samples of a
-                # backlog were made before the board could see the ARM and still show it unarmed
-                self.drv.arm()
-                bank.status[:, self.ST_FADE] = 0.0
-                self.rearm_at = time.monotonic_ns() + self.REARM_NS
-                st[shm.S_REARMS] += 1
+            if f & S.FLAG_WATCHDOG_TRIPPED or not f & S.FLAG_WATCHDOG_ARMED:
+                if time.monotonic_ns() >= self.rearm_at:     # no ARM of ours in flight
+                    self._tripped(f)
+            else:
+                self.trip_run = 0
         bseq = int(sample[S.SEQ])
         last = self.last_bseq
         if last >= 0:
@@ -484,6 +483,36 @@ class _HardLoop:
             self._ident_step()
         return flags
 
+    def _tripped(self, f: int) -> None:
+        """A sample from a board whose watchdog tripped (its outputs on the trip fade, or faded
+        to zero), or that is not armed at all (it restarted: a power cycle, a crashed bench; it
+        discards every correction).  The output of this period was the board's, not the bank's:
+        the bank's own fade gain comes down to where the board's is (the trip fade's k-th period
+        has ``1 - k/fade_n``, protocol.TRIP_FADE_DEFAULT_S; an unarmed board, 0), so the bank
+        does not adapt on it (it adapts at full gain only), and the next command written follows
+        an ARM and picks the correction up where the board has it, then fades back in.
+        Re-arming with a zero (or with the bank's full output) is a step on the rotor: after a
+        stall of about the watchdog's length, the one the fade was ramping down from."""
+        self.trip_run += 1
+        g = 0.0
+        if f & S.FLAG_WATCHDOG_TRIPPED:
+            # where the board's fade is by the time this command lands: the tripped samples
+            # seen in a row, plus the periods the board has gone on since this one (its clock,
+            # read from the earliest arrival: a bench that was itself stalled delivers a burst
+            # whose first samples are long past -- arming at their fade position would step
+            # a faded-out board back up)
+            k = float(self.trip_run)
+            if self.anchor is not None:
+                ahead = (time.monotonic_ns() - self.anchor) * 1e-9 - self.sample[S.T]
+                if ahead > 0.0:
+                    k += ahead * self.fs
+            g = max(0.0, 1.0 - k / self.trip_fade_n)
+        fade = self.bank.status
+        for a in range(N_AXES):
+            if fade[a, self.ST_FADE] > g:
+                fade[a, self.ST_FADE] = g
+        self.arm_pending = True
+
     def _ident_step(self) -> None:
         """The identifier's probe on top of the (faded-out) balancer output."""
         I = self.I
@@ -513,6 +542,16 @@ class _HardLoop:
         if bseq != newest and bseq + int(lead[0]) + S.AHEAD - 1 <= newest:
             self.st[shm.S_CMDS_SKIPPED] += 1
             return False
+        if self.arm_pending:
+            # the ARM goes right before this command, which then sets the correction where the
+            # board's trip fade has it (the ARM's own zero never reaches a period: both frames
+            # arrive together; a lockstep bench waits for the command, not the ARM); no other
+            # ARM until REARM_NS of wall time passed: the samples already made (a backlog, the
+            # wire) still show the board tripped
+            self.drv.arm()
+            self.arm_pending = False
+            self.rearm_at = time.monotonic_ns() + self.REARM_NS
+            self.st[shm.S_REARMS] += 1
         self.drv.write(self.out, self.ahead, self.rot, lead, seq=bseq)
         return True
 

@@ -11,6 +11,14 @@ the flat keys.
 Driver keys: ``can_id_base`` (default 0x100: command = base + 0, sample = base + 1),
 ``watchdog_ms``, ``bus`` (an already open python-can bus object; for tests).
 
+The receive side holds a late reader's backlog as the board's FIFO does: where the backend
+reads a kernel socket (socketcan's ``socket``, udp_multicast's), its receive buffer is enlarged
+to :data:`RX_BUFFER_BYTES` (``SO_RCVBUFFORCE`` as root, else ``SO_RCVBUF`` up to the kernel's
+``net.core.rmem_max``).  The default (~208 KiB, and each datagram or CAN frame is charged about
+1-2 KiB of it) overflowed after ~60 ms of samples at 2 kHz: a 100 ms stall of the PC lost
+samples that the board had sent.  ``health()["rx_buffer_bytes"]`` says what the kernel gave
+(None: no socket to size).
+
 RT note: python-can builds a ``can.Message`` per received frame (allocation inside the
 library, unavoidable through its API); the driver itself decodes from ``msg.data`` with
 ``unpack_from`` and sends by packing into one reused Message's data buffer.
@@ -24,6 +32,42 @@ import numpy as np
 
 from drivers import protocol as P
 from drivers.base import Driver, DriverConfigError, DriverError
+
+#: the receive buffer asked for a kernel-socket backend: ~1 s of 2 kHz samples at ~2 KiB each
+RX_BUFFER_BYTES = 4 << 20
+
+
+def _bus_socket(bus):
+    """The kernel socket under a python-can bus, where there is one (socketcan, udp_multicast),
+    else None."""
+    for obj in (bus, getattr(bus, "_multicast", None)):
+        for name in ("socket", "_socket"):
+            sock = getattr(obj, name, None)
+            if sock is not None and hasattr(sock, "setsockopt"):
+                return sock
+    return None
+
+
+def enlarge_rx_buffer(bus, size: int = RX_BUFFER_BYTES) -> int | None:
+    """Ask for a ``size``-byte receive buffer on ``bus``'s kernel socket; returns the size the
+    kernel reports (it doubles what it was asked for, for bookkeeping), or None without a socket.
+    Never raises: a bus that cannot be sized keeps its default.  Not RT (called at open)."""
+    import socket
+
+    sock = _bus_socket(bus)
+    if sock is None:
+        return None
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    for opt in ((force,) if force is not None else ()) + (socket.SO_RCVBUF,):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
+            break
+        except (OSError, ValueError):
+            continue
+    try:
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except (OSError, ValueError):
+        return None
 
 
 class CanDriver(Driver):
@@ -52,6 +96,7 @@ class CanDriver(Driver):
         self._msg = None
         self._other = 0
         self._errors = 0
+        self._rx_buffer = None
 
     def _open(self) -> None:
         import can   # python-can
@@ -65,6 +110,7 @@ class CanDriver(Driver):
             self._bus.set_filters([{"can_id": self.sample_id, "can_mask": 0x7FF, "extended": False}])
         except Exception:
             pass                                         # software filtering below anyway
+        self._rx_buffer = enlarge_rx_buffer(self._bus)
         self._msg = can.Message(arbitration_id=self.command_id, is_extended_id=False, is_fd=True,
                                 bitrate_switch=True, data=bytearray(P.CAN_COMMAND_DLEN))
         while self._bus.recv(timeout=0) is not None:     # drop a backlog of stale samples
@@ -123,4 +169,5 @@ class CanDriver(Driver):
     def _health_extra(self) -> dict:
         return {"interface": self.bus_config.get("interface"), "channel": self.bus_config.get("channel"),
                 "sample_id": self.sample_id, "command_id": self.command_id,
-                "frames_other": self._other, "rx_errors": self._errors}
+                "frames_other": self._other, "rx_errors": self._errors,
+                "rx_buffer_bytes": self._rx_buffer}

@@ -39,6 +39,7 @@ import numpy as np
 
 from drivers import protocol as P
 from drivers import sample as S
+from drivers.canbus import enlarge_rx_buffer
 from hil_sim import board as _board
 
 
@@ -172,6 +173,9 @@ class CanLink:
         self.bus_config = cfg
         self.bus = bus if bus is not None else can.Bus(**cfg)
         self._own = bus is None
+        # a late bench holds the PC's commands as a CAN controller's FIFO would (the socket's
+        # default buffer holds ~60 ms of them at 2 kHz)
+        self.rx_buffer_bytes = enlarge_rx_buffer(self.bus)
         self.command_id = id_base + P.CAN_ID_COMMAND_OFFSET
         self.sample_id = id_base + P.CAN_ID_SAMPLE_OFFSET
         try:
