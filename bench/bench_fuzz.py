@@ -753,7 +753,7 @@ class _FuzzAPI:
         from daemon.errors import ControlError
         raise ControlError("subscribe is not part of this fuzz run")
 
-    def record(self, action, path, seconds, peer, mkdir=False):
+    def record(self, action, path, seconds, peer, mkdir=False, overwrite=False):
         return {"action": action}
 
     def version(self):

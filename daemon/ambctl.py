@@ -9,7 +9,7 @@
     ambctl enable|disable|reset [AXIS ...]     default: every axis
     ambctl identify                            secondary-path identification (takes a while)
     ambctl watch [--interval S] [--once | --count N] [--json]
-    ambctl record FILE --seconds N [--mkdir] [--json]
+    ambctl record FILE --seconds N [--mkdir] [--overwrite] [--json]
                                                the daemon records full-rate telemetry to FILE
                                                (relative to its telemetry.record_dir)
     ambctl record --stop                       stop a running recording
@@ -565,6 +565,8 @@ def cmd_record(args, client: Client) -> int:
     req = {"action": "start", "path": path, "seconds": args.seconds}
     if args.mkdir:
         req["mkdir"] = True
+    if args.overwrite:
+        req["overwrite"] = True
     res = client.call("record", **req)
     if not args.json:
         print(f"recording {args.seconds:g} s to {res.get('path', path)} ...", flush=True)
@@ -705,6 +707,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stop", action="store_true", help="stop a running recording")
     s.add_argument("--mkdir", action="store_true", help="let the daemon create FILE's missing "
                    "directories (inside telemetry.record_dir)")
+    s.add_argument("--overwrite", action="store_true", help="replace FILE (and FILE.json) if "
+                   "it exists (default: refused, nothing written)")
     s.set_defaults(func=cmd_record)
 
     s = sub.add_parser("plot", parents=[jp], help="PNG of a record: displacement, orbits, spectrum")

@@ -214,7 +214,7 @@ def _parse_args(cmd: str, obj: dict) -> dict:
         rate = _positive_number(obj, "rate_hz", MAX_SUBSCRIBE_HZ)
         return {"rate_hz": DEFAULT_SUBSCRIBE_HZ if rate is None else rate}
     if cmd == "record":
-        _check_fields(obj, cmd, ("action", "path", "seconds", "mkdir"))
+        _check_fields(obj, cmd, ("action", "path", "seconds", "mkdir", "overwrite"))
         action = obj.get("action")
         if action not in RECORD_ACTIONS:
             raise ValueError(f"record action must be one of {', '.join(RECORD_ACTIONS)}, got "
@@ -238,7 +238,14 @@ def _parse_args(cmd: str, obj: dict) -> dict:
                              f"{_short(mkdir)}")
         if mkdir and action != "start":
             raise ValueError(f"record mkdir only goes with start, not {action}")
-        return {"action": action, "path": path, "seconds": seconds, "mkdir": mkdir}
+        overwrite = obj.get("overwrite", False)
+        if not isinstance(overwrite, bool):
+            raise ValueError(f"record overwrite must be true or false, got "
+                             f"{_type_name(overwrite)} {_short(overwrite)}")
+        if overwrite and action != "start":
+            raise ValueError(f"record overwrite only goes with start, not {action}")
+        return {"action": action, "path": path, "seconds": seconds, "mkdir": mkdir,
+                "overwrite": overwrite}
     raise AssertionError(cmd)  # pragma: no cover - guarded by the caller
 
 
@@ -834,7 +841,8 @@ class ControlServer:
         if cmd == "identify":
             return api.identify(peer)
         if cmd == "record":
-            return api.record(a["action"], a["path"], a["seconds"], peer, mkdir=a["mkdir"])
+            return api.record(a["action"], a["path"], a["seconds"], peer, mkdir=a["mkdir"],
+                              overwrite=a["overwrite"])
         if cmd == "version":
             result = api.version()
             if isinstance(result, dict):

@@ -106,7 +106,8 @@ def main(argv=None) -> int:
         if not args.json:
             print(f"loop ready after {time.monotonic() - t0:.1f} s; running {args.seconds:g} s",
                   flush=True)
-        sup.record("start", str(csv), None, {"via": "demo"})
+        # the demo's own output file, replaced by every run (as demo.png is)
+        sup.record("start", str(csv), None, {"via": "demo"}, overwrite=True)
         code = sup.run(seconds=args.seconds, enable_at=args.enable_at, enable_axes=None)
         summary = sup.summary()
         safety = sup.status()["safety"]       # the loop's counters (before the memory goes)

@@ -110,12 +110,13 @@ def resolve_path(path, record_dir: str, mkdir: bool = False) -> str:
 class TelemetryRecorder:
     """One recording: ``add(block)`` per drained ring block, ``finish(why)``; ``status()``."""
 
-    def __init__(self, path: str, seconds: float | None, fs: float, meta: dict | None = None):
+    def __init__(self, path: str, seconds: float | None, fs: float, meta: dict | None = None,
+                 overwrite: bool = False):
         self.seconds = seconds
         self.span_ticks = None if seconds is None else max(1, int(round(seconds * fs)))
         meta = {"source": "ambd", "fs_hz": fs, "asked_seconds": seconds,
                 "asked_ticks": self.span_ticks, **(meta or {})}
-        self.w = RecordWriter(path, COLUMNS, meta)
+        self.w = RecordWriter(path, COLUMNS, meta, overwrite=overwrite)   # RecordExists
         self.path = self.w.path
         self.first: int | None = None
         self.end: int | None = None

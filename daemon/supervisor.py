@@ -42,6 +42,7 @@ from daemon.errors import ControlError
 from daemon.logsetup import RateLimiter
 from daemon.loop import N_AXES, loop_main, param_layout
 from lms_core.cli_args import package_version
+from recfile import RecordExists
 
 try:  # written by the service engineer; the daemon runs without it
     from daemon import notify as _notify
@@ -1182,9 +1183,10 @@ class Supervisor:
                 self._subs.remove(sub)
 
     def record(self, action: str, path: str | None = None, seconds: float | None = None,
-               peer: dict | None = None, mkdir: bool = False) -> dict:
-        """``start`` (refused only while a recording is active), ``stop``, ``status``: each
-        returns the current or last recording (``daemon.recorder.TelemetryRecorder.status``)."""
+               peer: dict | None = None, mkdir: bool = False, overwrite: bool = False) -> dict:
+        """``start`` (refused while a recording is active, and for an existing file unless
+        ``overwrite``), ``stop``, ``status``: each returns the current or last recording
+        (``daemon.recorder.TelemetryRecorder.status``)."""
         with self._rec_lock:
             if action == "status":
                 return self._rec_status()
@@ -1219,10 +1221,16 @@ class Supervisor:
                     raise ControlError(f"seconds {seconds!r}: expected a finite number > 0")
             try:
                 self._recorder = R.TelemetryRecorder(
-                    full, seconds, self.cfg.fs, {"driver": self.cfg.driver.kind})
+                    full, seconds, self.cfg.fs, {"driver": self.cfg.driver.kind},
+                    overwrite=bool(overwrite))
+            except RecordExists as exc:
+                raise ControlError(f"record start: {exc.path} already exists; a record is never "
+                                   "overwritten unless asked (ambctl record --overwrite, or "
+                                   "\"overwrite\": true); nothing was written") from None
             except Exception as exc:  # noqa: BLE001 - RecordError, OSError
                 raise ControlError(f"record start: {exc}") from None
-            log.info("record_started", path=full, seconds=seconds, **self._peer_fields(peer))
+            log.info("record_started", path=full, seconds=seconds, overwrite=bool(overwrite),
+                     **self._peer_fields(peer))
             return self._rec_status()
 
     def _rec_status(self) -> dict:

@@ -3,7 +3,7 @@
 Subcommands::
 
     amb-hil frf --input 1x --output 1x [--fmin 5] [--fmax 1000] [--points N] [--json] [--plot F.png]
-    amb-hil simulate --rpm 12000 --seconds 3 [--json] [--plot F.png] [--record F]
+    amb-hil simulate --rpm 12000 --seconds 3 [--json] [--plot F.png] [--record F [--overwrite]]
                      [--imbalance paper|natural|none] [--seed N] [--no-noise] [--fs HZ]
     amb-hil sweep --grid mu=1e-4..1e-1:13:log rpm=1000..40000:14 path-phase-deg=-80..80:5
                   [--algorithms sync,fxlms,paper] [--imbalance paper,natural] [--seeds N]
@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="F.png", default=None, help="write a paper Fig. 10 style plot")
     s.add_argument("--record", metavar="F", default=None,
                    help="write the run as CSV F plus JSON sidecar F.json (docs/record-format.md)")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace the --record files if they exist (default: refused)")
     _params_arg(s)
     from lms_core.closed_loop import add_arguments as _add_lms_arguments
     _add_lms_arguments(s)   # --lms, --axes, --mu, --taps, --reference, --harmonics, --error, --lms-on-at
@@ -228,8 +230,13 @@ def _cmd_frf(args) -> int:
         print(f"{'freq_hz':>10} {'mag_v_per_v':>12} {'phase_deg':>10}")
         for f_, m_, p_ in zip(r.freq_hz, r.mag, r.phase_deg):
             print(f"{f_:10.2f} {m_:12.4f} {p_:10.1f}")
-        pk = ", ".join(f"{p:.1f}" for p in r.peaks_hz()) or "none"
-        print(f"peaks_hz: {pk}")
+        pk = ", ".join(f"{p:.1f}" for p in r.peaks_hz())
+        noise = r.noise_maxima_hz()
+        if r.noise_floor is None:
+            print(f"peaks_hz: {pk or 'none'}")
+        else:
+            print(f"peaks_hz: {pk or 'none'} (resonances: |H| at least {frf.PEAK_SNR:g}x its "
+                  f"noise floor; {len(noise)} maxima below that are noise)")
         if args.plot:
             print(f"plot: {args.plot}")
     return 0
@@ -246,6 +253,14 @@ def _cmd_simulate(args) -> int:
         return _fail(args, f"argument --rpm-end: a ramp of {args.rpm_ramp:g} rpm/s from {args.rpm:g} rpm never reaches {args.rpm_end:g} rpm")
     if args.seconds * args.fs < 2:
         return _fail(args, f"argument --seconds: {args.seconds:g} s is shorter than two ticks at {args.fs:g} Hz")
+    if args.overwrite and not args.record:
+        return _fail(args, "argument --overwrite: only goes with --record F")
+    if args.record and not args.overwrite:
+        from recfile import sidecar_path
+        for p in (Path(args.record), sidecar_path(args.record)):
+            if p.exists():        # before the run, not after it
+                return _fail(args, f"argument --record: {p} already exists (a record is never "
+                                   "overwritten unless asked: --overwrite)")
     from lms_core import closed_loop
     lms, err = closed_loop.configure(args)
     if err:
@@ -273,7 +288,7 @@ def _cmd_simulate(args) -> int:
         closed_loop.merge_summary(out, closed_loop.summary_additions(res, lms, bank))
     if args.record:
         _mkparent(args.record)
-        simulate.write_record(res, args.record)
+        simulate.write_record(res, args.record, overwrite=args.overwrite)
     if args.plot:
         _mkparent(args.plot)
         simulate.plot(res, args.plot, title=f"{args.rpm:g} rpm, imbalance {args.imbalance}, " + (

@@ -29,6 +29,12 @@ NYQUIST_MARGIN = 0.99  # points at the Nyquist frequency are measured at 0.99 fs
 
 
 SNR_MIN = 3.0          # |H| below SNR_MIN x the noise floor: the phase is not drawn
+# A resonance is listed only where |H| stands PEAK_SNR x above its noise floor and its dips on
+# both sides are deeper than SNR_MIN x that floor.  The floor is the standard error of |H|; on
+# an output the input does not reach, |H| is noise (Rayleigh-distributed with that scale), and
+# the largest of 80 such points is about 3x the floor, so SNR_MIN alone would list noise.  A
+# noise point reaches 10x with probability exp(-50).  The plant's real peaks stand ~1000x above.
+PEAK_SNR = 10.0
 
 
 @dataclass
@@ -50,7 +56,17 @@ class FRF:
         return np.degrees(np.angle(self.h))
 
     def peaks_hz(self, min_rel: float = 0.05, min_prominence: float = 0.01) -> list[float]:
-        return find_peaks(self.freq_hz, self.mag, min_rel=min_rel, min_prominence=min_prominence)
+        """The resonances: local maxima of |H| that stand above the noise floor (PEAK_SNR)."""
+        return find_peaks(self.freq_hz, self.mag, min_rel=min_rel, min_prominence=min_prominence,
+                          noise_floor=self.noise_floor)
+
+    def noise_maxima_hz(self, min_rel: float = 0.05, min_prominence: float = 0.01) -> list[float]:
+        """Maxima that would be peaks but for the noise floor (not in peaks_hz): noise."""
+        if self.noise_floor is None:
+            return []
+        real = self.peaks_hz(min_rel, min_prominence)
+        every = find_peaks(self.freq_hz, self.mag, min_rel=min_rel, min_prominence=min_prominence)
+        return [p for p in every if not any(abs(p - q) < 1e-9 for q in real)]
 
     @property
     def resolved(self) -> np.ndarray:
@@ -67,6 +83,8 @@ class FRF:
             "mag_v_per_v": [float(m) for m in self.mag],
             "phase_deg": [float(p) for p in self.phase_deg],
             "peaks_hz": self.peaks_hz(),
+            "peak_snr_min": None if self.noise_floor is None else PEAK_SNR,
+            "noise_maxima_hz": self.noise_maxima_hz(),
             "amplitude_v": self.amplitude_v,
             "fs_hz": self.fs,
             "noise_floor_v_per_v": None if self.noise_floor is None
@@ -75,15 +93,18 @@ class FRF:
 
 
 def find_peaks(f: np.ndarray, mag: np.ndarray, min_rel: float = 0.05,
-               min_prominence: float = 0.01) -> list[float]:
+               min_prominence: float = 0.01, noise_floor: np.ndarray | None = None) -> list[float]:
     """Resonance peaks of a magnitude curve, ascending, refined by a parabola in log f.
 
     A peak is a strict local maximum at least ``min_rel`` of the global maximum that stands at
     least ``min_prominence`` (relative) above the lowest point between it and the next higher
-    point on each side (or the end of the curve).
+    point on each side (or the end of the curve).  With ``noise_floor`` (the standard error
+    of each point) it must also stand PEAK_SNR x above its floor, and that drop on both sides
+    must exceed SNR_MIN x the floor: a maximum the noise explains is not a resonance.
     """
     f = np.asarray(f, dtype=np.float64)
     m = np.asarray(mag, dtype=np.float64)
+    nf = None if noise_floor is None else np.asarray(noise_floor, dtype=np.float64)
     out = []
     if m.size < 3:
         return out
@@ -99,6 +120,8 @@ def find_peaks(f: np.ndarray, mag: np.ndarray, min_rel: float = 0.05,
         jr = np.argmax(right > m[i]) if np.any(right > m[i]) else right.size
         rmin = right[:jr].min() if jr > 0 else m[i]
         if m[i] - max(lmin, rmin) < min_prominence * m[i]:
+            continue
+        if nf is not None and (m[i] < PEAK_SNR * nf[i] or m[i] - max(lmin, rmin) < SNR_MIN * nf[i]):
             continue
         x = np.log(f[i - 1:i + 2])
         y = m[i - 1:i + 2]

@@ -154,8 +154,10 @@ RECORD_COLUMNS = (
 )
 
 
-def write_record(res: SimResult, path, metadata: dict[str, Any] | None = None) -> int:
-    """Write ``res`` as a record (CSV + JSON sidecar, docs/record-format.md); returns rows."""
+def write_record(res: SimResult, path, metadata: dict[str, Any] | None = None,
+                 overwrite: bool = False) -> int:
+    """Write ``res`` as a record (CSV + JSON sidecar, docs/record-format.md); returns rows.
+    An existing file is ``recfile.RecordExists`` unless ``overwrite``."""
     from recfile import RecordWriter
 
     n = res.t.shape[0]
@@ -164,7 +166,7 @@ def write_record(res: SimResult, path, metadata: dict[str, Any] | None = None) -
     meta = {"source": "amb-hil simulate", "fs_hz": res.fs}
     meta.update(res.meta)
     meta.update(metadata or {})
-    with RecordWriter(path, RECORD_COLUMNS, meta) as w:
+    with RecordWriter(path, RECORD_COLUMNS, meta, overwrite=overwrite) as w:
         w.write_rows(block)
         rows = w.rows
     return rows

@@ -33,6 +33,16 @@ class RecordError(ValueError):
     """A record cannot be written or read; the message names the file and the problem."""
 
 
+class RecordExists(RecordError):
+    """The record (or its sidecar) is already there and overwriting was not asked for;
+    ``.path`` is the file found."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        super().__init__(f"{path}: already exists (a record is never overwritten unless asked; "
+                         "remove it, choose another name, or ask to overwrite)")
+
+
 @dataclass(frozen=True)
 class Column:
     name: str
@@ -69,11 +79,13 @@ class RecordWriter:
     rewrites the sidecar with the row count, the end time, ``closed: true`` and ``complete``
     as the caller states it (default true: every row it meant to write is there).  A ``gap``
     column is added first unless ``columns`` has one (``write_row(values, gap=True)``).
-    The directory must exist: the writer creates none.  Use as a context manager.
+    The directory must exist: the writer creates none.  An existing ``path`` (or sidecar) is
+    :class:`RecordExists` unless ``overwrite``.  Use as a context manager.
     """
 
     def __init__(self, path: str | Path, columns: Sequence[Column | tuple[str, str, str]],
-                 metadata: dict[str, Any] | None = None, *, flush_every: int = 1000):
+                 metadata: dict[str, Any] | None = None, *, flush_every: int = 1000,
+                 overwrite: bool = False):
         self.path = Path(path)
         cols = [c if isinstance(c, Column) else Column(*c) for c in columns]
         names = [c.name for c in cols]
@@ -91,8 +103,15 @@ class RecordWriter:
         self.complete = False
         self._flush_every = max(1, int(flush_every))
         self._started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        if not overwrite:                   # the CSV named first: that is what the user gave
+            for p in (self.path, sidecar_path(self.path)):
+                if os.path.lexists(p):
+                    raise RecordExists(p)
         try:
-            self._f = open(self.path, "w", newline="")
+            # "x": created here, atomically; never a file someone else (or an earlier run) wrote
+            self._f = open(self.path, "w" if overwrite else "x", newline="")
+        except FileExistsError:
+            raise RecordExists(self.path) from None
         except OSError as exc:
             raise RecordError(f"{self.path}: cannot write record ({exc.strerror})") from None
         self._f.write(",".join(c.name for c in cols) + "\n")

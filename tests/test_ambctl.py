@@ -144,6 +144,9 @@ def test_record(srv, capsys, tmp_path):
     assert srv.api.record_mkdir is False
     rc, out, _ = run(srv, capsys, "record", "runs/a.csv", "--seconds", "0.1", "--mkdir")
     assert rc == 0 and srv.api.recording["path"] == "runs/a.csv" and srv.api.record_mkdir is True
+    assert srv.api.record_overwrite is False
+    rc, out, _ = run(srv, capsys, "record", "runs/a.csv", "--seconds", "0.1", "--overwrite")
+    assert rc == 0 and srv.api.record_overwrite is True                 # passed on
     # the daemon refuses '..' (exit 1, its message); nothing is made absolute here
     rc, _, err = run(srv, capsys, "record", "../etc/x.csv", "--seconds", "0.1")
     assert rc == 1 and "no '..'" in err
@@ -160,8 +163,8 @@ def test_record_incomplete_exits_1_naming_what_is_missing(srv, capsys, monkeypat
     for a whole record)."""
     real = srv.api.record
 
-    def record(action, path, seconds, peer, mkdir=False):
-        res = real(action, path, seconds, peer, mkdir)
+    def record(action, path, seconds, peer, mkdir=False, overwrite=False):
+        res = real(action, path, seconds, peer, mkdir, overwrite)
         if action == "status":
             res.update(active=False, rows=12098, gaps=3, missing_ticks=7902, span_ticks=20000,
                        complete=False, ended="span end")

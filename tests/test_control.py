@@ -136,10 +136,11 @@ class FakeAPI:
         self._log("subscribe", rate_hz)
         return FakeSubscription(self, rate_hz)
 
-    def record(self, action, path, seconds, peer, mkdir=False):
+    def record(self, action, path, seconds, peer, mkdir=False, overwrite=False):
         self._log("record", action, path, seconds, peer)
         if action == "start":
             self.record_mkdir = mkdir
+            self.record_overwrite = overwrite
             if self.recording and self.recording["active"]:
                 raise ControlError("already recording")
             self.recording = {"active": True, "path": path, "seconds": seconds, "rows": 0,
@@ -270,7 +271,14 @@ def test_every_command_round_trip(server):
     assert c.ask({"id": 12, "cmd": "record", "action": "stop"})["active"] is False
     assert server.api.record_mkdir is False                 # the default, passed on
     c.ask({"id": 14, "cmd": "record", "action": "start", "path": "runs/x.csv", "mkdir": True})
-    assert server.api.record_mkdir is True
+    assert server.api.record_mkdir is True and server.api.record_overwrite is False
+    c.ask({"id": 15, "cmd": "record", "action": "stop"})
+    c.ask({"id": 16, "cmd": "record", "action": "start", "path": "x.csv", "overwrite": True})
+    assert server.api.record_overwrite is True
+    r = c.ask({"id": 17, "cmd": "record", "action": "status", "overwrite": True})
+    assert r["ok"] is False and "overwrite only goes with start" in r["error"]
+    r = c.ask({"id": 18, "cmd": "record", "action": "start", "path": "y.csv", "overwrite": 1})
+    assert r["ok"] is False and "record overwrite must be true or false" in r["error"]
     v = c.ask({"id": 13, "cmd": "version"})
     assert v["version"] == "0.1.0-fake" and v["protocol"] == control.PROTOCOL_VERSION
     # the peer passed to the API is this process (SO_PEERCRED)

@@ -70,6 +70,20 @@ def test_simulate_record_and_plot(tmp_path, capsys):
     np.testing.assert_allclose(data["sensor_1x"], 5000 * data["disp_1x"] + 24e9 * data["disp_1x"] ** 3, atol=0.02)
 
 
+def test_simulate_record_refuses_an_existing_file_unless_overwrite(tmp_path, capsys):
+    rec = tmp_path / "run.csv"
+    assert _run(capsys, "simulate", "--seconds", "0.05", "--record", str(rec))[0] == 0
+    before = rec.read_bytes()
+    code, _, err = _run(capsys, "simulate", "--seconds", "0.1", "--record", str(rec))
+    assert code == 2 and f"argument --record: {rec} already exists" in err and "--overwrite" in err
+    assert rec.read_bytes() == before
+    code, _, err = _run(capsys, "simulate", "--seconds", "0.1", "--record", str(rec), "--overwrite")
+    assert code == 0, err
+    assert json.loads(sidecar_path(rec).read_text())["rows"] == 200
+    code, _, err = _run(capsys, "simulate", "--seconds", "0.1", "--overwrite")
+    assert code == 2 and "--overwrite: only goes with --record" in err
+
+
 def _ink(im, bbox):
     x0, y0, x1, y1 = bbox
     return float(np.mean(np.any(im[y0:y1, x0:x1, :3] < 0.8, axis=2)))
@@ -225,6 +239,29 @@ def test_frf_json_object_and_peaks(capsys, tmp_path):
     assert d["peaks_hz"] == sorted(d["peaks_hz"]) and len(d["peaks_hz"]) == 2
     assert 37 <= d["peaks_hz"][0] <= 53 and 62 <= d["peaks_hz"][1] <= 78
     assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("output,seed", [("1y", 0), ("2y", 0), ("1y", 1), ("2y", 2)])
+def test_frf_lists_resonances_not_noise(capsys, output, seed):
+    """1x does not reach the y sensors (uncoupled planes): their |H| is noise, and no local
+    maximum of it is listed as a resonance (seen: 26 of them, each within 3.3x its floor); the
+    1x -> 1x resonances stand ~1000x above theirs and are listed."""
+    code, out, err = _run(capsys, "frf", "--input", "1x", "--output", output, "--seed", str(seed),
+                          "--json")
+    assert code == 0, err
+    d = json.loads(out)
+    assert d["peaks_hz"] == [] and d["peak_snr_min"] == 10
+    assert len(d["noise_maxima_hz"]) > 5          # they are there, and named as noise
+    code, out, _ = _run(capsys, "frf", "--input", "1x", "--output", "1x", "--seed", str(seed),
+                        "--json")
+    d = json.loads(out)
+    f, m, nf = (np.array(d[k]) for k in ("freq_hz", "mag_v_per_v", "noise_floor_v_per_v"))
+    assert len(d["peaks_hz"]) == 2 and 37 <= d["peaks_hz"][0] <= 53 <= 62 <= d["peaks_hz"][1] <= 78
+    for p in d["peaks_hz"]:
+        i = int(np.argmin(np.abs(f - p)))
+        assert m[i] >= 10 * nf[i]
+    code, out, _ = _run(capsys, "frf", "--input", "1x", "--output", output, "--seed", str(seed))
+    assert "peaks_hz: none (resonances: |H| at least 10x its noise floor;" in out
 
 
 def test_frf_text_output_cross_axis(capsys):

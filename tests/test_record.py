@@ -399,3 +399,43 @@ def test_record_paths_through_ambctl(lockstep, tmp_path):
                       "--json")
     assert json.loads(r.stdout)["path"] == str(base / "runs" / "day1" / "a.csv")
     assert (base / "runs" / "day1" / "a.csv").exists()
+
+
+def test_the_writer_never_replaces_a_record_unless_asked(tmp_path):
+    """An existing CSV, or a sidecar alone, is ``RecordExists`` (nothing touched) unless
+    ``overwrite``; then both are replaced."""
+    from recfile import RecordExists
+    p = tmp_path / "r.csv"
+    with RecordWriter(p, [("a", "1", "")]) as w:
+        w.write_row([1.0])
+    before = (p.read_text(), sidecar_path(p).read_text())
+    with pytest.raises(RecordExists, match="already exists") as ei:
+        RecordWriter(p, [("a", "1", "")])
+    assert ei.value.path == p and (p.read_text(), sidecar_path(p).read_text()) == before
+    q = tmp_path / "s.csv"
+    sidecar_path(q).write_text("{}")               # a sidecar left without its CSV
+    with pytest.raises(RecordExists):
+        RecordWriter(q, [("a", "1", "")])
+    assert not q.exists()
+    with RecordWriter(p, [("b", "1", "")], overwrite=True) as w:
+        w.write_row([2.0])
+    assert read_record(p).columns["b"].tolist() == [2.0]
+
+
+@pytest.mark.needs_jit          # lockstep at the JIT's pace
+@pytest.mark.timeout(900)      # the first one starts ambd (a cold numba cache compiles)
+def test_ambctl_record_refuses_an_existing_file_unless_overwrite(lockstep):
+    base = lockstep["dir"]
+    r, _ = ambctl_run(lockstep, "record", "ow.csv", "--seconds", "0.05", "--json")
+    first = json.loads(r.stdout)
+    assert first["path"] == str(base / "ow.csv"), r.stderr
+    before = ((base / "ow.csv").read_bytes(), sidecar_path(base / "ow.csv").read_bytes())
+    r, _ = ambctl_run(lockstep, "record", "ow.csv", "--seconds", "0.05")
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    assert f"{base / 'ow.csv'} already exists" in r.stderr and "--overwrite" in r.stderr
+    assert ((base / "ow.csv").read_bytes(), sidecar_path(base / "ow.csv").read_bytes()) == before
+    r, _ = ambctl_run(lockstep, "record", "ow.csv", "--seconds", "0.1", "--overwrite", "--json")
+    st = json.loads(r.stdout)
+    assert st["path"] == str(base / "ow.csv") and st["span_ticks"] == 200, r.stderr
+    check_record(st["path"], st)
+    assert read_record(st["path"]).meta["asked_ticks"] == 200      # the new one, not the old
