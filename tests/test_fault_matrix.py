@@ -66,6 +66,7 @@ LATCHED = (B.FAULT_NONFINITE_INPUT, B.FAULT_NONFINITE_STATE, B.FAULT_ERROR_GROWT
            B.FAULT_SATURATION_TIMEOUT, B.FAULT_DISPLACEMENT_LIMIT, B.FAULT_SENSOR_STUCK)
 SPIKE_FAULTS = ("displacement_limit", "error_growth")   # latched guard faults of a spike
 ATT_DB = 14.0                  # "attenuation re-established": runout at least 5x below baseline
+BASELINE_ROWS = 600            # uncontrolled ticks recorded before the test enables the LMS (0.3 s)
 
 # bench 0 (lockstep: deterministic in plant time), plant seconds
 T_DROPOUT, D_DROPOUT = 3.0, 0.3
@@ -139,7 +140,9 @@ def _att_rec(matrix, seg, t_lo, t_hi):
     s0 = _seg(matrix, 0)
     idle = np.all(np.stack([_state(s0, a) == B.STATE_IDLE for a in AXES]), axis=0)
     base_rows = np.flatnonzero(idle)
-    assert len(base_rows) > 200, "no uncontrolled rows before the enable"
+    assert len(base_rows) >= BASELINE_ROWS, (
+        f"{len(base_rows)} uncontrolled rows before the enable; the fixture waits for "
+        f"{BASELINE_ROWS}")
     before = _runout_um(s0, base_rows[-400:])
     w = _win(seg, max(t_lo, t_hi - 0.2), t_hi)
     assert w.sum() > 100, (t_lo, t_hi)
@@ -177,7 +180,7 @@ def matrix(tmp_path_factory, cpu_noise_module):
         b0.wait_ready()
         d = subprocess.Popen([PY, "-m", "daemon.cli", "--config", str(cfg), "--driver", "serial",
                               "--url", link, "--socket", sock, "--seconds", "400",
-                              "--enable-at", "0.3", "--summary-json", "--log-format", "json"],
+                              "--summary-json", "--log-format", "json"],
                              stdout=subprocess.PIPE, stderr=daemon_err, text=True, env=_env(),
                              cwd=ROOT)
         ctl = wait_control(d, sock, READY_TIMEOUT, poll_s=0.1,
@@ -187,6 +190,19 @@ def matrix(tmp_path_factory, cpu_noise_module):
         poller.start()
         res["poller"] = poller
         b0.ready_mono = time.monotonic() - 1e3      # observations of bench 0 start at once
+        # The LMS is switched on by the test, once the record holds BASELINE_ROWS uncontrolled
+        # ticks (the baseline of every attenuation below) and the tach is locked.  A timed
+        # `ambd --enable-at 0.3` raced both on a loaded machine: the wall-clock enable could
+        # come before this record started (no uncontrolled rows in it), or before the tach had
+        # locked (refused: `enable_at_failed`, and the LMS never on).  These are conditions,
+        # not times, so no load can reorder them.
+        _, st = poller.wait_for(lambda s: s.get("tach") == "locked", 60, "the tach locked")
+        t_rec = time.monotonic()
+        while ctl.call("record", action="status")["rows"] < BASELINE_ROWS:
+            assert time.monotonic() - t_rec < 60, "the record holds no baseline after 60 s"
+            time.sleep(0.02)
+        res["enable_reply"] = ctl.call("enable")
+        res["marks"]["enable_t"] = ctl.call("status")["t"]
 
         # --- bench 0: the sample and plant faults (lockstep) -------------------------------
         poller.wait_for(lambda s: s.get("t", 0) and s["t"] > T_DROPOUT - 1.0 and all(
@@ -352,6 +368,7 @@ def _recovered(seg, t0, t1, axes=AXES):
 def test_no_crash_daemon_ran_throughout_and_exits_0(matrix):
     assert matrix["daemon_alive"]
     assert matrix["daemon_rc"] == 0
+    assert sorted(matrix["enable_reply"]["axes"]) == sorted(AXES)    # switched on, not refused
     s = matrix["summary"]
     print(json.dumps(s["loop"]), json.dumps(s["driver"]))
     assert s["loop"]["ticks"] > 40000
