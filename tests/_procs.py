@@ -242,12 +242,13 @@ class AmbdProc:
     stdout: on the embedded rig (``driver="sim"``), over the pty ``link`` (``"serial"``) or
     udp_multicast ``group`` (``"can"``); ``--seconds``, ``--enable-at`` for ``axes`` (a
     comma list; None: all), the loop at ``priority`` (None: ``loop.priority``, 80); ``config``
-    more YAML for its file (not ``loop:``: that holds ``ready_timeout_s``)."""
+    more YAML for its file (not ``loop:``: that holds ``ready_timeout_s`` and ``loop_opts``,
+    more ``key: value`` of the loop mapping)."""
 
     def __init__(self, tmp: Path, name: str, driver: str, link=None, group=None,
                  seconds: float = 8.0, enable_at: float | None = 0.5, axes: str | None = None,
                  priority: str | None = None, config: str = "", ready_timeout_s: float = 600.0,
-                 error=_failed):
+                 error=_failed, loop_opts: str = ""):
         tmp = Path(tmp)
         self.error = error
         self.sock = str(tmp / f"{name}.sock")
@@ -255,7 +256,8 @@ class AmbdProc:
         self.log = open(self.log_path, "w")
         cfg = tmp / f"{name}.yaml"
         # a cold numba cache beside busy processes compiles for minutes (the default: 120 s)
-        text = f"telemetry: {{record_dir: '{tmp}'}}\nloop: {{ready_timeout_s: {ready_timeout_s}}}\n"
+        loop = f"ready_timeout_s: {ready_timeout_s}" + (f", {loop_opts}" if loop_opts else "")
+        text = f"telemetry: {{record_dir: '{tmp}'}}\nloop: {{{loop}}}\n"
         if driver == "sim":
             text += "driver: {kind: sim}\n"
         elif driver == "serial":

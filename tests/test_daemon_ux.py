@@ -166,3 +166,36 @@ def test_the_demo_exits_non_zero_when_it_did_not_balance(tmp_path):
     assert r.returncode == 1
     v = json.loads(r.stdout[r.stdout.index("{"):r.stdout.rindex("}") + 1])
     assert v["balanced"] is False and v["target"] == 500.0 and v["worst_attenuation"] < 2.0
+
+
+@pytest.mark.realtime
+@pytest.mark.timeout(900)
+def test_a_can_lockstep_bench_with_deadlines_off_counts_and_logs_no_deadline(tmp_path):
+    """The issue's CAN lockstep run: ``amb-hil serve --transport can --lockstep`` and ambd over
+    CAN.  The daemon cannot see that the bench waits for it; the documented setting for a
+    lockstep bench over a real transport, ``loop.deadlines: off``, makes it count and log no
+    deadline: no ``deadline_misses``, no ``loop_stalled``, ``lockstep: no deadline``."""
+    from _procs import AmbdProc, ServeProc, mcast_group
+    group = mcast_group()
+    bench = ServeProc(tmp_path, "bench", "can", group=group, args=("--lockstep",))
+    d = None
+    try:
+        bench.wait_ready()
+        d = AmbdProc(tmp_path, "ambd", "can", group=group, seconds=6.0, enable_at=None,
+                     priority="0", loop_opts="deadlines: 'off'")
+        d.wait_ready()
+        r = ctl(d.sock, "status")
+        assert r.returncode == 0 and "lockstep: no deadline" in r.stdout, r.stdout + r.stderr
+        summary = d.finish(timeout=120)
+    finally:
+        if d is not None:
+            d.close()
+        bench.stop()
+    loop = summary["loop"]
+    print(json.dumps(loop)[:600])
+    assert loop["deadlines"] is False and loop["deadline_misses"] is None
+    assert loop["ticks"] > 2000
+    events = d.events()
+    assert not [e for e in events if e["event"] == "loop_stalled"]
+    assert not [e for e in events if e["event"] == "loop_events"
+                and ("deadline_misses" in e or "deadline_misses" in (e.get("totals") or {}))]

@@ -439,3 +439,22 @@ def test_ambctl_record_refuses_an_existing_file_unless_overwrite(lockstep):
     assert st["path"] == str(base / "ow.csv") and st["span_ticks"] == 200, r.stderr
     check_record(st["path"], st)
     assert read_record(st["path"]).meta["asked_ticks"] == 200      # the new one, not the old
+
+
+def test_record_format_doc_lists_the_daemons_columns_in_order():
+    """docs/record-format.md's telemetry table is the recorder's columns, in the file's order
+    (``a_1x`` … ``a_2y`` rows stand for the four axes)."""
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "record-format.md").read_text()
+    table = doc.split("## Telemetry records", 1)[1].split("\n\n")[2]
+    names = []
+    for line in table.splitlines()[2:]:
+        cell = line.split("|")[1].strip()
+        first = cell.split("`")[1]
+        if "…" in cell:
+            stem = first.rsplit("_", 1)[0]
+            names += [f"{stem}_{a}" for a in R.AXES]
+        else:
+            names.append(first)
+    written = ["gap"] + [c.name for c in R.COLUMNS]
+    assert names == written
