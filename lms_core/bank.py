@@ -205,7 +205,8 @@ STATE_CONVERGING = 1
 STATE_LOCKED = 2
 STATE_SATURATED = 3
 STATE_FAULTED = 4
-STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted")
+STATE_RECONVERGING = 5
+STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted", "reconverging")
 
 FAULT_NONE = 0
 FAULT_NONFINITE_INPUT = 1
@@ -242,6 +243,22 @@ STUCK_S = 0.05          # guard: a bit-identical sensor reading this long while 
 RHO_MIMO_MAX = 2.5
 AXIS_LOOP_MAX = 0.017
 SLOW_FLOOR = 0.1
+#: re-convergence after a sudden imbalance change (_shed_tick; docs/lms.md "After a mass shed"):
+#: armed SHED_ARM_S after enable (the slow error power has settled), an event when the error's AC
+#: part exceeds SHED_K × its running rms (τ TAU_SLOW_S) and SHED_FLOOR_V on SHED_TICKS ticks in
+#: a row; the error's 1× phasor is then measured over whole revolutions spanning at least
+#: SHED_BLOCK_S (adaptation frozen) and the weights take one full plane-inverse step
+#: ΔW = −Ĝ⁻¹E; for SHED_EVENT_S from the detection the state is RECONVERGING and the
+#: displacement guard's limit is SHED_DISP_FACTOR × disp_limit_v (0.8 → 1.2 V ≈ 200 µm, the
+#: touchdown clearance): the first revolutions' excursion after a shed is the plant's response
+#: to the force step, not the balancer's (docs/lms.md)
+SHED_ARM_S = 0.4
+SHED_K = 5.0
+SHED_FLOOR_V = 0.01
+SHED_TICKS = 2
+SHED_BLOCK_S = 0.02
+SHED_EVENT_S = 0.1
+SHED_DISP_FACTOR = 1.5
 SAT_FRAC = 0.1          # fraction of recent ticks (τ 50 ms) at the clamp (FIR: output; sync: weight
                         # amplitude) that counts as saturated
 
@@ -296,7 +313,15 @@ _SC_F = 59            # convergence schedule cache: frequency, key (path version
 _SC_KEY = 60          #   coupled), scheduled μ, 1 = plane inverse (mimo)
 _SC_MU = 61
 _SC_MIMO = 62
-_W0 = 63              # FIR weights start here
+_SH_OVER = 63         # re-convergence (_shed_tick): consecutive ticks of innovation over threshold,
+_SH_K = 64            #   block ticks left (0 = none), block length, block sums of 2e·e^{−jθ},
+_SH_N = 65            #   event time left (s; state RECONVERGING, widened displacement guard),
+_SH_ER = 66           #   events counted since construction or reset (Bank.reconverge_count),
+_SH_EI = 67           #   the error's AC part this tick
+_SH_T = 68
+_SH_COUNT = 69
+_EAC = 70
+_W0 = 71              # FIR weights start here
 UPOW_EXACT_TICKS = 32  # the running power is re-summed exactly this often (no drift)
 RH_N = 64             # raw reference history for the filtered-x path filter
 
@@ -403,6 +428,10 @@ def _axis_reset(m, A, axl):
     m[A + _LOCK_S] = 0.0
     m[A + _UPOW] = 0.0
     m[A + _UPOW_ALGO] = 0.0
+    m[A + _SH_OVER] = 0.0
+    m[A + _SH_K] = 0.0
+    m[A + _SH_T] = 0.0
+    m[A + _SH_COUNT] = 0.0
 
 
 @njit(cache=True)
@@ -421,7 +450,8 @@ def _push_pow(m, A, base, pos, n, x):
 def _over_limit(m, S, A):
     """Sensor beyond ``disp_limit_v`` from its value at enable for 3 ticks in a row."""
     v = m[A + _VS]
-    if math.isfinite(v) and abs(v - m[A + _DC0]) > m[S + SET_DISP_LIMIT_V]:
+    lim = m[S + SET_DISP_LIMIT_V] * (SHED_DISP_FACTOR if m[A + _SH_T] > 0.0 else 1.0)
+    if math.isfinite(v) and abs(v - m[A + _DC0]) > lim:
         m[A + _OVER] += 1.0
     else:
         m[A + _OVER] = 0.0
@@ -456,6 +486,9 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
         m[A + _LOCK_S] = 0.0
         m[A + ST_SAT_S] = 0.0
         m[A + ST_BASELINE_RUNOUT_V] = m[A + ST_RUNOUT_V]
+        m[A + _SH_OVER] = 0.0
+        m[A + _SH_K] = 0.0
+        m[A + _SH_T] = 0.0
     m[A + _EN_PREV] = 1.0 if en else 0.0
     force = m[S + SET_ERROR] == 1.0
     raw = vc if force else vs
@@ -493,6 +526,7 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
     m[A + ST_RUNOUT_V] = m[A + ST_FORCE_RUNOUT_V] if force else m[A + ST_DISP_RUNOUT_V]
     dc = m[A + _DCF] if force else m[A + _DCS]
     e_ac = raw - dc
+    m[A + _EAC] = e_ac
     p = e_ac * e_ac
     m[A + _PFAST] += (dt / TAU_FAST_S) * (p - m[A + _PFAST])
     m[A + _PSLOW] += (dt / TAU_SLOW_S) * (p - m[A + _PSLOW])
@@ -895,7 +929,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok and m[G + G_HOLD] == 0.0
     gain = K.fade_gain(m[A + ST_FADE], running, fade_step)
     m[A + ST_FADE] = gain
-    adapting = running and gain >= 1.0 and math.isfinite(e)
+    adapting = running and gain >= 1.0 and math.isfinite(e) and m[A + _SH_K] == 0.0
 
     # ---- reference and output -----------------------------------------------------------
     y = 0.0
@@ -1118,6 +1152,8 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         state = STATE_FAULTED
     elif not en:
         state = STATE_IDLE
+    elif m[A + _SH_T] > 0.0:
+        state = STATE_RECONVERGING
     elif saturated:
         state = STATE_SATURATED
     elif m[A + _LOCK_S] > LOCK_HOLD_S:
@@ -1126,6 +1162,132 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         state = STATE_CONVERGING
     m[A + ST_STATE] = state
     return o
+
+
+@njit(cache=True)
+def _shed_armed(m, S, A, G, tach_ok):
+    """The re-convergence detector runs on this axis: sync with the convergence schedule
+    (converge_s > 0), 1× in the mask, enabled, valid, not faulted, faded in, on ≥ SHED_ARM_S,
+    tach locked, no link hold."""
+    return (tach_ok and m[S + SET_ENABLE] > 0.5 and int(m[S + SET_ALGORITHM]) == ALGO_SYNC
+            and m[A + _SET_OK] != 0.0 and m[A + _LATCH] == 0.0 and m[S + SET_CONVERGE_S] > 0.0
+            and (int(m[S + SET_HARMONICS]) & 1) == 1 and m[A + ST_FADE] >= 1.0
+            and m[A + ST_ON_S] >= SHED_ARM_S and m[G + G_HOLD] == 0.0)
+
+
+@njit(cache=True)
+def _shed_step(m, A, taps, clamp_v, dr, di):
+    """Add ``dr + j·di`` to the 1× sync weight of the axis at ``A``, then project the weights
+    into the clamp (Σ|W_k| ≤ clamp_v) as the saturation rule does (RT-safe)."""
+    if not (math.isfinite(dr) and math.isfinite(di)):
+        return
+    so = A + _W0 + 5 * taps + 2 * RH_N
+    m[so] += dr
+    m[so + 1] += di
+    amp = 0.0
+    for k in range(MAX_HARMONICS):
+        amp += _hyp(m[so + 2 * k], m[so + 2 * k + 1])
+    if amp > clamp_v:
+        sc = clamp_v / amp
+        for i in range(2 * MAX_HARMONICS):
+            m[so + i] *= sc
+
+
+@njit(cache=True)
+def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
+    """Re-convergence after a sudden imbalance change (mass shed, tool change; RT-safe).
+
+    Between the first pass (errors) and the second (updates): a per-sample innovation test on
+    every armed axis (:func:`_shed_armed`): the error's AC part beyond SHED_K × its running rms
+    and SHED_FLOOR_V on SHED_TICKS ticks in a row is an *event* (not a fault) on every armed
+    axis at once: the state shows RECONVERGING for SHED_EVENT_S, the count goes up, the
+    displacement guard widens (:func:`_over_limit`), adaptation freezes while the new 1× error
+    phasor E = mean(2·e·e^{−jθ}) is measured over whole revolutions spanning SHED_BLOCK_S, and
+    then the 1× weights take one full Newton step ΔW = −Ĝ⁻¹E: the plane's 2×2 inverse from the
+    table where both axes of the plane measured, else −E/Ĝ_aa.  The LMS then goes on as before.
+    """
+    trigger = False
+    for a in range(n):
+        S = O_S + a * N_SETTINGS
+        A = O_A + a * axl
+        if m[A + _SH_T] > 0.0:
+            m[A + _SH_T] = max(0.0, m[A + _SH_T] - dt)
+        if not _shed_armed(m, S, A, G, tach_ok):
+            m[A + _SH_OVER] = 0.0
+            m[A + _SH_K] = 0.0
+            continue
+        if m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
+            x = abs(m[A + _EAC])
+            if x > SHED_K * math.sqrt(m[A + _PSLOW]) and x > SHED_FLOOR_V:
+                m[A + _SH_OVER] += 1.0
+            else:
+                m[A + _SH_OVER] = 0.0
+            if m[A + _SH_OVER] >= SHED_TICKS:
+                trigger = True
+    if trigger and omega > 0.0:
+        spr = 2.0 * math.pi / (omega * dt)           # samples per revolution
+        revs = math.ceil(SHED_BLOCK_S / (spr * dt))
+        nb = float(max(4, int(round(revs * spr))))
+        for a in range(n):
+            S = O_S + a * N_SETTINGS
+            A = O_A + a * axl
+            if _shed_armed(m, S, A, G, tach_ok) and m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
+                m[A + _SH_K] = nb
+                m[A + _SH_N] = nb
+                m[A + _SH_ER] = 0.0
+                m[A + _SH_EI] = 0.0
+                m[A + _SH_T] = SHED_EVENT_S
+                m[A + _SH_COUNT] += 1.0
+                m[A + _SH_OVER] = 0.0
+    f1 = omega / (2.0 * math.pi)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] > 0.0:
+            # Hann window over the block: the ring of the rigid modes (tens of Hz from 1×)
+            # that the force step starts leaks ~40 dB less into the 1× phasor than a flat block
+            nb = m[A + _SH_N]
+            w = 1.0 - math.cos(2.0 * math.pi * (nb - m[A + _SH_K] + 0.5) / nb)
+            e = m[A + _EAC] * w
+            m[A + _SH_ER] += 2.0 * e * c
+            m[A + _SH_EI] -= 2.0 * e * sn
+            m[A + _SH_K] -= 1.0
+            if m[A + _SH_K] == 0.0:
+                m[A + _SH_K] = -1.0                  # measured this tick: step below
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] != -1.0:
+            continue
+        S = O_S + a * N_SETTINGS
+        mode = 1 if m[S + SET_ERROR] == 1.0 else 0
+        ea = complex(m[A + _SH_ER], m[A + _SH_EI]) / m[A + _SH_N]
+        p = a + 2 if a < 2 else a - 2
+        AP = O_A + p * axl
+        r, i = gain_at(m, P, mode, a, a, f1)
+        gaa = complex(r, i)
+        dw = 0j
+        done = False
+        if p < n and (m[AP + _SH_K] == -1.0 or m[AP + _SH_K] == -2.0) \
+                and m[O_S + p * N_SETTINGS + SET_ERROR] == m[S + SET_ERROR]:
+            ep = complex(m[AP + _SH_ER], m[AP + _SH_EI]) / m[AP + _SH_N]
+            r, i = gain_at(m, P, mode, a, p, f1)
+            gap = complex(r, i)
+            r, i = gain_at(m, P, mode, p, a, f1)
+            gpa = complex(r, i)
+            r, i = gain_at(m, P, mode, p, p, f1)
+            gpp = complex(r, i)
+            det = gaa * gpp - gap * gpa
+            if abs(det) > 1e-15:
+                dw = -(gpp * ea - gap * ep) / det
+                done = True
+        if not done and abs(gaa) > 1e-15:
+            dw = -ea / gaa
+        m[A + _SH_K] = -2.0                          # stepped (the partner reads E until the end)
+        clamp_v = m[S + SET_CLAMP_V]
+        _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] == -2.0:
+            m[A + _SH_K] = 0.0
 
 
 @njit(cache=True)
@@ -1181,6 +1343,7 @@ def _bank_tick(m, sample, out):
     for a in range(n):
         _axis_pre(m, O_S + a * N_SETTINGS, O_A + a * axl, sample[SENSOR + a], sample[CONTROL + a],
                   c1, s1, tach_ok, dt)
+    _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c1, s1, omega, dt)
     for a in range(n):
         p = a + 2 if a < 2 else a - 2
         if p >= n:
@@ -1413,6 +1576,11 @@ class Bank:
         self.path_model = path
 
     # -- introspection (not RT) -----------------------------------------------------------------
+    def reconverge_count(self, axis: int) -> int:
+        """Re-convergence events (a sudden imbalance change detected) on ``axis`` since
+        construction or its last reset (docs/lms.md, "After a mass shed")."""
+        return int(self._ax[axis, _SH_COUNT])
+
     def state_name(self, axis: int) -> str:
         return STATE_NAMES[int(self.status[axis, ST_STATE])]
 
