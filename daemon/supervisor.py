@@ -246,6 +246,8 @@ class Supervisor:
         # last one, whether the budget ran out for the latch now held
         self._fault_tick = {a: 0 for a in AXES}
         self._fault_code = {a: 0 for a in AXES}
+        self.reconverge_events = {a: 0 for a in AXES}   # entries into state "reconverging"
+        self._state_prev = np.zeros(N_AXES)
         self._ar_ticks: dict[str, list[int]] = {a: [] for a in AXES}
         self._ar_total = {a: 0 for a in AXES}
         self._ar_reset_tick = {a: -1 for a in AXES}
@@ -644,6 +646,7 @@ class Supervisor:
                 "attenuation_ref": ref,
                 "correction_v": round(corr, 5),
                 "weight_norm": round(wn, 5),
+                "reconverge_events": self.reconverge_events[a],
             }
         from lms_core.tach import TACH_STATE_NAMES
         tcode = int(rec[shm.R_TACH_STATE]) if rec is not None else 0
@@ -1259,6 +1262,7 @@ class Supervisor:
             self._last = blk[-1].copy()       # one reference swap: readers never see a torn record
             self._have_last = True
             self._log_faults(blk)
+            self._count_reconverge(blk)
             h = np.empty((n, H_LEN))
             h[:, H_TICK] = blk[:, shm.R_TICK]
             h[:, H_T] = blk[:, shm.R_T]
@@ -1360,6 +1364,19 @@ class Supervisor:
             return None
         return np.abs(s - g @ u)
 
+    def _count_reconverge(self, blk: np.ndarray) -> None:
+        """Count and log (info) each entry of an axis into state ``reconverging`` (the bank
+        detected a sudden imbalance change: a mass shed, a tool change) from the records."""
+        code = self._B.STATE_RECONVERGING
+        for i, a in enumerate(AXES):
+            col = blk[:, shm.R_STATE + i]
+            prev = np.concatenate(([self._state_prev[i]], col[:-1]))
+            for j in np.flatnonzero((col == code) & (prev != code)):
+                self.reconverge_events[a] += 1
+                log.info("axis_reconverge", axis=a, t=round(float(blk[j, shm.R_T]), 4),
+                         tick=int(blk[j, shm.R_TICK]), events=self.reconverge_events[a])
+            self._state_prev[i] = col[-1]
+
     def _log_faults(self, blk: np.ndarray) -> None:
         """One log line per axis fault raised (error) or cleared (info), found in the records'
         fault codes; counted per axis for ``status()["safety"]``.  At most 4 lines per axis per
@@ -1398,7 +1415,7 @@ class Supervisor:
         axes = {}
         for i, a in enumerate(AXES):
             code = int(rec[shm.R_STATE + i])
-            axes[a] = {"state": self._B.STATE_NAMES[code] if 0 <= code < 5 else code,
+            axes[a] = {"state": self._B.STATE_NAMES[code] if 0 <= code < len(self._B.STATE_NAMES) else code,
                        "runout_um": round(self._v_to_um(rec[shm.R_RUNOUT + i]), 3),
                        "sensor_v": float(rec[shm.R_SENSOR + i]),
                        "correction_v": float(rec[shm.R_CORR + i]),

@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="F.png", default=None, help="write a paper Fig. 10 style plot")
     s.add_argument("--record", metavar="F", default=None,
                    help="write the run as CSV F plus JSON sidecar F.json (docs/record-format.md)")
+    s.add_argument("--inject", action="append", default=[], metavar="KIND@START[:K=V,...]",
+                   help="a plant event at START s, repeatable: mass_shed (factor, me, phase_deg) or "
+                        "speed_step (rpm), as amb-hil serve --inject")
     _params_arg(s)
     from lms_core.closed_loop import add_arguments as _add_lms_arguments
     _add_lms_arguments(s)   # --lms, --axes, --mu, --taps, --reference, --harmonics, --error, --lms-on-at
@@ -254,13 +257,23 @@ def _cmd_simulate(args) -> int:
         params = _load_params(args.params)
     except ParamError as exc:
         return _fail(args, f"argument --params: {exc}")
+    from .inject import EVENT_KINDS, InjectError, Injector
+    try:
+        inj = Injector(args.inject, seed=args.seed, fs=args.fs)
+    except InjectError as exc:
+        return _fail(args, f"argument --inject: {exc}")
+    bad = [f.kind for f in inj.faults if f.kind not in EVENT_KINDS - {"die"}]
+    if bad:
+        return _fail(args, f"argument --inject: {bad[0]!r} is a link or sample fault; simulate takes "
+                           "the plant events mass_shed and speed_step")
     plant = Plant(params, fs=args.fs, rpm=args.rpm, rpm_ramp=args.rpm_ramp, rpm_end=args.rpm_end,
                   imbalance=args.imbalance, seed=args.seed, noise=not args.no_noise)
+    hook = (lambda k, pl: inj.before_step(pl, k / args.fs)) if inj else None
     if lms is None:
-        res = simulate.run(plant, args.seconds)
+        res = simulate.run(plant, args.seconds, on_tick=hook)
     else:
-        res, bank, _ = closed_loop.run(plant, args.seconds, lms)
-    res.meta.update({"rpm": args.rpm, "rpm_ramp": args.rpm_ramp, "rpm_end": args.rpm_end,
+        res, bank, _ = closed_loop.run(plant, args.seconds, lms, on_tick=hook)
+    res.meta.update({"inject": list(args.inject), "rpm": args.rpm, "rpm_ramp": args.rpm_ramp, "rpm_end": args.rpm_end,
                      "imbalance": args.imbalance, "seed": args.seed, "noise": not args.no_noise,
                      "params": params.source_path,
                      "lms_on_s": None if lms is None else lms.on_at,

@@ -17,7 +17,8 @@ shed or a speed step are applied once at START).  Kinds:
 ``sensor_nan``    the sensor voltage of ``axis`` (1x; or ``all``) is NaN
 ``sensor_spike``  add ``volts`` (3.0) to the sensor voltage of ``axis`` (1x; or ``all``)
 ``sensor_stuck``  the sensor voltage of ``axis`` (1x; or ``all``) stays at its value at START
-``mass_shed``     at START, scale the imbalance by ``factor`` (0.5) (or set ``me`` kg m)
+``mass_shed``     at START, scale the imbalance by ``factor`` (0.5) (or set ``me`` kg m) and turn
+                  its phase by ``phase_deg`` (0: a shed keeps the phase)
 ``speed_step``    at START, set the speed to ``rpm`` (required)
 ``die``           at START the bench kills itself with SIGKILL (no clean-up: like a crash)
 ================  ===========================================================================
@@ -47,7 +48,7 @@ KINDS = FRAME_KINDS | SAMPLE_KINDS | EVENT_KINDS
 _PARAMS = {"corrupt": {"rate"}, "drop": {"rate"}, "duplicate": {"rate"}, "reorder": {"rate"},
            "delay": {"ms"}, "stall": set(), "tach_dropout": set(), "tach_jitter": {"us"},
            "sensor_nan": {"axis"}, "sensor_spike": {"axis", "volts"}, "sensor_stuck": {"axis"},
-           "mass_shed": {"factor", "me"}, "speed_step": {"rpm"}, "die": set()}
+           "mass_shed": {"factor", "me", "phase_deg"}, "speed_step": {"rpm"}, "die": set()}
 _SPEC = re.compile(r"^(?P<kind>[a-z_]+)@(?P<start>[0-9.eE+-]+?)(?:\+(?P<dur>[0-9.eE+-]+))?(?::(?P<kv>.*))?$")
 
 
@@ -111,6 +112,8 @@ def parse_spec(spec: str) -> Fault:
         raise InjectError(f"--inject {spec!r}: rpm={params['rpm']!r}; expected 0 .. 60000")
     if kind == "mass_shed" and params.get("factor", 0.5) < 0:
         raise InjectError(f"--inject {spec!r}: factor must be >= 0")
+    if kind == "mass_shed" and not (-360.0 <= params.get("phase_deg", 0.0) <= 360.0):
+        raise InjectError(f"--inject {spec!r}: phase_deg={params['phase_deg']!r}; expected -360 .. 360")
     return Fault(kind, start, dur, params)
 
 
@@ -164,7 +167,7 @@ class Injector:
                 me = f.params.get("me")
                 if me is None:
                     me = plant.mass_ecc_kg_m * f.params.get("factor", 0.5)
-                plant.set_imbalance(me, _imbalance_phase(plant))
+                plant.set_imbalance(me, _imbalance_phase(plant) + math.radians(f.params.get("phase_deg", 0.0)))
             elif f.kind == "speed_step":
                 plant.set_speed(f.params["rpm"])
             elif f.kind == "die":

@@ -206,7 +206,8 @@ def _sync_control(res, t0: float, t1: float) -> list[float]:
 def summary_additions(res, cfg: LmsConfig, bank: B.Bank, window_s: float = 0.2) -> dict:
     """``--json`` additions: per axis ``runout_um_before`` (last 0.2 s before the LMS is on),
     ``attenuation`` (that over the final ``runout_um``), the bank's ``lms_state``/``lms_fault``
-    and, for ``--error force``, ``sync_control_v_before``/``_after``."""
+    and ``lms_reconverge`` (re-convergence events: a sudden imbalance change detected) and,
+    for ``--error force``, ``sync_control_v_before``/``_after``."""
     from hil_sim import simulate
 
     before = simulate.runout(res, window_s, t_end=cfg.on_at)
@@ -219,7 +220,8 @@ def summary_additions(res, cfg: LmsConfig, bank: B.Bank, window_s: float = 0.2) 
         rb = before[name]["runout_um"]
         ra = after[name]["runout_um"]
         d = {"runout_um_before": rb, "attenuation": rb / ra if ra > 0 else math.inf,
-             "lms_enabled": a in cfg.axes, "lms_state": bank.state_name(a), "lms_fault": bank.fault_name(a)}
+             "lms_enabled": a in cfg.axes, "lms_state": bank.state_name(a), "lms_fault": bank.fault_name(a),
+             "lms_reconverge": bank.reconverge_count(a)}
         if cfg.error == "force":
             d["sync_control_v_before"] = cb[a]
             d["sync_control_v_after"] = ca[a]

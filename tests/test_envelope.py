@@ -150,7 +150,7 @@ def test_uniform_convergence_across_speed():
 def _shed(imbalance, factor, dphase_deg, t_shed=1.5, seconds=2.3):
     """12,000 rpm, converged (on at 0.5 s), the imbalance × ``factor`` and turned by
     ``dphase_deg`` at ``t_shed``; returns (time back to 20 dB of the new uncontrolled runout —
-    the old one × factor, the plant is linear in it — and the faults)."""
+    the old one × factor, the plant is linear in it —, the faults, the re-convergence events)."""
     cfg = CL.LmsConfig(on_at=0.5, converge_s=CONVERGE_S)
     pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
     k_shed = int(round(t_shed * pl.fs))
@@ -162,20 +162,108 @@ def _shed(imbalance, factor, dphase_deg, t_shed=1.5, seconds=2.3):
     res, bank, _ = CL.run(pl, seconds, cfg, on_tick=hook)
     i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
     before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
-    return CL.time_to(res, t_shed, before * factor, 20.0, (0, 1, 2, 3)), [bank.fault_name(a) for a in range(4)]
+    return (CL.time_to(res, t_shed, before * factor, 20.0, (0, 1, 2, 3)), [bank.fault_name(a) for a in range(4)],
+            [bank.reconverge_count(a) for a in range(4)])
 
 
 @pytest.mark.needs_jit
 @pytest.mark.slow
-def test_mass_shed_natural_recovers_without_a_fault():
-    """Natural imbalance: a 90° phase step is back to 20 dB within 0.3 s (measured 0.24 s);
-    × 0.3 recovers without a fault but takes longer than the target (0.49 s measured: the
-    target is 10 dB stricter than the first convergence's), so only "no fault, recovers" is
-    asserted for it."""
-    t, faults = _shed("natural", 1.0, 90.0)
-    assert faults == [None] * 4 and t <= 0.3, (t, faults)
-    t, faults = _shed("natural", 0.3, 0.0)
-    assert faults == [None] * 4 and math.isfinite(t), (t, faults)
+@pytest.mark.parametrize("imbalance,factor,dphase", [
+    ("natural", 0.3, 0.0), ("natural", 1.0, 90.0), ("natural", 0.3, 90.0),
+    ("paper", 0.3, 0.0), ("paper", 0.3, 90.0)])
+def test_mass_shed_reconverges_without_a_fault(imbalance, factor, dphase):
+    """Issue 12 part 3: a sudden imbalance change at 12,000 rpm is one re-convergence event on
+    every axis and back to 20 dB of the new runout within 0.3 s, with no fault and no guard
+    trip.  On main before the detector: natural × 0.3 took 0.49 s, × 0.3 and 90° 0.38 s, and
+    the paper imbalance tripped ``displacement_limit`` (docs/lms.md).  The paper 90° step alone
+    is not here: the rotor touches down 2 ms after it even with the exact new weights from the
+    next tick (docs/lms.md, "After a mass shed")."""
+    t, faults, events = _shed(imbalance, factor, dphase)
+    assert faults == [None] * 4, (t, faults)
+    assert events == [1] * 4, events
+    assert t <= 0.3, t
+
+
+@pytest.mark.needs_jit
+def test_no_reconverge_event_without_a_change():
+    """Converging from enable and holding at a constant speed is no event."""
+    cfg = CL.LmsConfig(on_at=0.5, converge_s=CONVERGE_S)
+    res, bank, _ = CL.run(Plant(rpm=12000.0, imbalance="paper", seed=0), 1.5, cfg)
+    assert [bank.reconverge_count(a) for a in range(4)] == [0] * 4
+    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+
+
+def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0):
+    """The bank on a quasi-static phasor plant built from the shipped table itself: sensor
+    a = Re((D_a + Σ_b Ĝ_ab(f) W_b) e^{jθ}) + noise, W the bank's 1× weights after each tick, so a
+    Newton step with the right model cancels the new D exactly.  Returns (bank, per-tick
+    states, the residual |D + Ĝ W| per axis per tick)."""
+    from drivers.sample import SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_command, new_sample
+    fs = 2000.0
+    f = rpm / 60.0
+    G = SecondaryPath.default().at(f, 0)
+    bank = B.Bank(fs=fs)
+    s = np.tile(B.DEFAULT_SETTINGS, (4, 1))
+    s[:, B.SET_CONVERGE_S] = CONVERGE_S
+    bank.apply(s)
+    so = B._W0 + 5 * bank.taps + 2 * B.RH_N
+    rng = np.random.default_rng(3)
+    smp, out = new_sample(), new_command()
+    states = np.zeros((ticks, 4))
+    resid = np.zeros((ticks, 4))
+    w = np.zeros(4, complex)
+    for k in range(ticks):
+        if k == 100:
+            s[:, B.SET_ENABLE] = 1.0
+            bank.apply(s)
+        d = d1 if k >= shed_at else d0
+        theta = 2 * math.pi * f * k / fs
+        e = d + G @ w
+        smp[SENSOR:SENSOR + 4] = (e * np.exp(1j * theta)).real + 2e-3 * rng.standard_normal(4)
+        frac = (theta / (2 * math.pi)) % 1.0
+        smp[TACH] = 5.0 if frac < 0.5 else 0.0
+        smp[TACH_EDGES] = math.floor(theta / (2 * math.pi)) % 65536
+        smp[TACH_EDGE_AGE] = frac / f
+        bank.tick(smp, out)
+        w = bank._ax[:, so] + 1j * bank._ax[:, so + 1]
+        states[k] = bank.status[:, B.ST_STATE]
+        resid[k] = np.abs(d + G @ w)
+    return bank, states, resid
+
+
+def test_reconverge_newton_step_on_a_phasor_plant():
+    """Unit level (runs without the JIT): the innovation detector fires once on every axis at
+    the step of D, the state is ``reconverging``, and the plane-inverse step leaves a residual
+    of a few % of the change right after the measuring block, where the LMS alone (frozen
+    meanwhile) would still have all of it."""
+    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d1 = d0 * 0.3 * np.exp(1j * math.pi / 2)
+    shed = 1200
+    bank, states, resid = _phasor_plant_run(shed, 1320, d0, d1)
+    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
+    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+    assert np.all(states[shed - 50:shed] != B.STATE_RECONVERGING)
+    assert np.all(states[shed + 5:shed + 60] == B.STATE_RECONVERGING)
+    assert np.all(resid[shed - 10] < 0.01)                 # converged before
+    change = np.abs(d1 - d0)
+    # measuring: 4 revolutions (≥ SHED_BLOCK_S at 12,000 rpm) after the detection, weights frozen
+    assert np.all(np.abs(resid[shed + 38] - resid[shed + 1]) < 1e-9)
+    after = resid[shed + 60]
+    assert np.all(after < 0.05 * change), (after, change)
+    assert B.STATE_NAMES[B.STATE_RECONVERGING] == "reconverging"
+
+
+def test_mass_shed_inject_phase_and_simulate_option(capsys):
+    from hil_sim.cli import main
+    from hil_sim.inject import InjectError, parse_spec
+
+    f = parse_spec("mass_shed@1.5:factor=0.3,phase_deg=90")
+    assert f.params == {"factor": 0.3, "phase_deg": 90.0}
+    with pytest.raises(InjectError, match=r"phase_deg=400.0; expected -360 \.\. 360"):
+        parse_spec("mass_shed@1:phase_deg=400")
+    code = main(["simulate", "--inject", "drop@1", "--seconds", "0.1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "'drop'" in err and "mass_shed and speed_step" in err
 
 
 @pytest.mark.needs_jit

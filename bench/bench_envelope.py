@@ -1,0 +1,73 @@
+"""Issue 12, the balancing envelope: the target table measured in one run.
+
+This module's shed part (``_shed_section``; branch ``shed``): a sudden imbalance change at
+12,000 rpm (``plant.set_imbalance`` at 1.5 s, sync on all four axes with ``converge_s`` 0.2 s,
+on at 0.5 s), time back to 20 dB of the new uncontrolled runout (true displacement,
+``closed_loop.time_to``), faults, re-convergence events, the largest true displacement after the
+change and the ticks in touchdown contact.  The same runs as
+``amb-hil simulate --lms sync --converge-s 0.2 --imbalance I --seconds 2.3
+--inject mass_shed@1.5:factor=F,phase_deg=P``.  Other parts of the envelope (force mode) keep
+their own functions.
+
+``python -m bench.run --only bench_envelope [--update]``
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+SHED_CASES = (("natural", 0.3, 0.0), ("natural", 1.0, 90.0), ("natural", 0.3, 90.0),
+              ("paper", 0.3, 0.0), ("paper", 1.0, 90.0), ("paper", 0.3, 90.0))
+#: measured on main before the detector (docs/lms.md, the same runs)
+SHED_BEFORE = {("natural", 0.3, 0.0): "0.49 s", ("natural", 1.0, 90.0): "0.24 s",
+               ("natural", 0.3, 90.0): "0.38 s", ("paper", 0.3, 0.0): "`displacement_limit` 1y",
+               ("paper", 1.0, 90.0): "`displacement_limit` 1x, 1y", ("paper", 0.3, 90.0): "`displacement_limit` 1y, 2y"}
+
+
+def _shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
+    from hil_sim.plant import AUX_CONTACT, Plant
+    from lms_core import closed_loop as CL
+    from lms_core.measure import sync_amplitude
+
+    cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
+    pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
+    k_shed = int(round(t_shed * pl.fs))
+
+    def hook(k, p):
+        if k == k_shed:
+            p.set_imbalance(p.mass_ecc_kg_m * factor, p.imbalance_phase_rad + math.radians(dphase))
+
+    res, bank, _ = CL.run(pl, seconds, cfg, on_tick=hook)
+    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
+    before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
+    t20 = CL.time_to(res, t_shed, before * factor, 20.0, (0, 1, 2, 3))
+    faults = [bank.fault_name(a) for a in range(4)]
+    return {"t20": t20, "faults": faults, "events": [bank.reconverge_count(a) for a in range(4)],
+            "peak_um": float(np.max(np.abs(res.disp_m[k_shed:]))) * 1e6,
+            "contact": int(res.aux[k_shed:, AUX_CONTACT].sum())}
+
+
+def _shed_section(quick: bool) -> list[str]:
+    lines = ["### Mass shed at 12,000 rpm (issue 12 part 3)", "",
+             "Target: back to 20 dB within 0.3 s, no fault, no guard trip.", "",
+             "| imbalance | change | before the detector (main) | time to 20 dB | faults | events (1x,1y,2x,2y) | peak after | contact ticks |",
+             "|---|---|---|---|---|---|---|---|"]
+    for imb, f, d in SHED_CASES:
+        r = _shed_case(imb, f, d)
+        ch = " and ".join(x for x in ((f"× {f:g}" if f != 1.0 else ""), (f"{d:g}°" if d else "")) if x)
+        t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
+        fl = ", ".join(f"{a} {x}" for a, x in zip(("1x", "1y", "2x", "2y"), r["faults"]) if x) or "none"
+        lines.append(f"| {imb} | {ch} | {SHED_BEFORE[(imb, f, d)]} | {t} | {fl} | {r['events']} | "
+                     f"{r['peak_um']:.0f} µm | {r['contact']} |")
+    lines += ["", "The paper 90° step touches down 2 ms after the change whatever the balancer does (with the "
+              "exact new weights from the next tick on: contact at +4 ticks; docs/lms.md).", ""]
+    return lines
+
+
+def run(quick: bool = False) -> str:
+    out = ["## Balancing envelope (issue 12)", ""]
+    out += _shed_section(quick)
+    out.append("_(bench_envelope; `python -m bench.run --only bench_envelope`)_")
+    return "\n".join(out) + "\n"
