@@ -221,6 +221,14 @@ class _History:
         idx = (np.arange(self.w - k, self.w)) % self.n
         return self.buf[idx].copy()
 
+    def before(self, tick: int, k: int) -> np.ndarray | None:
+        """The last ``k`` records (at most) of ticks before ``tick``, or None while no record of
+        ``tick`` or later has arrived yet (the drain is behind the loop)."""
+        rows = self.last(self.n)
+        if not len(rows) or rows[-1, H_TICK] < tick:
+            return None
+        return rows[rows[:, H_TICK] < tick][-k:]
+
 
 class Supervisor:
     """Start with :meth:`start`, run with :meth:`run`, stop with :meth:`shutdown`.
@@ -262,6 +270,7 @@ class Supervisor:
         self._open_run = 0
         self._path_model = None
         self._before: dict[str, np.ndarray] = {}
+        self._before_at: dict[str, int] = {}    # axis -> enable tick whose window is awaited
         self._proc = None
         self._conn = None
         self._server = None
@@ -933,13 +942,18 @@ class Supervisor:
             if on and self._path_mismatch:
                 raise ControlError(f"enable: {self._path_mismatch}")
             if on:
-                # the runout the attenuation is measured against: just before switching on
-                window = self._hist.last(int(RUNOUT_WINDOW_S * self.cfg.fs))
+                # the runout the attenuation is measured against: the records just before the
+                # loop's present tick -- taken when the drain has them (on a loaded host it can
+                # be behind the loop by more than the window: the records already in hand
+                # were then too few, and the summary had no attenuation at all)
                 # (attenuation_db's reference is not taken here: the record's 1× runout is
                 # only meaningful once its demodulator settled; see _track_open_loop)
+                tick = int(self.status_blk.get(shm.S_TICKS))
                 for a in axes:
                     if not self._enabled[a]:
-                        self._before[a] = window
+                        self._before.pop(a, None)
+                        self._before_at[a] = tick
+                self._take_before()
             changed = [a for a in axes if self._enabled[a] != on]
             prev = dict(self._enabled)
             for a in axes:
@@ -1280,6 +1294,8 @@ class Supervisor:
             h[:, H_TACH] = blk[:, shm.R_TACH_STATE]
             h[:, H_FLAGS] = blk[:, shm.R_FLAGS]
             self._hist.add(h)
+            if self._before_at:
+                self._take_before()
             self._track_open_loop(blk)
             with self._rec_lock:
                 r = self._recorder
@@ -1569,6 +1585,17 @@ class Supervisor:
                 continue
             out.append(float(amp) * 1e6)
         return out
+
+    def _take_before(self) -> None:
+        """The uncontrolled window of each axis just enabled, once the drain holds the records
+        up to its enable tick."""
+        n = int(RUNOUT_WINDOW_S * self.cfg.fs)
+        with self._lock:        # an RLock: also called from _set_enabled, which holds it
+            for a, tick in list(self._before_at.items()):
+                w = self._hist.before(tick, n)
+                if w is not None:
+                    self._before[a] = w
+                    del self._before_at[a]
 
     def summary(self) -> dict:
         """The ``--summary-json`` object: per-axis runout over the last 0.2 s before the stop

@@ -416,3 +416,25 @@ def test_supervisor_notices_a_stopped_loop_within_50ms(cpu_noise):
         assert sup.exit_code == 0
     finally:
         sup.close()
+
+
+def test_the_uncontrolled_window_waits_for_the_records_up_to_the_enable_tick():
+    """The summary's ``runout_um_before`` is the window of records just before the enable tick;
+    a drain behind the loop (a loaded host) does not yet hold them at the enable, and then the
+    window is taken when they come -- not from the few records already in hand (too few: the
+    attenuation was null)."""
+    import numpy as np
+
+    from daemon.supervisor import H_LEN, H_TICK, _History
+
+    h = _History(64)
+    rows = np.zeros((30, H_LEN))
+    rows[:, H_TICK] = np.arange(30)
+    h.add(rows)
+    assert h.before(40, 10) is None                     # tick 40 not drained yet
+    rows = np.zeros((30, H_LEN))
+    rows[:, H_TICK] = np.arange(30, 60)
+    h.add(rows)
+    w = h.before(40, 10)
+    assert w[:, H_TICK].tolist() == list(range(30, 40))
+    assert h.before(5, 10)[:, H_TICK].tolist() == list(range(0, 5))
