@@ -51,6 +51,8 @@ STOPPER_PRIO = 90
 STALLS_MS = (1, 2, 5, 10, 20, 50, 100)
 QUICK_STALLS_MS = (1, 5, 20, 100)
 ENABLE_AT = 0.5
+RECOVERED_X = 100.0      # issue 10: back to >= 100x ...
+RECOVERY_S = 1.0         # ... within 1 s of a 100 ms stall
 TRANSPORTS = ("sim", "serial", "can")
 
 
@@ -115,11 +117,35 @@ def _window_rows(obs, stopper: Stopper, faults) -> list[dict]:
         real = [s for a, s, m in stopper.stalls if t0 <= a < t1]
         un = (None if c1["periods_unbridged"] is None
               else c1["periods_unbridged"] - c0["periods_unbridged"])
+        rec, low = _recovery(obs, [(a, s) for a, s, m in stopper.stalls if t0 <= a < t1],
+                             [a for a, _, _ in stopper.stalls])
         rows.append({"ms": ms, "real_ms": max(real) * 1e3 if real else None, "stalls": len(real),
                      "att": _att_x(last), "worst_um": worst, "lost": c1["lost"] - c0["lost"],
-                     "unbridged": un,
+                     "unbridged": un, "recovered_s": rec, "lowest_x": low,
                      "faults": sum(1 for t, _ in faults if t0 <= t < t1)})
     return rows
+
+
+def _recovery(obs, stalls, starts) -> tuple[float | None, float | None]:
+    """Over the stalls (start, length) of a window: the longest time from a stall's end until
+    the status attenuation is >= RECOVERED_X on every axis for the rest of the second after it
+    (None: not within that second, for some stall), and the lowest attenuation in those seconds
+    (issue 10: after a 100 ms stall, back to >= 100x within 1 s)."""
+    worst, low, never = 0.0, None, False
+    for a, s in stalls:
+        end = a + s
+        nxt = min([b for b in starts if b > a + 1e-6] + [end + RECOVERY_S])
+        seq = [(t - end, _att_x(st)) for t, st in obs if end <= t < min(nxt, end + RECOVERY_S)]
+        vals = [x for _, x in seq if x is not None]
+        if vals:
+            low = min(vals) if low is None else min(low, min(vals))
+        rec = next((dt for i, (dt, x) in enumerate(seq)
+                    if all(y is not None and y >= RECOVERED_X for _, y in seq[i:])), None)
+        if rec is None:
+            never = True
+        else:
+            worst = max(worst, rec)
+    return (None if never or not stalls else worst), low
 
 
 def _fault_times(d: AmbdProc) -> list[tuple[float, str]]:
@@ -217,21 +243,24 @@ def _run_rows(res: dict) -> list[str]:
     """Table rows of one run: its windows (cases a, c), then the end of the run."""
     t, case = res["transport"], res["case"]
     if "error" in res:
-        return [f"| {case} | {t} | — | FAILED: {res['error'][:200]} |||||"]
+        return [f"| {case} | {t} | — | FAILED: {res['error'][:200]} |||||||"]
     rows = []
     for w in res["windows"]:
         if "note" in w:
-            rows.append(f"| {case} | {t} | {w['ms']} | {w['note']} |||||")
+            rows.append(f"| {case} | {t} | {w['ms']} | {w['note']} |||||||")
             continue
+        back = ("not within 1 s" if w.get("recovered_s") is None
+                else f"{w['recovered_s']:.2f} s")
         rows.append(f"| {case} | {t} | {w['ms']} ({_fmt(w['real_ms'], '{:.1f}')}) × {w['stalls']} | "
-                    f"{_fmt(w['att'], '{:.0f}×')} | {w['worst_um']:.3f} | {_fmt(w['unbridged'])} | "
+                    f"{_fmt(w['att'], '{:.0f}×')} | {_fmt(w.get('lowest_x'), '{:.0f}×')} | {back} | "
+                    f"{w['worst_um']:.3f} | {_fmt(w['unbridged'])} | "
                     f"{w['lost']} | {w['faults']} |")
     f = res["figures"]
     s = f["samples"]
     label = {"a": "end of run", "c": "end of run", "b": "busy, whole run",
              "none": "quiet, whole run"}[case]
     att = "—" if any(v is None for v in f["attenuation"].values()) else f"{f['attenuation_min']:.0f}×"
-    rows.append(f"| {case} | {t} | **{label}** | **{att}** | "
+    rows.append(f"| {case} | {t} | **{label}** | **{att}** | | | "
                 f"{_fmt(f['worst_runout_um'], '{:.3f}')} (×{_fmt(f['rise_max'], '{:.1f}')}) | "
                 f"{_fmt(s['periods_unbridged'])} | {s['lost']} of {s['sent']} | "
                 f"{_missed(res['failures'], f)} |")
@@ -281,15 +310,18 @@ def run(quick: bool = False) -> str:
         f"comparison. Torture starts {SETTLE_S + 1.0:g} s after the enable. Per window: the "
         "attenuation at its end (status, the loop's 1× demodulator against each axis's "
         "uncontrolled baseline, min over the axes), the worst runout in it (max over the "
-        "axes), unbridged periods, samples lost, axis faults raised. Bold rows: the run's end "
+        "axes), unbridged periods, samples lost, axis faults raised; *lowest* and *back to "
+        f"≥ {RECOVERED_X:g}×*: over the second after each stall of the window, the lowest "
+        "status attenuation and the longest time from a stall's end until it stays at or above "
+        f"{RECOVERED_X:g}× (the target for a 100 ms stall: within 1 s, no fault). Bold rows: the run's end "
         "(`--summary-json`: attenuation from the recorded volts, min over the axes; worst "
         f"runout from {SETTLE_S:g} s after the enable, × its settled value; the targets of "
         "tests/_figures.py). Stall column: asked ms (longest real ms) × stalls. "
         "Reproduce: `python -m bench.run --only bench_torture [--quick]`.",
         "",
-        "| case | transport | stall ms | attenuation at end | worst runout µm | unbridged periods "
-        "| samples lost | faults / targets |",
-        "|---|---|---|---|---|---|---|---|",
+        "| case | transport | stall ms | attenuation at end | lowest | back to ≥ 100× "
+        "| worst runout µm | unbridged periods | samples lost | faults / targets |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         lines += _run_rows(r)
