@@ -124,7 +124,10 @@ class LoopConfig:
     deadlines: Literal["auto", "on", "off"] = opt(
         "auto", "Count and report deadline misses (a command written after the next sample was "
         "due; the board bridges them): `auto` = not for the embedded rig in lockstep, where the "
-        "plant waits for the loop; `off` for a lockstep bench over a real transport.")
+        "plant waits for the loop, nor for a board whose clock runs > 5 % slower than the host's "
+        "while the loop waits for each sample (a lockstep bench over a real transport: "
+        "recognised after ~1 s of samples, the count then restarts from 0 and stays off); "
+        "`off`: never; `on`: always.")
     probe_host_s: float = opt(2.0, "At start-up, measure the host's wake-up latency for this "
                               "long (as cyclictest does) and warn when the horizon does not "
                               "cover its p99.9; 0 = skip.", lo=0.0, hi=60.0)

@@ -311,6 +311,11 @@ class _HardLoop:
         self.max_gaps = cfg.safety.max_seq_gaps_per_s
         self.max_bad_rate = cfg.safety.max_bad_frame_rate
         self.deadlines = deadlines_apply(cfg)
+        # ``auto`` over a real link: deadlines until the board shows it does not run in real
+        # time (a lockstep bench: its clock waits for the PC), judged once a second
+        self.deadlines_auto = getattr(cfg.loop, "deadlines", "auto") == "auto" and self.deadlines
+        self.rt_prev = None       # (board s, host ns, backlogs) at the last link check
+        self.not_rt = 0           # link checks in a row with the board clock off real time
         # state
         self.tick = 0
         self.w = int(self.ring_hdr[shm.T_WRITE])
@@ -328,7 +333,7 @@ class _HardLoop:
         self.bad_prev = 0
         self.in_prev = 0
         self.k_timer = 0
-        self.next_health = self.fs_ticks
+        self.next_health = max(1, self.fs_ticks // 4)   # the first check early: the clock judgement (_judge_clock) starts from it
         self.start_ns = 0
 
     # --- the steps ---------------------------------------------------------------------------
@@ -612,12 +617,44 @@ class _HardLoop:
         d_bad = fbad - self.bad_prev
         self.in_prev, self.bad_prev = fin, fbad
         rate = d_bad / max(1, d_in + d_bad)
+        if self.deadlines_auto:
+            self._judge_clock(d_gaps)
         if d_gaps > self.max_gaps or (d_bad > 0 and rate > self.max_bad_rate):
             self.hold_until = self.tick + self.fs_ticks
             st[shm.S_LINK_HOLDS] += 1
             st[shm.S_SAFE] = 1
         elif self.hold_until <= self.tick:
             st[shm.S_SAFE] = 0
+
+    NOT_RT_SLOW = 0.95    # board seconds per host second below this ...
+    NOT_RT_CHECKS = 1     # ... over one link check (a second of samples; no crystal is 5 % off)
+
+    def _judge_clock(self, d_gaps: int) -> None:
+        """``loop.deadlines: auto`` over a real link: a board whose clock runs slower than the
+        host's (by more than 5 %) while the loop waited for every one of its samples (no
+        backlog drained, none lost) over a link check (a second of samples), is not a real-time board but a
+        lockstep bench (it makes the next sample when the PC has answered, at ~0.9x real time
+        over CAN here): it has no deadline.  The deadline count stops and restarts from zero,
+        and ``S_DEADLINES_ON`` goes to 0 (the summary and status say so; the supervisor stops
+        logging misses).  A real-time board cannot do this: its samples come at its own pace,
+        and a loop slower than them builds a backlog (then loses samples)."""
+        st = self.st
+        tb = float(self.sample[S.T])
+        th = time.monotonic_ns()
+        nb = int(st[shm.S_BACKLOGS])
+        prev = self.rt_prev
+        self.rt_prev = (tb, th, nb)
+        if prev is None:
+            return
+        dh = (th - prev[1]) * 1e-9
+        db = tb - prev[0]
+        slow = dh > 0.0 and db < self.NOT_RT_SLOW * dh and nb == prev[2] and d_gaps == 0
+        self.not_rt = self.not_rt + 1 if slow else 0
+        if self.not_rt >= self.NOT_RT_CHECKS:
+            self.deadlines = False
+            self.deadlines_auto = False
+            st[shm.S_DEADLINES_ON] = 0
+            st[shm.S_DEADLINE_MISSES] = 0
 
     # --- the loop ----------------------------------------------------------------------------
     def run(self) -> None:

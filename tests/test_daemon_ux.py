@@ -199,3 +199,32 @@ def test_a_can_lockstep_bench_with_deadlines_off_counts_and_logs_no_deadline(tmp
     assert not [e for e in events if e["event"] == "loop_stalled"]
     assert not [e for e in events if e["event"] == "loop_events"
                 and ("deadline_misses" in e or "deadline_misses" in (e.get("totals") or {}))]
+
+
+def test_a_can_lockstep_bench_is_recognised_by_its_clock_with_deadlines_auto(tmp_path):
+    """The same CAN lockstep bench with the default ``loop.deadlines: auto``: its board clock
+    does not run in real time (it makes the next sample when the PC has answered), which no
+    real-time board can do, so after a link check (~1 s of samples after the first) it counts no
+    deadline any more -- the count restarts from zero and stays there, the summary's
+    ``deadline_misses`` is null and the log stops reporting misses."""
+    from _procs import AmbdProc, ServeProc, mcast_group
+    group = mcast_group()
+    bench = ServeProc(tmp_path, "bench", "can", group=group, args=("--lockstep",))
+    d = None
+    try:
+        bench.wait_ready()
+        d = AmbdProc(tmp_path, "ambd", "can", group=group, seconds=8.0, enable_at=None,
+                     priority="0")
+        d.wait_ready()
+        summary = d.finish(timeout=180)
+    finally:
+        if d is not None:
+            d.close()
+        bench.stop()
+    loop = summary["loop"]
+    print(json.dumps(loop)[:600])
+    assert loop["ticks"] > 4000
+    assert loop["deadlines"] is False and loop["deadline_misses"] is None, loop
+    events = [e for e in d.events() if e["event"] == "loop_events" and "deadline_misses" in e]
+    assert len(events) <= 2, [e["timestamp"] for e in events]   # the seconds before it was recognised
+    assert not [e for e in d.events() if e["event"] == "loop_stalled"]
