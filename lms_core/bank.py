@@ -26,7 +26,9 @@ SET_CLAMP_V            output clamp, V > 0 (always on) (1.5)
 SET_SLEW_V_PER_S       output slew limit, V/s > 0 (always on) (50000)
 SET_REFERENCE          REF_PULSE, REF_PULSE_ZERO_MEAN, REF_SINE, REF_SYNC (REF_SINE); FIR modes
 SET_HARMONICS          bit mask of harmonics, bit k-1 = k× (1 = 1× only); 1..255
-SET_ERROR              ERR_DISPLACEMENT (sensor V) or ERR_FORCE (sync part of control V) (0)
+SET_ERROR              ERR_DISPLACEMENT (sensor V), ERR_FORCE (sync part of control V) or
+                       ERR_AUTO (sync only: per bearing, displacement while the 1× correction
+                       fits the clamp, force above; see _auto_modes) (0)
 SET_FADE_S             bumpless fade time on enable/disable/fault, s >= 0 (0.05)
 SET_GROWTH_LIMIT       guard: fault when the error rms exceeds this × its value at enable (3)
 SET_WEIGHT_LIMIT       guard: fault when the weight norm exceeds this (1e4)
@@ -44,6 +46,9 @@ SET_CONVERGE_S         sync: the time to 20 dB the operator asks for, s; μ and 
                        (per-axis or mimo) are then scheduled over speed from the path table and
                        SET_MU / SET_MIMO are ignored (docs/lms.md, "Convergence schedule");
                        0 = raw μ as set (0)
+SET_ORBIT_LIMIT_V      error = auto: the 1× sensor runout force mode may reach, V (0.4123 V =
+                       80 µm by eq. 7, 0.4 of the 200 µm touchdown clearance); past it the
+                       bearing goes to MODE_LIMIT, state STATE_ORBIT_LIMIT
 =====================  =====================================================================
 
 Status (``bank.status``, float64[4, N_STATUS])
@@ -54,10 +59,13 @@ this tick), ST_DISP_RUNOUT_V, ST_FORCE_RUNOUT_V (1× amplitude of sensor and of 
 ST_BASELINE_RUNOUT_V (ST_RUNOUT_V when the axis was enabled), ST_ERROR_RMS_V (fast, DC removed),
 ST_FADE (fade gain 0..1), ST_SAT_S (time continuously saturated), ST_ON_S (time since enable),
 ST_PATH_RE / ST_PATH_IM (model gain in use at 1×), ST_ADAPTING (1 while weights are updated),
-ST_MU (the step size in use: SET_MU, or the schedule's when SET_CONVERGE_S > 0).
+ST_MU (the step size in use: SET_MU, or the schedule's when SET_CONVERGE_S > 0), ST_MODE (the
+error in use, MODE_*), ST_HEADROOM (sync: 1 − the 1× correction displacement mode needs over
+the clamp), ST_ORBIT_MARGIN (1 − the 1× sensor runout over SET_ORBIT_LIMIT_V).
 
 State codes: STATE_IDLE (disabled), STATE_CONVERGING, STATE_LOCKED (runout steady), STATE_SATURATED
-(output held at the clamp), STATE_FAULTED (see ST_FAULT).  ``STATE_NAMES`` gives the strings.
+(output held at the clamp), STATE_FAULTED (see ST_FAULT), STATE_ORBIT_LIMIT (error = auto: the
+orbit reached SET_ORBIT_LIMIT_V with the actuator at its limit).  ``STATE_NAMES`` gives the strings.
 
 Fault codes (ST_FAULT): FAULT_NONE; latched until ``reset`` or a re-enable —
 FAULT_NONFINITE_INPUT (NaN/inf error signal), FAULT_NONFINITE_STATE (weights or output),
@@ -108,11 +116,12 @@ SET_MIMO = 17
 SET_MU_PER_REV = 18
 SET_DISP_LIMIT_V = 19
 SET_CONVERGE_S = 20
-N_SETTINGS = 21
+SET_ORBIT_LIMIT_V = 21
+N_SETTINGS = 22
 SETTING_NAMES = ("enable", "algorithm", "mu", "leak", "normalise", "clamp_v", "slew_v_per_s",
                  "reference", "harmonics", "error", "fade_s", "growth_limit", "weight_limit",
                  "sat_fault_s", "nlms_eps", "path_model", "error_scale", "mimo", "mu_per_rev", "disp_limit_v",
-                 "converge_s")
+                 "converge_s", "orbit_limit_v")
 
 ALGO_PAPER = 0
 ALGO_FXLMS = 1
@@ -127,7 +136,8 @@ REFERENCE_NAMES = ("pulse", "pulse-zero-mean", "sine", "sync")
 
 ERR_DISPLACEMENT = 0
 ERR_FORCE = 1
-ERROR_NAMES = ("displacement", "force")
+ERR_AUTO = 2          # sync only: displacement while the correction fits the clamp, else force
+ERROR_NAMES = ("displacement", "force", "auto")
 
 PATH_GAIN = 0
 PATH_FIR = 1
@@ -175,6 +185,9 @@ DEFAULT_SETTINGS = np.array([
     0.8,        # disp_limit_v: sensor excursion from its value at enable that faults (0.8 V = 145 um
                 #   by eq. 7; the backup bearing is at 200 um, hil_sim/params.yaml touchdown)
     0.0,        # converge_s: 0 = raw mu (the paper mode and experts); > 0 = the schedule
+    0.4123,     # orbit_limit_v: error = auto bounds force mode's orbit at 80 um = 0.4 of the 200 um
+                #   touchdown clearance (eq. 7: 5000*80e-6 + 24e9*(80e-6)**3 V; daemon
+                #   safety.orbit_limit_m, systemd/ambd-sim.yaml gives the provenance)
 ])
 
 _DEF_CLAMP = float(DEFAULT_SETTINGS[SET_CLAMP_V])
@@ -198,14 +211,23 @@ ST_PATH_RE = 12
 ST_PATH_IM = 13
 ST_ADAPTING = 14
 ST_MU = 15            # the step size in use (the schedule's when converge_s > 0; 0 while the settings are bad)
-N_STATUS = 16
+ST_MODE = 16          # the error in use: MODE_DISPLACEMENT, MODE_FORCE, MODE_LIMIT (error = auto)
+ST_HEADROOM = 17      # sync: 1 − (the 1× correction displacement mode needs)/clamp_v; < 0: it would saturate
+ST_ORBIT_MARGIN = 18  # 1 − (1× sensor runout)/orbit_limit_v; < 0: the orbit is past the limit
+N_STATUS = 19
+
+MODE_DISPLACEMENT = 0
+MODE_FORCE = 1
+MODE_LIMIT = 2        # auto: force mode would pass the orbit limit; displacement error at the clamp
+MODE_NAMES = ("displacement", "force", "limit")
 
 STATE_IDLE = 0
 STATE_CONVERGING = 1
 STATE_LOCKED = 2
 STATE_SATURATED = 3
 STATE_FAULTED = 4
-STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted")
+STATE_ORBIT_LIMIT = 5  # error = auto: the orbit reached orbit_limit_v with the actuator at its limit
+STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted", "orbit_limit")
 
 FAULT_NONE = 0
 FAULT_NONFINITE_INPUT = 1
@@ -242,61 +264,89 @@ STUCK_S = 0.05          # guard: a bit-identical sensor reading this long while 
 RHO_MIMO_MAX = 2.5
 AXIS_LOOP_MAX = 0.017
 SLOW_FLOOR = 0.1
+#: automatic force mode (error = auto, docs/lms.md "Force mode, automatic"): a bearing goes to
+#: force mode when the 1× correction displacement mode needs reaches AUTO_ON_FRAC of the clamp
+#: (a 15 % margin before the clamp's projection saturates it), back below AUTO_OFF_FRAC (the
+#: correction grows as ω², so the pair is a speed hysteresis of sqrt(0.85/0.6) = 1.19×), at
+#: most one change per AUTO_DWELL_S (the demodulator's τ is 0.1 s: the estimates settle first);
+#: from force to limit at once when the orbit reaches orbit_limit_v, back to force when the
+#: orbit force mode would leave is below LIMIT_BACK_FRAC of it
+AUTO_ON_FRAC = 0.85
+AUTO_OFF_FRAC = 0.6
+AUTO_DWELL_S = 0.5
+LIMIT_BACK_FRAC = 0.85
+#: for AUTO_SOFT_S after a change to displacement or force the bearing adapts at AUTO_SOFT_MU·μ:
+#: its correction then moves to the new optimum over ~0.6 s instead of ~0.1 s, slowly enough for
+#: the other bearing's canceller to follow the coupling (measured, paper imbalance run-up 6k → 40k
+#: rpm at 1,000 rpm/s: with the full μ bearing 2 kept 18.1 dB in the 0.2 s after bearing 1's
+#: change; docs/lms.md "Force mode, automatic").  A change to limit keeps the full μ
+AUTO_SOFT_S = 0.5
+AUTO_SOFT_MU = 0.25
 SAT_FRAC = 0.1          # fraction of recent ticks (τ 50 ms) at the clamp (FIR: output; sync: weight
                         # amplitude) that counts as saturated
 
 # --- private per-axis state (columns after the status) --------------------------------------------
-_POS = 16
-_FPOS = 17
-_RPOS = 18
-_DCS = 19
-_DCF = 20
-_PFAST = 21
-_PSLOW = 22
-_PBASE = 23
-_DSRE = 24
-_DSIM = 25
-_DFRE = 26
-_DFIM = 27
-_ASLOW = 28
-_LOCK_S = 29
-_EN_PREV = 30
+_POS = N_STATUS + 0
+_FPOS = N_STATUS + 1
+_RPOS = N_STATUS + 2
+_DCS = N_STATUS + 3
+_DCF = N_STATUS + 4
+_PFAST = N_STATUS + 5
+_PSLOW = N_STATUS + 6
+_PBASE = N_STATUS + 7
+_DSRE = N_STATUS + 8
+_DSIM = N_STATUS + 9
+_DFRE = N_STATUS + 10
+_DFIM = N_STATUS + 11
+_ASLOW = N_STATUS + 12
+_LOCK_S = N_STATUS + 13
+_EN_PREV = N_STATUS + 14
 #: relative speed change below which the cached path gain and filtered-x two-tap filter are reused
 GAIN_REUSE_REL = 1e-3
 
-_LATCH = 31
-_CLAMPFRAC = 32
-_YHOLD = 33
-_OUT = 34
-_SATNOW = 35
-_E = 36               # error used by the update at this tick (for MIMO second pass)
-_SEEN_S = 37          # time the input monitors have run (baseline settled after 2·TAU_SLOW_S)
-_BASE_OK = 38         # 1 when the growth baseline is valid
-_SET_OK = 39          # 1 when the settings row passed _settings_ok at the last apply
-_DC0 = 40             # sensor DC at enable (centre of the displacement limit)
-_OVER = 41            # consecutive ticks beyond the displacement limit
-_VS = 42              # sensor volts this tick
-_FX_WT = 43           # filtered-x two-tap filter cache: ωT, model gain, q, a, b
-_FX_GR = 44
-_FX_GI = 45
-_FX_Q = 46
-_FX_A = 47
-_FX_B = 48
-_GC_F = 49             # cache of the model gain at the lowest harmonic: frequency, mode,
-_GC_MODE = 50          # path version, value
-_GC_VER = 51
-_GC_RE = 52
-_GC_IM = 53
-_VPREV = 54           # sensor volts at the previous tick (stuck-sensor test)
-_STUCK = 55           # consecutive ticks with a bit-identical sensor reading
-_UPOW = 56            # NLMS: running Σu² over the update's reference window (FIR modes)
-_UPOW_K = 57          # ticks since it was last summed exactly
-_UPOW_ALGO = 58       # the algorithm whose buffer it tracks (+1; 0 = none yet)
-_SC_F = 59            # convergence schedule cache: frequency, key (path version, converge_s,
-_SC_KEY = 60          #   coupled), scheduled μ, 1 = plane inverse (mimo)
-_SC_MU = 61
-_SC_MIMO = 62
-_W0 = 63              # FIR weights start here
+_LATCH = N_STATUS + 15
+_CLAMPFRAC = N_STATUS + 16
+_YHOLD = N_STATUS + 17
+_OUT = N_STATUS + 18
+_SATNOW = N_STATUS + 19
+_E = N_STATUS + 20               # error used by the update at this tick (for MIMO second pass)
+_SEEN_S = N_STATUS + 21          # time the input monitors have run (baseline settled after 2·TAU_SLOW_S)
+_BASE_OK = N_STATUS + 22         # 1 when the growth baseline is valid
+_SET_OK = N_STATUS + 23          # 1 when the settings row passed _settings_ok at the last apply
+_DC0 = N_STATUS + 24             # sensor DC at enable (centre of the displacement limit)
+_OVER = N_STATUS + 25            # consecutive ticks beyond the displacement limit
+_VS = N_STATUS + 26              # sensor volts this tick
+_FX_WT = N_STATUS + 27           # filtered-x two-tap filter cache: ωT, model gain, q, a, b
+_FX_GR = N_STATUS + 28
+_FX_GI = N_STATUS + 29
+_FX_Q = N_STATUS + 30
+_FX_A = N_STATUS + 31
+_FX_B = N_STATUS + 32
+_GC_F = N_STATUS + 33             # cache of the model gain at the lowest harmonic: frequency, mode,
+_GC_MODE = N_STATUS + 34          # path version, value
+_GC_VER = N_STATUS + 35
+_GC_RE = N_STATUS + 36
+_GC_IM = N_STATUS + 37
+_VPREV = N_STATUS + 38           # sensor volts at the previous tick (stuck-sensor test)
+_STUCK = N_STATUS + 39           # consecutive ticks with a bit-identical sensor reading
+_UPOW = N_STATUS + 40            # NLMS: running Σu² over the update's reference window (FIR modes)
+_UPOW_K = N_STATUS + 41          # ticks since it was last summed exactly
+_UPOW_ALGO = N_STATUS + 42       # the algorithm whose buffer it tracks (+1; 0 = none yet)
+_SC_F = N_STATUS + 43            # convergence schedule cache: frequency, key (path version, converge_s,
+_SC_KEY = N_STATUS + 44          #   coupled), scheduled μ, 1 = plane inverse (mimo)
+_SC_MU = N_STATUS + 45
+_SC_MIMO = N_STATUS + 46
+_AM_F = N_STATUS + 47            # automatic force mode: the 1× frequency of the cached gains,
+_AM_GDR = N_STATUS + 48          #   the displacement and force path gains at 1× (own axis),
+_AM_GDI = N_STATUS + 49
+_AM_GFR = N_STATUS + 50
+_AM_GFI = N_STATUS + 51
+_AM_VER = N_STATUS + 52          #   the path version they came from,
+_MODE_T = N_STATUS + 53          #   time since the last mode change, s
+_AM_ORBF = N_STATUS + 54         #   the displacement orbit force mode would leave (sensor V),
+_AM_PSD = N_STATUS + 55          #   slow power of the sensor's and the control voltage's AC part
+_AM_PSF = N_STATUS + 56          #   (the guard's baseline when the error signal changes)
+_W0 = N_STATUS + 57              # FIR weights start here
 UPOW_EXACT_TICKS = 32  # the running power is re-summed exactly this often (no drift)
 RH_N = 64             # raw reference history for the filtered-x path filter
 
@@ -358,7 +408,10 @@ def _settings_ok(m, S):
     r = m[S + SET_REFERENCE]
     if not (r == 0.0 or r == 1.0 or r == 2.0 or r == 3.0):
         return False
-    if not (m[S + SET_ERROR] == 0.0 or m[S + SET_ERROR] == 1.0):
+    er = m[S + SET_ERROR]
+    if not (er == 0.0 or er == 1.0 or (er == 2.0 and a == 2.0)):
+        return False          # auto needs the sync canceller (its weight is the 1× correction)
+    if not (m[S + SET_ORBIT_LIMIT_V] > 0.0 and m[S + SET_ORBIT_LIMIT_V] < 1e6):
         return False
     h = m[S + SET_HARMONICS]
     if not (h >= 1.0 and h <= 255.0 and h == math.floor(h)):
@@ -437,6 +490,157 @@ def _lowest_harmonic(mask):
     return 1
 
 
+# --- automatic force mode (error = auto) -------------------------------------------------------
+
+@njit(cache=True)
+def _force_error(m, S, A):
+    """True when the axis's error is the control voltage: error = force, or auto in force mode."""
+    er = m[S + SET_ERROR]
+    return er == 1.0 or (er == 2.0 and m[A + ST_MODE] == MODE_FORCE)
+
+
+@njit(cache=True)
+def _auto_power(m, A, vs, vc, dt):
+    """The slow power of the sensor's and the control voltage's AC parts (both, whatever the
+    error in use): the growth guard's baseline is re-taken from them at a mode change."""
+    b = dt / TAU_SLOW_S
+    if math.isfinite(vs):
+        d = vs - m[A + _DCS]
+        m[A + _AM_PSD] += b * (d * d - m[A + _AM_PSD])
+    if math.isfinite(vc):
+        d = vc - m[A + _DCF]
+        m[A + _AM_PSF] += b * (d * d - m[A + _AM_PSF])
+
+
+@njit(cache=True)
+def _auto_estimates(m, S, A, a, P, G, taps, f1, tach_ok):
+    """Per axis, from the 1× demodulators (phasors D of the sensor, F of the control voltage,
+    same convention as the sync weight W: x = Re(X·e^{jθ})) and the table's own-axis gains at
+    1×: the correction displacement mode needs, |W·fade − D/Ĝ_d| (exact once converged: D → 0),
+    and the orbit force mode would leave, |D − Ĝ_d·F/Ĝ_f| (F → 0).  Writes ST_HEADROOM,
+    ST_ORBIT_MARGIN and _AM_ORBF; returns (need/clamp, |D|/limit, orbit_force/limit)."""
+    clamp = m[S + SET_CLAMP_V]
+    lim = m[S + SET_ORBIT_LIMIT_V]
+    dr = m[A + _DSRE]
+    di = m[A + _DSIM]
+    d = _hyp(dr, di)
+    m[A + ST_ORBIT_MARGIN] = 1.0 - d / lim if lim > 0.0 else math.nan
+    if not (tach_ok and f1 > 0.0 and int(m[S + SET_ALGORITHM]) == ALGO_SYNC and clamp > 0.0 and lim > 0.0):
+        m[A + ST_HEADROOM] = math.nan
+        return math.nan, d / lim if lim > 0.0 else math.nan, math.nan
+    if abs(m[A + _AM_F] - f1) > GAIN_REUSE_REL * f1 or m[A + _AM_VER] != m[G + G_PATHVER]:
+        gr, gi = gain_at(m, P, 0, a, a, f1)
+        m[A + _AM_GDR] = gr
+        m[A + _AM_GDI] = gi
+        gr, gi = gain_at(m, P, 1, a, a, f1)
+        m[A + _AM_GFR] = gr
+        m[A + _AM_GFI] = gi
+        m[A + _AM_F] = f1
+        m[A + _AM_VER] = m[G + G_PATHVER]
+    gdr = m[A + _AM_GDR]
+    gdi = m[A + _AM_GDI]
+    gfr = m[A + _AM_GFR]
+    gfi = m[A + _AM_GFI]
+    so = A + _W0 + 5 * taps + 2 * RH_N
+    fade = m[A + ST_FADE]
+    wr = m[so] * fade
+    wi = m[so + 1] * fade
+    need = math.nan
+    g2 = gdr * gdr + gdi * gdi
+    if g2 > 1e-30:
+        # D/Ĝ_d
+        qr = (dr * gdr + di * gdi) / g2
+        qi = (di * gdr - dr * gdi) / g2
+        need = _hyp(wr - qr, wi - qi)
+    orbf = math.nan
+    f2 = gfr * gfr + gfi * gfi
+    if f2 > 1e-30:
+        fr = m[A + _DFRE]
+        fi = m[A + _DFIM]
+        # Ĝ_d·F/Ĝ_f
+        ur = (fr * gfr + fi * gfi) / f2
+        ui = (fi * gfr - fr * gfi) / f2
+        orbf = _hyp(dr - (gdr * ur - gdi * ui), di - (gdr * ui + gdi * ur))
+    m[A + _AM_ORBF] = orbf
+    m[A + ST_HEADROOM] = 1.0 - need / clamp
+    return need / clamp, d / lim, orbf / lim
+
+
+@njit(cache=True)
+def _auto_switch(m, S, A, mode):
+    """Change an axis's mode.  The weights carry on (the correction is continuous: bumpless);
+    the growth guard's baseline is re-taken from the new error signal's power, the lock test
+    restarts."""
+    m[A + ST_MODE] = mode
+    m[A + _MODE_T] = 0.0
+    p = m[A + _AM_PSF] if mode == MODE_FORCE else m[A + _AM_PSD]
+    m[A + _PFAST] = p
+    m[A + _PSLOW] = p
+    m[A + _PBASE] = p
+    m[A + _LOCK_S] = 0.0
+
+
+@njit(cache=True)
+def _auto_modes(m, n, axl, O_S, O_A, P, G, taps, omega, tach_ok, dt):
+    """Once per tick, before the error is formed: the estimates of every axis, then per bearing
+    (1x with 1y, 2x with 2y) the mode of its axes with error = auto (RT-safe)."""
+    f1 = omega / (2.0 * math.pi)
+    for b in range(0, n, 2):
+        need = -1.0
+        orb = -1.0
+        orbf = -1.0
+        cur = -1.0
+        t = 0.0
+        for a in range(b, min(b + 2, n)):
+            S = O_S + a * N_SETTINGS
+            A = O_A + a * axl
+            rn, ro, rf = _auto_estimates(m, S, A, a, P, G, taps, f1, tach_ok)
+            auto = m[S + SET_ERROR] == 2.0 and m[A + _SET_OK] != 0.0
+            if not auto:
+                er = m[S + SET_ERROR]
+                m[A + ST_MODE] = er if (er == 0.0 or er == 1.0) else 0.0
+                continue
+            m[A + _MODE_T] += dt
+            if cur < 0.0:
+                cur = m[A + ST_MODE]
+                t = m[A + _MODE_T]
+            if math.isfinite(rn) and rn > need:
+                need = rn
+            if math.isfinite(ro) and ro > orb:
+                orb = ro
+            if math.isfinite(rf) and rf > orbf:
+                orbf = rf
+        if cur < 0.0 or not tach_ok or need < 0.0:
+            continue          # no auto axis here, or no estimate (tach not locked): hold the mode
+        new = cur
+        if cur == MODE_DISPLACEMENT:
+            if need >= AUTO_ON_FRAC and t >= AUTO_DWELL_S:
+                new = MODE_LIMIT if orbf >= 1.0 else MODE_FORCE
+        elif cur == MODE_FORCE:
+            if orb >= 1.0:
+                new = MODE_LIMIT                  # at once: the orbit is the touchdown margin
+            elif need <= AUTO_OFF_FRAC and t >= AUTO_DWELL_S:
+                new = MODE_DISPLACEMENT
+        else:
+            if need <= AUTO_OFF_FRAC and t >= AUTO_DWELL_S:
+                new = MODE_DISPLACEMENT
+            elif orbf >= 0.0 and orbf <= LIMIT_BACK_FRAC and t >= AUTO_DWELL_S:
+                new = MODE_FORCE
+        if new != cur:
+            for a in range(b, min(b + 2, n)):
+                S = O_S + a * N_SETTINGS
+                A = O_A + a * axl
+                if m[S + SET_ERROR] == 2.0 and m[A + _SET_OK] != 0.0:
+                    _auto_switch(m, S, A, new)
+        else:
+            # keep the bearing's axes on one mode (an axis just set to auto joins its partner)
+            for a in range(b, min(b + 2, n)):
+                S = O_S + a * N_SETTINGS
+                A = O_A + a * axl
+                if m[S + SET_ERROR] == 2.0 and m[A + _SET_OK] != 0.0 and m[A + ST_MODE] != cur:
+                    _auto_switch(m, S, A, cur)
+
+
 @njit(cache=True)
 def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
     """First pass for one axis: input checks, DC trackers, demodulators, error (RT-safe).
@@ -457,7 +661,7 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
         m[A + ST_SAT_S] = 0.0
         m[A + ST_BASELINE_RUNOUT_V] = m[A + ST_RUNOUT_V]
     m[A + _EN_PREV] = 1.0 if en else 0.0
-    force = m[S + SET_ERROR] == 1.0
+    force = _force_error(m, S, A)
     raw = vc if force else vs
     if not (math.isfinite(vs) and math.isfinite(vc)):
         if not math.isfinite(raw) and en and m[A + _LATCH] == 0.0:
@@ -494,6 +698,7 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
     dc = m[A + _DCF] if force else m[A + _DCS]
     e_ac = raw - dc
     p = e_ac * e_ac
+    _auto_power(m, A, vs, vc, dt)
     m[A + _PFAST] += (dt / TAU_FAST_S) * (p - m[A + _PFAST])
     m[A + _PSLOW] += (dt / TAU_SLOW_S) * (p - m[A + _PSLOW])
     if m[A + _SEEN_S] < 2.0 * TAU_SLOW_S:
@@ -812,7 +1017,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     """
     en = m[S + SET_ENABLE] > 0.5
     algo = int(m[S + SET_ALGORITHM])
-    force = m[S + SET_ERROR] == 1.0
+    force = _force_error(m, S, A)
     mode = 1 if force else 0
     e = m[A + _E]
     ok_set = m[A + _SET_OK] != 0.0
@@ -855,7 +1060,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     if algo == ALGO_SYNC and ok_set and m[S + SET_CONVERGE_S] > 0.0:
         fs1 = k1 * f1
         coupled = m[SP + SET_ENABLE] > 0.5 and int(m[SP + SET_ALGORITHM]) == ALGO_SYNC \
-            and m[SP + SET_ERROR] == m[S + SET_ERROR] and int(m[SP + SET_HARMONICS]) == hmask
+            and _force_error(m, SP, AP) == force and int(m[SP + SET_HARMONICS]) == hmask
         key = m[G + G_PATHVER] * 4.0 + (2.0 if coupled else 0.0) + float(mode) \
             + m[S + SET_CONVERGE_S] * 1e6 + m[S + SET_FADE_S] * 1e3
         if abs(m[A + _SC_F] - fs1) > GAIN_REUSE_REL * fs1 or m[A + _SC_KEY] != key:
@@ -890,6 +1095,8 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         g_im = m[A + _GC_IM]
     m[A + ST_PATH_RE] = g_re
     m[A + ST_PATH_IM] = g_im
+    if m[S + SET_ERROR] == 2.0 and m[A + _MODE_T] < AUTO_SOFT_S and m[A + ST_MODE] != MODE_LIMIT:
+        mu *= AUTO_SOFT_MU    # just after an auto mode change: a soft transition
     m[A + ST_MU] = mu
 
     running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok and m[G + G_HOLD] == 0.0
@@ -983,7 +1190,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     else:
         so = A + _W0 + 5 * taps + 2 * RH_N
         mimo = (m[S + SET_MIMO] == 1.0 if sched_mimo < 0.0 else sched_mimo == 1.0) and m[SP + SET_ENABLE] > 0.5 and int(m[SP + SET_ALGORITHM]) == ALGO_SYNC \
-            and m[SP + SET_ERROR] == m[S + SET_ERROR] and int(m[SP + SET_HARMONICS]) == hmask
+            and _force_error(m, SP, AP) == force and int(m[SP + SET_HARMONICS]) == hmask
         ep = m[AP + _E]
         if not math.isfinite(ep):
             mimo = False
@@ -1118,6 +1325,8 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         state = STATE_FAULTED
     elif not en:
         state = STATE_IDLE
+    elif m[A + ST_MODE] == MODE_LIMIT:
+        state = STATE_ORBIT_LIMIT
     elif saturated:
         state = STATE_SATURATED
     elif m[A + _LOCK_S] > LOCK_HOLD_S:
@@ -1178,6 +1387,7 @@ def _bank_tick(m, sample, out):
             lead = hz - AHEAD + 1
             _lead_table(m, G, theta, omega, dt, lead)
         m[G + G_LEAD] = lead
+    _auto_modes(m, n, axl, O_S, O_A, P, G, taps, omega, tach_ok, dt)
     for a in range(n):
         _axis_pre(m, O_S + a * N_SETTINGS, O_A + a * axl, sample[SENSOR + a], sample[CONTROL + a],
                   c1, s1, tach_ok, dt)
@@ -1438,7 +1648,7 @@ class Bank:
         combos = []
         for algo in (ALGO_PAPER, ALGO_FXLMS, ALGO_SYNC):
             for ref in (REF_PULSE, REF_PULSE_ZERO_MEAN, REF_SINE):
-                for err in (ERR_DISPLACEMENT, ERR_FORCE):
+                for err in (ERR_DISPLACEMENT, ERR_FORCE, ERR_AUTO):
                     for pm in (PATH_GAIN, PATH_FIR):
                         combos.append((algo, ref, err, pm))
         s = np.empty_like(self.settings)

@@ -70,6 +70,10 @@ class LmsConfig:
         d = {"algorithm": self.algorithm, "axes": [AXES[a] for a in self.axes], "mu": self.mu,
              "converge_s": self.converge_s, "taps": self.taps, "reference": self.reference, "harmonics": list(self.harmonics),
              "error": self.error, "on_at_s": self.on_at}
+        if self.error == "auto":
+            lim_v = float(s[0, B.SET_ORBIT_LIMIT_V])
+            from lms_core.measure import sensor_volts_to_metres
+            d["orbit_limit_um"] = round(float(sensor_volts_to_metres(lim_v)) * 1e6, 3)
         if self.algorithm == "fxlms":
             d["path_model"] = "fir" if s[0, B.SET_PATH_MODEL] == B.PATH_FIR else "gain"
         return d
@@ -105,6 +109,21 @@ _time_arg = number(float, nonneg, "got {text!r}; expected seconds >= 0",
                    "got {text!r}; expected seconds >= 0", "_time_arg")
 
 
+#: --error auto's orbit limit, µm: 0.4 of the 200 µm touchdown clearance (daemon
+#: ``safety.orbit_limit_m``; provenance in systemd/ambd-sim.yaml); bank.DEFAULT_SETTINGS holds it
+#: in sensor volts (eq. 7)
+DEFAULT_ORBIT_LIMIT_UM = 80.0
+_orbit_arg = number(float, lambda v: 0 < v < 200, "got {text!r}; expected micrometres in (0, 200)",
+                    "got {text!r}; expected micrometres in (0, 200) (the touchdown clearance is 200)",
+                    "_orbit_arg")
+
+
+def orbit_limit_v(um: float) -> float:
+    """Eq. 7 with the plant's sensor defaults: the sensor volts of a ``um`` µm orbit."""
+    x = um * 1e-6
+    return 5000.0 * x + 24e9 * x ** 3
+
+
 #: the converters, for other command lines with the same options (``amb-hil sweep``)
 axes_arg = _axes_arg
 harmonics_arg = _harmonics_arg
@@ -130,7 +149,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--harmonics", type=_harmonics_arg, default=(1,), metavar="1[,2,3]",
                    help="harmonics of the speed to cancel (default 1)")
     g.add_argument("--error", choices=B.ERROR_NAMES, default="displacement",
-                   help="error signal: displacement (sensor) or force (sync part of the control voltage)")
+                   help="error signal: displacement (sensor), force (sync part of the control "
+                        "voltage) or auto (sync: per bearing, displacement while the correction "
+                        "fits the clamp, force above it, bounded by --orbit-limit-um)")
+    g.add_argument("--orbit-limit-um", type=_orbit_arg, default=None, metavar="UM",
+                   help=f"--error auto: the 1x orbit force mode may reach, um (default "
+                        f"{DEFAULT_ORBIT_LIMIT_UM:g} = 0.4 of the 200 um touchdown clearance)")
     g.add_argument("--lms-on-at", type=_time_arg, default=0.5, metavar="SECONDS",
                    help="time the LMS is switched on (default 0.5 s)")
 
@@ -138,9 +162,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def configure(args) -> tuple[LmsConfig | None, str | None]:
     """``(config, None)`` or ``(None, one-line error naming the argument)``; config None for off."""
     if args.lms == "off":
-        for name, default in (("reference", None), ("harmonics", (1,)), ("error", "displacement")):
+        for name, default in (("reference", None), ("harmonics", (1,)), ("error", "displacement"),
+                              ("orbit_limit_um", None)):
             if getattr(args, name) != default:
-                return None, f"argument --{name}: needs --lms paper|fxlms|sync"
+                return None, f"argument --{name.replace('_', '-')}: needs --lms paper|fxlms|sync"
         return None, None
     if args.lms_on_at >= args.seconds - 0.2:
         return None, (f"argument --lms-on-at: {args.lms_on_at:g} s leaves less than 0.2 s of a "
@@ -150,12 +175,18 @@ def configure(args) -> tuple[LmsConfig | None, str | None]:
     ref = args.reference or DEFAULT_REFERENCE[args.lms]
     if args.lms == "sync" and ref not in ("sync", "sine"):
         return None, f"argument --reference: {ref} is a FIR reference; --lms sync uses the rotor angle (sync)"
+    if args.error == "auto" and args.lms != "sync":
+        return None, f"argument --error: auto needs --lms sync (got --lms {args.lms})"
+    if args.orbit_limit_um is not None and args.error != "auto":
+        return None, f"argument --orbit-limit-um: {args.orbit_limit_um:g} needs --error auto (got --error {args.error})"
     if args.converge_s > 0 and args.lms != "sync":
         return None, f"argument --converge-s: {args.converge_s:g} s needs --lms sync (got --lms {args.lms})"
     cfg = LmsConfig(algorithm=args.lms, axes=tuple(args.axes), mu=args.mu, taps=args.taps,
                     converge_s=args.converge_s,
                     reference=ref, harmonics=tuple(args.harmonics), error=args.error,
                     on_at=args.lms_on_at, fs=args.fs)
+    if args.orbit_limit_um is not None:
+        cfg.extra[B.SET_ORBIT_LIMIT_V] = orbit_limit_v(args.orbit_limit_um)
     return cfg, None
 
 
@@ -181,8 +212,15 @@ def run(plant, seconds: float, cfg: LmsConfig, bank: B.Bank | None = None, on_ti
     k_on = int(round(cfg.on_at * plant.fs))
     n = int(round(seconds * plant.fs))
     status = np.zeros((n, 4, B.N_STATUS)) if record_status else None
+    changes = []                    # (t_s, rpm, axis, from, to): error = auto's mode changes
+    mode = bank.status[:, B.ST_MODE].copy()
 
     def hook(k, pl):
+        if k > 0 and not np.array_equal(bank.status[:, B.ST_MODE], mode):
+            for a in np.flatnonzero(bank.status[:, B.ST_MODE] != mode):
+                changes.append(((k - 1) / plant.fs, float(bank.tach_status[0]), AXES[a],
+                                B.MODE_NAMES[int(mode[a])], B.MODE_NAMES[int(bank.status[a, B.ST_MODE])]))
+            mode[:] = bank.status[:, B.ST_MODE]
         if k == k_on:
             bank.apply(on)
         if status is not None and k > 0:
@@ -193,6 +231,7 @@ def run(plant, seconds: float, cfg: LmsConfig, bank: B.Bank | None = None, on_ti
     if warmup:
         bank.warmup()
     res = simulate.run(plant, seconds, bank, on_tick=hook, warmup=warmup)
+    res.meta["mode_changes"] = changes
     if status is not None:
         status[-1] = bank.status
     return res, bank, status
@@ -212,7 +251,8 @@ def summary_additions(res, cfg: LmsConfig, bank: B.Bank, window_s: float = 0.2) 
     before = simulate.runout(res, window_s, t_end=cfg.on_at)
     after = simulate.runout(res, window_s)
     axes = {}
-    if cfg.error == "force":
+    ctrl = cfg.error in ("force", "auto")
+    if ctrl:
         cb = _sync_control(res, cfg.on_at - window_s, cfg.on_at)
         ca = _sync_control(res, res.sim_seconds - window_s, res.sim_seconds)
     for a, name in enumerate(AXES):
@@ -220,18 +260,34 @@ def summary_additions(res, cfg: LmsConfig, bank: B.Bank, window_s: float = 0.2) 
         ra = after[name]["runout_um"]
         d = {"runout_um_before": rb, "attenuation": rb / ra if ra > 0 else math.inf,
              "lms_enabled": a in cfg.axes, "lms_state": bank.state_name(a), "lms_fault": bank.fault_name(a)}
-        if cfg.error == "force":
+        if cfg.error == "auto":
+            st = bank.status[a]
+            d["lms_mode"] = B.MODE_NAMES[int(st[B.ST_MODE])]
+            d["headroom"] = _finite(st[B.ST_HEADROOM])
+            d["orbit_margin"] = _finite(st[B.ST_ORBIT_MARGIN])
+        if ctrl:
             d["sync_control_v_before"] = cb[a]
             d["sync_control_v_after"] = ca[a]
             d["control_attenuation"] = cb[a] / ca[a] if ca[a] > 0 else math.inf
         axes[name] = d
-    return {"lms": cfg.as_json(), "axes": axes,
-            "tach": {"rpm": float(bank.tach_status[0]), "state": bank.tach_state_name()}}
+    out = {"lms": cfg.as_json(), "axes": axes,
+           "tach": {"rpm": float(bank.tach_status[0]), "state": bank.tach_state_name()}}
+    if cfg.error == "auto":
+        out["mode_changes"] = [{"t_s": round(t, 4), "rpm": round(r, 1), "axis": ax, "from": f, "to": z}
+                               for t, r, ax, f, z in res.meta.get("mode_changes", [])]
+    return out
+
+
+def _finite(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 def merge_summary(out: dict, add: dict) -> dict:
     out["lms"] = add["lms"]
     out["tach"] = add["tach"]
+    if "mode_changes" in add:
+        out["mode_changes"] = add["mode_changes"]
     for name, d in add["axes"].items():
         out["axes"][name].update(d)
     return out
@@ -245,16 +301,26 @@ def text_lines(out: dict) -> list[str]:
              f"reference {lms['reference']}, harmonics {lms['harmonics']}, error {lms['error']}"
              + (f", {lms['taps']} taps" if lms["algorithm"] != "sync" else "")]
     hdr = f"{'axis':>6} {'before_um':>10} {'after_um':>9} {'attenuation':>12} {'state':>11} {'fault':>12}"
-    if lms["error"] == "force":
+    auto = lms["error"] == "auto"
+    if auto:
+        hdr += f" {'mode':>12} {'headroom':>8} {'orbit_margin':>12}"
+    if lms["error"] in ("force", "auto"):
         hdr += f" {'ctrl_V_before':>13} {'ctrl_V_after':>12}"
     lines.append(hdr)
     for name in AXES:
         a = out["axes"][name]
         row = (f"{name:>6} {a['runout_um_before']:10.3f} {a['runout_um']:9.3f} {a['attenuation']:11.1f}x "
                f"{a['lms_state']:>11} {str(a['lms_fault'] or '-'):>12}")
-        if lms["error"] == "force":
+        if auto:
+            fmt = (lambda v: "-" if v is None else f"{v:+.2f}")
+            row += f" {a['lms_mode']:>12} {fmt(a['headroom']):>8} {fmt(a['orbit_margin']):>12}"
+        if lms["error"] in ("force", "auto"):
             row += f" {a['sync_control_v_before']:13.4f} {a['sync_control_v_after']:12.5f}"
         lines.append(row)
+    if auto:
+        ch = out.get("mode_changes", [])
+        lines.append(f"mode changes: {len(ch)}" + "".join(
+            f"\n  {c['t_s']:.3f} s {c['rpm']:,.0f} rpm {c['axis']}: {c['from']} -> {c['to']}" for c in ch))
     return lines
 
 
