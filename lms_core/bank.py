@@ -337,16 +337,15 @@ _SC_KEY = N_STATUS + 44          #   coupled), scheduled μ, 1 = plane inverse (
 _SC_MU = N_STATUS + 45
 _SC_MIMO = N_STATUS + 46
 _AM_F = N_STATUS + 47            # automatic force mode: the 1× frequency of the cached gains,
-_AM_GDR = N_STATUS + 48          #   the displacement and force path gains at 1× (own axis),
-_AM_GDI = N_STATUS + 49
-_AM_GFR = N_STATUS + 50
-_AM_GFI = N_STATUS + 51
-_AM_VER = N_STATUS + 52          #   the path version they came from,
-_MODE_T = N_STATUS + 53          #   time since the last mode change, s
-_AM_ORBF = N_STATUS + 54         #   the displacement orbit force mode would leave (sensor V),
-_AM_PSD = N_STATUS + 55          #   slow power of the sensor's and the control voltage's AC part
-_AM_PSF = N_STATUS + 56          #   (the guard's baseline when the error signal changes)
-_W0 = N_STATUS + 57              # FIR weights start here
+_AM_VER = N_STATUS + 48          #   the path version they came from,
+_MODE_T = N_STATUS + 49          #   time since the last mode change, s,
+_AM_ORBF = N_STATUS + 50         #   the displacement orbit force mode would leave (sensor V),
+_AM_PSD = N_STATUS + 51          #   slow power of the sensor's and the control voltage's AC part
+_AM_PSF = N_STATUS + 52          #   (the guard's baseline when the error signal changes),
+_AM_NEED = N_STATUS + 53         #   the 1× correction displacement mode needs / clamp_v,
+_AM_G = N_STATUS + 54            #   8: this axis's row of its plane's table at 1×, displacement
+                                 #   (own, partner) then force (own, partner), re/im each
+_W0 = N_STATUS + 62              # FIR weights start here
 UPOW_EXACT_TICKS = 32  # the running power is re-summed exactly this often (no drift)
 RH_N = 64             # raw reference history for the filtered-x path filter
 
@@ -513,57 +512,103 @@ def _auto_power(m, A, vs, vc, dt):
 
 
 @njit(cache=True)
-def _auto_estimates(m, S, A, a, P, G, taps, f1, tach_ok):
-    """Per axis, from the 1× demodulators (phasors D of the sensor, F of the control voltage,
-    same convention as the sync weight W: x = Re(X·e^{jθ})) and the table's own-axis gains at
-    1×: the correction displacement mode needs, |W·fade − D/Ĝ_d| (exact once converged: D → 0),
-    and the orbit force mode would leave, |D − Ĝ_d·F/Ĝ_f| (F → 0).  Writes ST_HEADROOM,
-    ST_ORBIT_MARGIN and _AM_ORBF; returns (need/clamp, |D|/limit, orbit_force/limit)."""
-    clamp = m[S + SET_CLAMP_V]
-    lim = m[S + SET_ORBIT_LIMIT_V]
-    dr = m[A + _DSRE]
-    di = m[A + _DSIM]
-    d = _hyp(dr, di)
-    m[A + ST_ORBIT_MARGIN] = 1.0 - d / lim if lim > 0.0 else math.nan
-    if not (tach_ok and f1 > 0.0 and int(m[S + SET_ALGORITHM]) == ALGO_SYNC and clamp > 0.0 and lim > 0.0):
-        m[A + ST_HEADROOM] = math.nan
-        return math.nan, d / lim if lim > 0.0 else math.nan, math.nan
+def _auto_row(m, A, a, pa, P, G, f1):
+    """This axis's row of its plane's 1× table, both modes (cached while the speed stays within
+    GAIN_REUSE_REL and the table is the same)."""
     if abs(m[A + _AM_F] - f1) > GAIN_REUSE_REL * f1 or m[A + _AM_VER] != m[G + G_PATHVER]:
-        gr, gi = gain_at(m, P, 0, a, a, f1)
-        m[A + _AM_GDR] = gr
-        m[A + _AM_GDI] = gi
-        gr, gi = gain_at(m, P, 1, a, a, f1)
-        m[A + _AM_GFR] = gr
-        m[A + _AM_GFI] = gi
+        for mode in range(2):
+            r, i = gain_at(m, P, mode, a, a, f1)
+            m[A + _AM_G + 4 * mode] = r
+            m[A + _AM_G + 4 * mode + 1] = i
+            r, i = gain_at(m, P, mode, a, pa, f1)
+            m[A + _AM_G + 4 * mode + 2] = r
+            m[A + _AM_G + 4 * mode + 3] = i
         m[A + _AM_F] = f1
         m[A + _AM_VER] = m[G + G_PATHVER]
-    gdr = m[A + _AM_GDR]
-    gdi = m[A + _AM_GDI]
-    gfr = m[A + _AM_GFR]
-    gfi = m[A + _AM_GFI]
+
+
+@njit(cache=True)
+def _settle2(a11, a12, b1, a21, a22, b2, two):
+    """The correction change ``Δu`` that zeroes the two error phasors ``b + A·Δu`` (``two``:
+    both rows; else the first row alone with Δu₂ = 0, or both per axis when A is nearly
+    singular)."""
+    if two:
+        det = a11 * a22 - a12 * a21
+        if abs(det) > 1e-6 * abs(a11 * a22):
+            return (a12 * b2 - a22 * b1) / det, (a21 * b1 - a11 * b2) / det
+    return (-b1 / a11 if abs(a11) > 1e-15 else 0j), 0j
+
+
+@njit(cache=True)
+def _auto_axis(m, S, A, Sp, Ap, taps, partner):
+    """The estimates of one axis against its same-plane partner (1x with 2x, 1y with 2y: the
+    bearings are coupled, an imbalance at bearing 1 moves bearing 2 too), from the 1×
+    demodulators (phasors D of the sensor, F of the control voltage, the sync weight's
+    convention x = Re(X·e^{jθ})) and the plane's table at 1×.  The partner (``partner``: it runs
+    sync and is on) keeps its own error at zero in its present mode; this axis:
+
+    - in displacement mode would need the correction ``W·fade + Δu`` with ``D + Ĝ_d·Δu = 0``
+      (exact once converged: D → 0), over ``clamp_v`` → ``_AM_NEED``, ``ST_HEADROOM`` = 1 − that;
+    - in force mode (``F + Ĝ_f·Δu = 0``) would leave the orbit ``|D + Ĝ_d·Δu|`` → ``_AM_ORBF``.
+    RT-safe."""
+    g = A + _AM_G
+    gp = Ap + _AM_G
+    dO = complex(m[g], m[g + 1])          # displacement row: own, partner's correction
+    dP = complex(m[g + 2], m[g + 3])
+    fO = complex(m[g + 4], m[g + 5])
+    fP = complex(m[g + 6], m[g + 7])
+    force_p = _force_error(m, Sp, Ap)
+    k = 4 if force_p else 0               # the partner's row in its present mode
+    pO = complex(m[gp + k], m[gp + k + 1])        # partner's own correction
+    pP = complex(m[gp + k + 2], m[gp + k + 3])    # this axis's correction
+    if force_p:
+        ep = complex(m[Ap + _DFRE], m[Ap + _DFIM])
+    else:
+        ep = complex(m[Ap + _DSRE], m[Ap + _DSIM])
+    D = complex(m[A + _DSRE], m[A + _DSIM])
+    F = complex(m[A + _DFRE], m[A + _DFIM])
     so = A + _W0 + 5 * taps + 2 * RH_N
-    fade = m[A + ST_FADE]
-    wr = m[so] * fade
-    wi = m[so + 1] * fade
-    need = math.nan
-    g2 = gdr * gdr + gdi * gdi
-    if g2 > 1e-30:
-        # D/Ĝ_d
-        qr = (dr * gdr + di * gdi) / g2
-        qi = (di * gdr - dr * gdi) / g2
-        need = _hyp(wr - qr, wi - qi)
-    orbf = math.nan
-    f2 = gfr * gfr + gfi * gfi
-    if f2 > 1e-30:
-        fr = m[A + _DFRE]
-        fi = m[A + _DFIM]
-        # Ĝ_d·F/Ĝ_f
-        ur = (fr * gfr + fi * gfi) / f2
-        ui = (fi * gfr - fr * gfi) / f2
-        orbf = _hyp(dr - (gdr * ur - gdi * ui), di - (gdr * ui + gdi * ur))
-    m[A + _AM_ORBF] = orbf
-    m[A + ST_HEADROOM] = 1.0 - need / clamp
-    return need / clamp, d / lim, orbf / lim
+    W = complex(m[so], m[so + 1]) * m[A + ST_FADE]
+    # rows: (this axis's error, coefficients of (Δu_this, Δu_partner)), (partner's error ...)
+    u1, u2 = _settle2(dO, dP, D, pP, pO, ep, partner)
+    clamp = m[S + SET_CLAMP_V]
+    r = abs(W + u1) / clamp if clamp > 0.0 else math.nan
+    m[A + _AM_NEED] = r
+    m[A + ST_HEADROOM] = 1.0 - r
+    u1, u2 = _settle2(fO, fP, F, pP, pO, ep, partner)
+    m[A + _AM_ORBF] = abs(D + dO * u1 + dP * u2)
+
+
+@njit(cache=True)
+def _auto_estimates(m, O_S, O_A, axl, i, j, P, G, taps, f1, tach_ok):
+    """The estimates of the plane of axes ``i`` and ``j`` (``j`` < 0: no partner), see
+    :func:`_auto_axis`; ``ST_ORBIT_MARGIN`` = 1 − |D|/orbit_limit_v on every axis (RT-safe)."""
+    Si = O_S + i * N_SETTINGS
+    Ai = O_A + i * axl
+    have_j = j >= 0
+    Sj = O_S + (j if have_j else i) * N_SETTINGS
+    Aj = O_A + (j if have_j else i) * axl
+    for S, A in ((Si, Ai), (Sj, Aj)):
+        lim = m[S + SET_ORBIT_LIMIT_V]
+        d = _hyp(m[A + _DSRE], m[A + _DSIM])
+        m[A + ST_ORBIT_MARGIN] = 1.0 - d / lim if lim > 0.0 else math.nan
+        m[A + ST_HEADROOM] = math.nan
+        m[A + _AM_NEED] = math.nan
+        m[A + _AM_ORBF] = math.nan
+    if not (tach_ok and f1 > 0.0):
+        return
+    sync_i = int(m[Si + SET_ALGORITHM]) == ALGO_SYNC
+    sync_j = have_j and int(m[Sj + SET_ALGORITHM]) == ALGO_SYNC
+    _auto_row(m, Ai, i, j if have_j else i, P, G, f1)
+    if have_j:
+        _auto_row(m, Aj, j, i, P, G, f1)
+    # a partner takes part when it adapts a synchronous correction (on, faded in)
+    on_i = sync_i and m[Si + SET_ENABLE] > 0.5 and m[Ai + ST_FADE] > 0.0
+    on_j = sync_j and m[Sj + SET_ENABLE] > 0.5 and m[Aj + ST_FADE] > 0.0
+    if sync_i:
+        _auto_axis(m, Si, Ai, Sj, Aj, taps, have_j and on_j)
+    if sync_j:
+        _auto_axis(m, Sj, Aj, Si, Ai, taps, on_i)
 
 
 @njit(cache=True)
@@ -585,6 +630,8 @@ def _auto_modes(m, n, axl, O_S, O_A, P, G, taps, omega, tach_ok, dt):
     """Once per tick, before the error is formed: the estimates of every axis, then per bearing
     (1x with 1y, 2x with 2y) the mode of its axes with error = auto (RT-safe)."""
     f1 = omega / (2.0 * math.pi)
+    for i in range(2 if n > 2 else n):
+        _auto_estimates(m, O_S, O_A, axl, i, i + 2 if i + 2 < n else -1, P, G, taps, f1, tach_ok)
     for b in range(0, n, 2):
         need = -1.0
         orb = -1.0
@@ -594,7 +641,10 @@ def _auto_modes(m, n, axl, O_S, O_A, P, G, taps, omega, tach_ok, dt):
         for a in range(b, min(b + 2, n)):
             S = O_S + a * N_SETTINGS
             A = O_A + a * axl
-            rn, ro, rf = _auto_estimates(m, S, A, a, P, G, taps, f1, tach_ok)
+            lim = m[S + SET_ORBIT_LIMIT_V]
+            rn = m[A + _AM_NEED]
+            ro = 1.0 - m[A + ST_ORBIT_MARGIN]
+            rf = m[A + _AM_ORBF] / lim if lim > 0.0 else math.nan
             auto = m[S + SET_ERROR] == 2.0 and m[A + _SET_OK] != 0.0
             if not auto:
                 er = m[S + SET_ERROR]

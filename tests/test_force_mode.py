@@ -98,8 +98,8 @@ def _amp(res, x, t0, t1):
     return np.array([sync_amplitude(x[i0:i1, a], res.angle[i0:i1], 1)[0] for a in range(4)])
 
 
-def _auto(seconds, plant, **extra):
-    cfg = CL.LmsConfig(error="auto", on_at=0.3, extra=extra)
+def _auto(seconds, plant, extra=None):
+    cfg = CL.LmsConfig(error="auto", on_at=0.3, extra=dict(extra or {}))
     return CL.run(plant, seconds, cfg, record_status=True)
 
 
@@ -117,38 +117,40 @@ def test_below_the_switch_over_auto_is_displacement_mode():
 
 
 def test_above_it_auto_goes_to_force_mode_per_bearing_without_saturating():
-    """20,000 rpm, paper imbalance (displacement mode saturates bearing 1 there): both bearings
-    go to force mode (1x with 1y, 2x with 2y at the same tick), nothing is `saturated`, and
-    the synchronous control voltage falls by more than 20 dB."""
+    """20,000 rpm, paper imbalance (displacement mode saturates bearing 1 there; with bearing 1
+    in force mode bearing 2 would saturate too): both bearings go to force mode, each bearing's
+    two axes at the same tick, nothing is `saturated`, and the synchronous control voltage
+    falls by more than 20 dB on every axis."""
     res, bank, st = _auto(1.5, _plant(rpm=20000.0))
     k_on = int(0.3 * res.fs)
     assert np.all(st[-1, :, B.ST_MODE] == B.MODE_FORCE)
     ch = res.meta["mode_changes"]
-    assert {c[2] for c in ch} == {"1x", "1y", "2x", "2y"} and len(ch) == 4
+    assert sorted(c[2] for c in ch) == ["1x", "1y", "2x", "2y"], ch
     t = {c[2]: c[0] for c in ch}
     assert t["1x"] == t["1y"] and t["2x"] == t["2y"]
     assert not np.any(st[k_on:, :, B.ST_STATE] == B.STATE_SATURATED)
+    assert np.all(st[-1, :, B.ST_HEADROOM] < 1.0 - B.AUTO_OFF_FRAC)   # would not come back
     cb = _amp(res, res.control_v, 0.1, 0.3)
     ca = _amp(res, res.control_v, 1.3, 1.5)
     assert np.all(20 * np.log10(cb / ca) >= 20.0), 20 * np.log10(cb / ca)
-    assert np.all(st[-1, :, B.ST_HEADROOM] < 0.0)         # displacement mode would not fit
     assert all(bank.fault_name(a) is None for a in range(4))
 
 
 def test_the_switch_is_bumpless_and_hysteretic_over_a_fast_ramp_up_and_down():
-    """8,000 → 20,000 rpm at 12,000 rpm/s, 0.6 s there, then back to 8,000 rpm: each bearing
+    """6,000 → 20,000 rpm at 8,000 rpm/s, 0.5 s there, then back to 6,000 rpm: each bearing
     switches to force mode on the way up and back to displacement on the way down at a lower
     speed (hysteresis), two changes per bearing in all; at each change the correction carries on
-    (no step larger than the largest of the 0.1 s before) and the 1× displacement overshoots
+    (no step more than 1.25× the largest of the 0.1 s before: the speed, and with it the
+    sinusoid's step per tick, is still rising) and the 1× displacement overshoots
     its trend by less than the runout before the change."""
-    pl = _plant(rpm=8000.0, rpm_ramp=12000.0, rpm_end=20000.0)
+    pl = _plant(rpm=6000.0, rpm_ramp=8000.0, rpm_end=20000.0)
 
     def down(k, p):
-        if k == int(1.6 * p.fs):
-            p.set_speed(ramp=-12000.0, end=8000.0)
+        if k == int(2.25 * p.fs):
+            p.set_speed(ramp=-8000.0, end=6000.0)
 
     cfg = CL.LmsConfig(error="auto", on_at=0.3)
-    res, bank, st = CL.run(pl, 3.5, cfg, record_status=True, on_tick=down)
+    res, bank, st = CL.run(pl, 4.3, cfg, record_status=True, on_tick=down)
     ch = res.meta["mode_changes"]
     for b in (("1x", "1y"), ("2x", "2y")):
         mine = [c for c in ch if c[2] == b[0]]
@@ -160,7 +162,7 @@ def test_the_switch_is_bumpless_and_hysteretic_over_a_fast_ramp_up_and_down():
         k = int(round(t_c * res.fs))
         a = ("1x", "1y", "2x", "2y").index(axis)
         du = np.abs(np.diff(res.correction_v[:, a]))
-        assert du[k - 5:k + 20].max() <= 1.05 * du[k - 200:k - 5].max()
+        assert du[k - 5:k + 20].max() <= 1.25 * du[k - 200:k - 5].max()
         before = sync_amplitude(res.disp_m[k - w:k, a], res.angle[k - w:k], 1)[0]
         after = sync_amplitude(res.disp_m[k + 1000 - w:k + 1000, a], res.angle[k + 1000 - w:k + 1000], 1)[0] \
             if k + 1000 <= res.t.shape[0] else before
@@ -175,7 +177,7 @@ def test_past_the_orbit_limit_the_bearing_holds_the_displacement_at_the_actuator
     bearing 1): bearing 1 ends in mode `limit`, state `orbit_limit` (not a silent force mode),
     its displacement error at the clamp keeps the orbit below the limit; no fault."""
     lim = CL.orbit_limit_v(20.0)
-    res, bank, st = _auto(1.8, _plant(rpm=20000.0), **{B.SET_ORBIT_LIMIT_V: lim})
+    res, bank, st = _auto(1.8, _plant(rpm=20000.0), {B.SET_ORBIT_LIMIT_V: lim})
     for a in (0, 1):
         assert st[-1, a, B.ST_MODE] == B.MODE_LIMIT
         assert bank.state_name(a) == "orbit_limit"
@@ -186,25 +188,32 @@ def test_past_the_orbit_limit_the_bearing_holds_the_displacement_at_the_actuator
 
 
 def test_physics_the_estimates_match_what_each_mode_reaches_on_the_plant():
-    """The switch uses two estimates from the demodulators and the table, taken before the
-    canceller acts (W = 0): the correction displacement mode needs, |D/Ĝ_d|, and the orbit
-    force mode leaves, |D − Ĝ_d·F/Ĝ_f|.  At 8,000 rpm (paper imbalance) displacement mode's
-    converged correction amplitude and at 20,000 rpm force mode's converged orbit must match
-    them within 25 % on every axis (the per-axis table ignores the bearing coupling)."""
+    """The switch uses two estimates from the demodulators and the plane's table (the bearings
+    are coupled: the imbalance sits at bearing 1, whose correction also cancels bearing 2's
+    runout), each assuming the same-plane partner keeps its own error at zero in its present
+    mode: the correction displacement mode needs, and the orbit force mode leaves.  Taken just
+    after the fade-in (weights still far from converged) at 8,000 rpm, the first must match
+    displacement mode's converged correction amplitude; taken just after the last mode change
+    at 20,000 rpm, the second must match force mode's converged orbit; within 25 % on every
+    axis that carries a correction (> 5 % of the largest)."""
     res, bank, st = _auto(1.5, _plant(rpm=8000.0))
-    k = int(0.3 * res.fs) - 1
+    k = int(0.38 * res.fs)
     need0 = (1.0 - st[k, :, B.ST_HEADROOM]) * B.DEFAULT_SETTINGS[B.SET_CLAMP_V]
     corr = _amp(res, res.correction_v, 1.3, 1.5)
-    assert np.all(np.abs(corr / need0 - 1.0) < 0.25), (corr, need0)
+    assert np.all(_amp(res, res.correction_v, 0.33, 0.38) < 0.5 * corr)        # not converged yet
+    big = corr > 0.05 * corr.max()
+    assert np.all(np.abs(corr[big] / need0[big] - 1.0) < 0.25), (corr, need0)
+    assert np.all(need0[~big] < 0.1 * corr.max()), (corr, need0)
 
     cfg = CL.LmsConfig(error="auto", on_at=0.3)
     bank = CL.make_bank(cfg)
-    seen = {}
+    orbf = np.zeros((int(2.0 * 2000), 4))
 
     def grab(k, p):
-        if k == int(0.3 * p.fs) - 1:
-            seen["orbf"] = bank._ax[:, B._AM_ORBF].copy()
-    res, bank, st = CL.run(_plant(rpm=20000.0), 1.5, cfg, bank=bank, on_tick=grab, record_status=True)
+        orbf[k] = bank._ax[:, B._AM_ORBF]
+    res, bank, st = CL.run(_plant(rpm=20000.0), 2.0, cfg, bank=bank, on_tick=grab, record_status=True)
     assert np.all(st[-1, :, B.ST_MODE] == B.MODE_FORCE)
-    orbit_end = _amp(res, res.sensor_v, 1.3, 1.5)
-    assert np.all(np.abs(orbit_end / seen["orbf"] - 1.0) < 0.25), (orbit_end, seen["orbf"])
+    k_last = int(round(res.meta["mode_changes"][-1][0] * res.fs)) + 40
+    assert k_last < int(1.2 * res.fs)
+    orbit_end = _amp(res, res.sensor_v, 1.8, 2.0)
+    assert np.all(np.abs(orbit_end / orbf[k_last] - 1.0) < 0.25), (orbit_end, orbf[k_last])
