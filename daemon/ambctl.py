@@ -232,6 +232,14 @@ def _print_json(obj: Any) -> None:
     print(json.dumps(obj, indent=2, sort_keys=False))
 
 
+def _mode_text(a: dict) -> str:
+    """The error mode in use; with `error: auto` marked so (`auto:force`)."""
+    mode = a.get("mode")
+    if mode is None:
+        return "-"
+    return f"auto:{mode}" if a.get("error") == "auto" else str(mode)
+
+
 def _fmt(v: Any, spec: str = "") -> str:
     if v is None:
         return "-"
@@ -285,7 +293,8 @@ def render_status(st: dict) -> str:
                  f"host p99.9 {_pct(lp.get('host_latency_us'), 'p999')} us")
     lines.append("")
     lines.append(f"{'axis':<5}{'on':<4}{'algorithm':<11}{'mu':>10}  {'state':<11}{'fault':<15}"
-                 f"{'runout um':>10}{'atten dB':>10}{'corr V':>9}{'|w|':>9}")
+                 f"{'runout um':>10}{'atten dB':>10}{'corr V':>9}{'|w|':>9}  {'mode':<13}"
+                 f"{'headroom':>9}{'orbit mgn':>10}")
     axes = st.get("axes") or {}
     for name in AXES:
         a = axes.get(name)
@@ -295,7 +304,8 @@ def render_status(st: dict) -> str:
                      f"{_fmt(a.get('mu'), '.4g'):>10}  {_fmt(a.get('state')):<11}"
                      f"{_fmt(a.get('fault')):<15}{_fmt(a.get('runout_um'), '.2f'):>10}"
                      f"{_fmt(a.get('attenuation_db'), '.1f'):>10}{_fmt(a.get('correction_v'), '.3f'):>9}"
-                     f"{_fmt(a.get('weight_norm'), '.3g'):>9}")
+                     f"{_fmt(a.get('weight_norm'), '.3g'):>9}  {_mode_text(a):<13}"
+                     f"{_fmt(a.get('headroom'), '+.2f'):>9}{_fmt(a.get('orbit_margin'), '+.2f'):>10}")
     ar = (st.get("safety") or {}).get("auto_reset")
     if isinstance(ar, dict) and isinstance(ar.get("axes"), dict):
         faults = ", ".join(ar.get("faults") or []) or "none"

@@ -158,9 +158,13 @@ class AxisConfig:
         "phase-locked `sine`, or `sync` (sin/cos of the rotor angle).")
     harmonics: tuple[int, ...] = opt((1,), "Harmonics of the rotor speed to cancel (1 = 1×).",
                                      lo=1, hi=8, min_len=1)
-    error: Literal["displacement", "force"] = opt(
-        "displacement", "Error signal: sensor `displacement` (paper) or the synchronous control "
-        "voltage (`force` minimisation).")
+    error: Literal["displacement", "force", "auto"] = opt(
+        "displacement", "Error signal: sensor `displacement` (paper), the synchronous control "
+        "voltage (`force` minimisation), or `auto` (`sync` only): per bearing, displacement while "
+        "the 1× correction it needs fits `clamp_v` with a margin, force above it, bounded by "
+        "`safety.orbit_limit_m` (docs/lms.md, \"Force mode, automatic\").  The default stays "
+        "`displacement`: the paper's mode, and the switch-over has been measured on the "
+        "simulated plant only.")
     clamp_v: float = opt(1.5, "Correction output clamp, ±V (always on).  1.5 V: the MBC500 "
                          "amplifier saturates at 2.46 V of control voltage (hil_sim/params.yaml), "
                          "leaving the PID about 1 V (lms_core default).", lo=0.0, hi=10.0,
@@ -247,6 +251,12 @@ class SafetyConfig:
                                       "its value at enable by more than this (converted to volts "
                                       "by eq. 7; 145 µm, the backup bearing is at 200 µm).",
                                       lo=0.0, lo_open=True, hi=0.4e-3)
+    orbit_limit_m: float = opt(80e-6, "`error: auto`: the 1× orbit (sensor runout, converted to "
+                               "volts by eq. 7) force mode may reach; past it the bearing goes to "
+                               "displacement error at the actuator's limit and the axes report "
+                               "`orbit_limit`.  80 µm = 0.4 of the 200 µm touchdown clearance "
+                               "(provenance: systemd/ambd-sim.yaml).", lo=0.0, lo_open=True,
+                               hi=200e-6, hi_open=True)
     saturation_fault_s: float = opt(10.0, "An axis held at its clamp this long faults "
                                     "(`saturation_timeout`, latched: correction faded out); 0 = "
                                     "never (it stays `saturated`).  10 s: long enough for a run-up "
@@ -647,12 +657,19 @@ def _cross_checks(cfg: Config, errs: _Errors):
         elif not (ax.mu_min <= ax.mu <= ax.mu_max):
             errs.add(f"{p}.mu", ax.mu, f"a number in [mu_min, mu_max] = "
                      f"[{ax.mu_min:g}, {ax.mu_max:g}]")
+        if ax.error == "auto" and ax.algorithm != "sync":
+            errs.add(f"{p}.error", ax.error, f"displacement or force with algorithm "
+                     f"{ax.algorithm!r} (auto needs algorithm sync: its weight is the 1× correction)")
         nyq_h = cfg.fs / 2.0
         for h in ax.harmonics:
             if cfg.driver.kind == "sim" and h * cfg.driver.sim.rpm / 60.0 >= nyq_h:
                 errs.add(f"{p}.harmonics", list(ax.harmonics),
                          f"harmonics below Nyquist: {h}× at {cfg.driver.sim.rpm:g} rpm is "
                          f"{h * cfg.driver.sim.rpm / 60.0:g} Hz >= fs/2 = {nyq_h:g} Hz")
+    if cfg.safety.orbit_limit_m >= cfg.safety.displacement_limit_m:
+        errs.add("safety.orbit_limit_m", cfg.safety.orbit_limit_m,
+                 f"less than safety.displacement_limit_m ({cfg.safety.displacement_limit_m:g} m): "
+                 "the orbit limit acts before the guard trips")
     if cfg.lms.identify_fmin_hz >= 0.49 * cfg.fs:
         errs.add("lms.identify_fmin_hz", cfg.lms.identify_fmin_hz,
                  f"a frequency below 0.49·fs = {0.49 * cfg.fs:g} Hz")

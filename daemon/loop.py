@@ -59,8 +59,10 @@ from numba import njit
 from daemon import rt, shm, timing
 from daemon.shm import (LS_FAILED, LS_SAFE, LS_STOPPED, LS_STOPPING, LS_TICKING, LS_WARMING,
                         R_ANGLE, R_BSEQ, R_COMPUTE_NS, R_CONTROL, R_CORR, R_FAULT, R_FLAGS,
-                        R_IO_NS, R_MONO_NS, R_RPM, R_RUNOUT, R_SENSOR, R_STATE, R_T, R_TACH,
-                        R_TACH_STATE, R_TICK, R_WAKE_NS, R_WNORM, R_WSEQ, R_WSEQ_END, REC_LEN)
+                        R_HEADROOM, R_IO_NS, R_MODE, R_MONO_NS, R_ORBIT_MARGIN, R_RPM, R_RUNOUT,
+                        R_SENSOR, R_STATE, R_T, R_TACH, R_TACH_STATE, R_TICK, R_WAKE_NS, R_WNORM,
+                        R_WSEQ, R_WSEQ_END, REC_LEN)
+from lms_core.bank import ST_HEADROOM, ST_MODE, ST_ORBIT_MARGIN
 from drivers import sample as S
 
 # parameter block layout (float64): bank settings [4, N_SETTINGS], then per-axis reset counters
@@ -93,6 +95,9 @@ def _post_tick(data, w, sample, out, status, tach, hc, hs, tick, wake, comp, io,
         row[R_FAULT + i] = status[i, st_fault]
         row[R_RUNOUT + i] = status[i, st_runout]
         row[R_WNORM + i] = status[i, st_wnorm]
+        row[R_MODE + i] = status[i, ST_MODE]
+        row[R_HEADROOM + i] = status[i, ST_HEADROOM]
+        row[R_ORBIT_MARGIN + i] = status[i, ST_ORBIT_MARGIN]
     row[R_TACH] = sample[S.TACH]
     row[R_RPM] = tach[ts_rpm]
     row[R_ANGLE] = tach[ts_angle]

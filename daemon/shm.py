@@ -215,8 +215,11 @@ R_IO_NS = 37        # sample-in -> output-out latency, ns
 R_FLAGS = 38        # loop flags (F_*)
 R_TACH_STATE = 39   # tach state code (lms_core.bank)
 R_MONO_NS = 40      # monotonic clock of the sample's arrival, ns
-R_WSEQ_END = 41     # write index again (end marker: equal to R_WSEQ when the record is whole)
-REC_LEN = 42
+R_MODE = 41         # 41..44 per-axis error mode (lms_core.bank MODE_*: displacement, force, limit)
+R_HEADROOM = 45     # 45..48 per-axis actuator headroom, 1 − needed 1× correction / clamp (NaN: not sync)
+R_ORBIT_MARGIN = 49  # 49..52 per-axis orbit margin, 1 − 1× sensor runout / orbit limit
+R_WSEQ_END = 53     # write index again (end marker: equal to R_WSEQ when the record is whole)
+REC_LEN = 54
 
 F_SAFE = 1          # loop in its safe state (no samples): correction zero, weights frozen
 F_PARAM_NEW = 2     # a new parameter block was taken at this tick
@@ -234,8 +237,11 @@ RECORD_FIELDS = (["wseq", "tick", "board_seq", "t"]
                  + [f"fault_{a}" for a in ("1x", "1y", "2x", "2y")]
                  + [f"runout_v_{a}" for a in ("1x", "1y", "2x", "2y")]
                  + [f"wnorm_{a}" for a in ("1x", "1y", "2x", "2y")]
-                 + ["wake_ns", "compute_ns", "io_ns", "flags", "tach_state", "mono_ns",
-                    "wseq_end"])
+                 + ["wake_ns", "compute_ns", "io_ns", "flags", "tach_state", "mono_ns"]
+                 + [f"mode_{a}" for a in ("1x", "1y", "2x", "2y")]
+                 + [f"headroom_{a}" for a in ("1x", "1y", "2x", "2y")]
+                 + [f"orbit_margin_{a}" for a in ("1x", "1y", "2x", "2y")]
+                 + ["wseq_end"])
 assert len(RECORD_FIELDS) == REC_LEN
 
 T_WRITE, T_CAP, T_LEN, T_READ, T_OVERRUN = 0, 1, 2, 3, 4

@@ -127,6 +127,8 @@ def settings_block(cfg: Config, axes_cfg: dict[str, AxisConfig], enabled: dict[s
         if hasattr(B, "SET_DISP_LIMIT_V"):
             x = cfg.safety.displacement_limit_m      # eq. 7: V = lin·X + cubic·X³
             s[i, B.SET_DISP_LIMIT_V] = cfg.sensor.lin_v_per_m * x + cfg.sensor.cubic_v_per_m3 * x ** 3
+        x = cfg.safety.orbit_limit_m
+        s[i, B.SET_ORBIT_LIMIT_V] = cfg.sensor.lin_v_per_m * x + cfg.sensor.cubic_v_per_m3 * x ** 3
     problems = B.validate_settings(s)
     if problems:  # the config validator should make this impossible
         raise ConfigError("settings rejected by the bank: " + "; ".join(problems))
@@ -144,6 +146,12 @@ def _runs(ok: np.ndarray, carry: int) -> tuple[np.ndarray, int]:
     run = idx - last_false
     run = np.where(last_false == 0, run + carry, run)
     return run, int(run[-1])
+
+
+def _finite_round(v, nd: int = 3):
+    """JSON-safe: a rounded float, or None for NaN/inf (headroom of a non-sync axis)."""
+    v = float(v)
+    return round(v, nd) if math.isfinite(v) else None
 
 
 class StopRequested(RuntimeError):
@@ -621,8 +629,12 @@ class Supervisor:
                 runout_um = self._v_to_um(rec[shm.R_RUNOUT + i])
                 corr = float(rec[shm.R_CORR + i])
                 wn = float(rec[shm.R_WNORM + i])
+                mcode = int(rec[shm.R_MODE + i])
+                head = _finite_round(rec[shm.R_HEADROOM + i])
+                omarg = _finite_round(rec[shm.R_ORBIT_MARGIN + i])
             else:
                 code, fcode, runout_um, corr, wn = 0, 0, None, 0.0, 0.0
+                mcode, head, omarg = 0, None, None
             base = self._baseline_v[a]
             att = None
             if self._enabled[a] and rec is not None and base == base and base > 0:
@@ -644,6 +656,10 @@ class Supervisor:
                 "attenuation_ref": ref,
                 "correction_v": round(corr, 5),
                 "weight_norm": round(wn, 5),
+                "error": ax.error,
+                "mode": B.MODE_NAMES[mcode] if 0 <= mcode < len(B.MODE_NAMES) else str(mcode),
+                "headroom": head,
+                "orbit_margin": omarg,
             }
         from lms_core.tach import TACH_STATE_NAMES
         tcode = int(rec[shm.R_TACH_STATE]) if rec is not None else 0
@@ -1398,7 +1414,10 @@ class Supervisor:
         axes = {}
         for i, a in enumerate(AXES):
             code = int(rec[shm.R_STATE + i])
-            axes[a] = {"state": self._B.STATE_NAMES[code] if 0 <= code < 5 else code,
+            mcode = int(rec[shm.R_MODE + i])
+            axes[a] = {"state": self._B.STATE_NAMES[code] if 0 <= code < len(self._B.STATE_NAMES) else code,
+                       "mode": self._B.MODE_NAMES[mcode] if 0 <= mcode < len(self._B.MODE_NAMES) else mcode,
+                       "headroom": _finite_round(rec[shm.R_HEADROOM + i]),
                        "runout_um": round(self._v_to_um(rec[shm.R_RUNOUT + i]), 3),
                        "sensor_v": float(rec[shm.R_SENSOR + i]),
                        "correction_v": float(rec[shm.R_CORR + i]),

@@ -188,32 +188,29 @@ def test_past_the_orbit_limit_the_bearing_holds_the_displacement_at_the_actuator
 
 
 def test_physics_the_estimates_match_what_each_mode_reaches_on_the_plant():
-    """The switch uses two estimates from the demodulators and the plane's table (the bearings
-    are coupled: the imbalance sits at bearing 1, whose correction also cancels bearing 2's
-    runout), each assuming the same-plane partner keeps its own error at zero in its present
-    mode: the correction displacement mode needs, and the orbit force mode leaves.  Taken just
-    after the fade-in (weights still far from converged) at 8,000 rpm, the first must match
-    displacement mode's converged correction amplitude; taken just after the last mode change
-    at 20,000 rpm, the second must match force mode's converged orbit; within 25 % on every
-    axis that carries a correction (> 5 % of the largest)."""
-    res, bank, st = _auto(1.5, _plant(rpm=8000.0))
-    k = int(0.38 * res.fs)
-    need0 = (1.0 - st[k, :, B.ST_HEADROOM]) * B.DEFAULT_SETTINGS[B.SET_CLAMP_V]
-    corr = _amp(res, res.correction_v, 1.3, 1.5)
-    assert np.all(_amp(res, res.correction_v, 0.33, 0.38) < 0.5 * corr)        # not converged yet
-    big = corr > 0.05 * corr.max()
-    assert np.all(np.abs(corr[big] / need0[big] - 1.0) < 0.25), (corr, need0)
-    assert np.all(need0[~big] < 0.1 * corr.max()), (corr, need0)
+    """The switch rests on two estimates from the 1× demodulators and the table: the correction
+    displacement mode needs (W·fade − D/Ĝ_d for an axis whose plane partner is off) and the
+    orbit force mode leaves (|D − Ĝ_d·F/Ĝ_f|).  Taken before switch-on (W = 0) with bearing 1
+    alone to be switched on, they must match, within 15 %, what the plant then reaches:
+    displacement mode's converged correction at 8,000 rpm and force mode's converged orbit at
+    20,000 rpm (paper imbalance, 1x and 1y on; the coupled two-row form is exercised by the
+    switch tests and the run-up bench)."""
+    k_on = int(0.3 * 2000) - 1
+    for rpm, error in ((8000.0, "displacement"), (20000.0, "force")):
+        cfg = CL.LmsConfig(error=error, axes=(0, 1), on_at=0.3)
+        bank = CL.make_bank(cfg)
+        seen = {}
 
-    cfg = CL.LmsConfig(error="auto", on_at=0.3)
-    bank = CL.make_bank(cfg)
-    orbf = np.zeros((int(2.0 * 2000), 4))
-
-    def grab(k, p):
-        orbf[k] = bank._ax[:, B._AM_ORBF]
-    res, bank, st = CL.run(_plant(rpm=20000.0), 2.0, cfg, bank=bank, on_tick=grab, record_status=True)
-    assert np.all(st[-1, :, B.ST_MODE] == B.MODE_FORCE)
-    k_last = int(round(res.meta["mode_changes"][-1][0] * res.fs)) + 40
-    assert k_last < int(1.2 * res.fs)
-    orbit_end = _amp(res, res.sensor_v, 1.8, 2.0)
-    assert np.all(np.abs(orbit_end / orbf[k_last] - 1.0) < 0.25), (orbit_end, orbf[k_last])
+        def grab(k, p):
+            if k == k_on:
+                seen["need"] = (1.0 - bank.status[:, B.ST_HEADROOM]) * bank.settings[:, B.SET_CLAMP_V]
+                seen["orbf"] = bank._ax[:, B._AM_ORBF].copy()
+        res, bank, st = CL.run(_plant(rpm=rpm), 1.5, cfg, bank=bank, on_tick=grab, record_status=True)
+        if error == "displacement":
+            got = _amp(res, res.correction_v, 1.3, 1.5)[:2]
+            want = seen["need"][:2]
+        else:
+            got = _amp(res, res.sensor_v, 1.3, 1.5)[:2]
+            want = seen["orbf"][:2]
+        assert np.all(np.abs(got / want - 1.0) < 0.15), (rpm, got, want)
+        assert all(bank.fault_name(a) is None for a in range(4))
