@@ -133,7 +133,7 @@ def runout(x, f, fs=FS):
 
 
 def test_codes_and_columns_are_documented_and_distinct():
-    assert B.STATE_NAMES == ("idle", "converging", "locked", "saturated", "faulted")
+    assert B.STATE_NAMES == ("idle", "converging", "locked", "saturated", "faulted", "orbit_limit")
     assert len(B.SETTING_NAMES) == B.N_SETTINGS == len(B.DEFAULT_SETTINGS)
     assert len(set(B.FAULT_NAMES)) == len(B.FAULT_NAMES)
     assert B.validate_settings(np.tile(B.DEFAULT_SETTINGS, (4, 1))) == []
