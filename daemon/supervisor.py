@@ -882,6 +882,15 @@ class Supervisor:
             if rpm > 0 and top * rpm / 60 >= nyq:
                 raise ControlError(f"harmonics {list(v)}: {top}× at {rpm:.0f} rpm is "
                                    f"{top * rpm / 60:.0f} Hz, not below fs/2 = {nyq:g} Hz")
+        for a in axes:           # error auto needs the sync canceller (its weight is the 1× correction)
+            ax = self._axes[a]
+            if field == "error" and v == "auto" and ax.algorithm != "sync":
+                raise ControlError(f"error 'auto' for {a}: needs algorithm sync (it has "
+                                   f"{ax.algorithm!r}); expected displacement or force, or set "
+                                   "algorithm sync first")
+            if field == "algorithm" and v != "sync" and ax.error == "auto":
+                raise ControlError(f"algorithm {v!r} for {a}: its error is 'auto', which needs "
+                                   "algorithm sync; set error displacement or force first")
         with self._lock:
             if field == "error":        # the attenuation reference was in the other signal
                 for a in axes:

@@ -214,3 +214,23 @@ def test_physics_the_estimates_match_what_each_mode_reaches_on_the_plant():
             want = seen["orbf"][:2]
         assert np.all(np.abs(got / want - 1.0) < 0.15), (rpm, got, want)
         assert all(bank.fault_name(a) is None for a in range(4))
+
+
+def test_live_set_refuses_auto_without_sync_naming_the_value():
+    """`ambctl set error auto` on a paper axis, and `set algorithm paper` on an auto axis, are
+    refused before anything reaches the loop (the refusal is checked first, on the axes alone)."""
+    import dataclasses
+    import types
+
+    from daemon.config import AxisConfig
+    from daemon.errors import ControlError
+    from daemon.supervisor import Supervisor
+
+    fake = types.SimpleNamespace(_axes={"1x": dataclasses.replace(AxisConfig(), algorithm="paper"),
+                                        "1y": dataclasses.replace(AxisConfig(), error="auto")})
+    with pytest.raises(ControlError, match=r"error 'auto' for 1x: needs algorithm sync \(it has 'paper'\)"):
+        Supervisor.set(fake, "error", "auto", axes=["1x"])
+    with pytest.raises(ControlError, match=r"algorithm 'fxlms' for 1y: its error is 'auto'"):
+        Supervisor.set(fake, "algorithm", "fxlms", axes=["1y"])
+    with pytest.raises(ControlError, match=r"error: .*'sideways'"):
+        Supervisor.set(fake, "error", "sideways", axes=["1x"])
