@@ -275,6 +275,11 @@ AUTO_ON_FRAC = 0.85
 AUTO_OFF_FRAC = 0.6
 AUTO_DWELL_S = 0.5
 LIMIT_BACK_FRAC = 0.85
+#: a change to displacement or force needs its condition to hold this long without a break
+#: (two demodulator time constants: while a canceller converges the demodulated error lags the
+#: weights and the need is overestimated for a moment; natural imbalance at 40,000 rpm switched
+#: bearing 1 to force mode at switch-on without it)
+AUTO_CONFIRM_S = 0.2
 #: for AUTO_SOFT_S after a change to displacement or force the bearing adapts at AUTO_SOFT_MU·μ:
 #: its correction then moves to the new optimum over ~0.6 s instead of ~0.1 s, slowly enough for
 #: the other bearing's canceller to follow the coupling (measured, paper imbalance run-up 6k → 40k
@@ -344,8 +349,9 @@ _AM_PSD = N_STATUS + 51          #   slow power of the sensor's and the control 
 _AM_PSF = N_STATUS + 52          #   (the guard's baseline when the error signal changes),
 _AM_NEED = N_STATUS + 53         #   the 1× correction displacement mode needs / clamp_v,
 _AM_G = N_STATUS + 54            #   8: this axis's row of its plane's table at 1×, displacement
-                                 #   (own, partner) then force (own, partner), re/im each
-_W0 = N_STATUS + 62              # FIR weights start here
+                                 #   (own, partner) then force (own, partner), re/im each,
+_AM_CONF = N_STATUS + 62         #   how long the bearing's change condition has held, s
+_W0 = N_STATUS + 63              # FIR weights start here
 UPOW_EXACT_TICKS = 32  # the running power is re-summed exactly this often (no drift)
 RH_N = 64             # raw reference history for the filtered-x path filter
 
@@ -602,9 +608,9 @@ def _auto_estimates(m, O_S, O_A, axl, i, j, P, G, taps, f1, tach_ok):
     _auto_row(m, Ai, i, j if have_j else i, P, G, f1)
     if have_j:
         _auto_row(m, Aj, j, i, P, G, f1)
-    # a partner takes part when it adapts a synchronous correction (on, faded in)
-    on_i = sync_i and m[Si + SET_ENABLE] > 0.5 and m[Ai + ST_FADE] > 0.0
-    on_j = sync_j and m[Sj + SET_ENABLE] > 0.5 and m[Aj + ST_FADE] > 0.0
+    # a partner takes part when it adapts (or is about to: enabled) a synchronous correction
+    on_i = sync_i and m[Si + SET_ENABLE] > 0.5
+    on_j = sync_j and m[Sj + SET_ENABLE] > 0.5
     if sync_i:
         _auto_axis(m, Si, Ai, Sj, Aj, taps, have_j and on_j)
     if sync_j:
@@ -618,6 +624,7 @@ def _auto_switch(m, S, A, mode):
     restarts."""
     m[A + ST_MODE] = mode
     m[A + _MODE_T] = 0.0
+    m[A + _AM_CONF] = 0.0
     p = m[A + _AM_PSF] if mode == MODE_FORCE else m[A + _AM_PSD]
     m[A + _PFAST] = p
     m[A + _PSLOW] = p
@@ -662,20 +669,30 @@ def _auto_modes(m, n, axl, O_S, O_A, P, G, taps, omega, tach_ok, dt):
                 orbf = rf
         if cur < 0.0 or not tach_ok or need < 0.0:
             continue          # no auto axis here, or no estimate (tach not locked): hold the mode
+        # the condition for a (non-urgent) change, and how long it has held
+        if cur == MODE_DISPLACEMENT:
+            want = need >= AUTO_ON_FRAC
+        elif cur == MODE_FORCE:
+            want = need <= AUTO_OFF_FRAC
+        else:
+            want = need <= AUTO_OFF_FRAC or (orbf >= 0.0 and orbf <= LIMIT_BACK_FRAC)
+        conf = 0.0
+        for a in range(b, min(b + 2, n)):
+            A = O_A + a * axl
+            m[A + _AM_CONF] = m[A + _AM_CONF] + dt if want else 0.0
+            conf = m[A + _AM_CONF]
+        ok = want and conf >= AUTO_CONFIRM_S and t >= AUTO_DWELL_S
         new = cur
         if cur == MODE_DISPLACEMENT:
-            if need >= AUTO_ON_FRAC and t >= AUTO_DWELL_S:
+            if ok:
                 new = MODE_LIMIT if orbf >= 1.0 else MODE_FORCE
         elif cur == MODE_FORCE:
             if orb >= 1.0:
                 new = MODE_LIMIT                  # at once: the orbit is the touchdown margin
-            elif need <= AUTO_OFF_FRAC and t >= AUTO_DWELL_S:
+            elif ok:
                 new = MODE_DISPLACEMENT
-        else:
-            if need <= AUTO_OFF_FRAC and t >= AUTO_DWELL_S:
-                new = MODE_DISPLACEMENT
-            elif orbf >= 0.0 and orbf <= LIMIT_BACK_FRAC and t >= AUTO_DWELL_S:
-                new = MODE_FORCE
+        elif ok:
+            new = MODE_DISPLACEMENT if need <= AUTO_OFF_FRAC else MODE_FORCE
         if new != cur:
             for a in range(b, min(b + 2, n)):
                 S = O_S + a * N_SETTINGS

@@ -124,7 +124,8 @@ def test_control_reload_and_sigterm(tmp_path, cpu_noise):
         assert st["ok"] and st["state"] in ("running", "safe")
         assert set(st["axes"]["1x"]) >= {"enabled", "algorithm", "mu", "state", "fault",
                                          "runout_um", "attenuation_db", "correction_v",
-                                         "weight_norm"}
+                                         "weight_norm", "error", "mode",
+                                         "headroom", "orbit_margin"}
         assert st["loop"]["ticks"] > 0 and st["driver"]["kind"] == "sim"
         # the 1x runout demodulator (tau 0.1 s) has settled after 0.5 s of ticks; the socket
         # can answer much sooner (16.9 um was read once in CI, 20 ms after the first tick)
