@@ -1,33 +1,99 @@
-"""Issue 12 item 1, the automatic force mode: the run-up targets from one run.
+"""Issue 12, the balancing envelope: the target tables measured in one run.
 
-Paper imbalance, run-up 6,000 → 40,000 rpm at 1,000 rpm/s, the sync canceller with
-``error = auto`` on all four axes (on at 0.5 s, 1 s held at 40,000 rpm after the ramp), measured
-against the same run with the PIDs only (``--lms off``, same seed): per bearing the mode
-changes, the displacement attenuation below the switch-over, the synchronous control-voltage
-attenuation and the 1× orbit above it, the kick at each change; the saturation / orbit-limit
-ticks and the touchdown contacts (``lms_core/force_runup.py`` defines each figure).
-``--quick``: 6,000 → 20,000 rpm (both bearings still switch).
+The shed part (``_shed_section``; branch ``shed``): a sudden imbalance change at 12,000 rpm
+(``plant.set_imbalance`` at 1.5 s, sync on all four axes with ``converge_s`` 0.2 s, on at
+0.5 s), time back to 20 dB of the new uncontrolled runout (true displacement,
+``closed_loop.time_to``), faults, re-convergence events, the largest true displacement after the
+change and the ticks in touchdown contact.  The same runs as
+``amb-hil simulate --lms sync --converge-s 0.2 --imbalance I --seconds 2.3
+--inject mass_shed@1.5:factor=F,phase_deg=P``.
+
+The force-mode part (``_force_section``; issue 12 item 1, branch ``force``): paper imbalance,
+run-up 6,000 → 40,000 rpm at 1,000 rpm/s, the sync canceller with ``error = auto`` on all four
+axes (on at 0.5 s, 1 s held at 40,000 rpm after the ramp), measured against the same run with
+the PIDs only (``--lms off``, same seed): per bearing the mode changes, the displacement
+attenuation below the switch-over, the synchronous control-voltage attenuation and the 1× orbit
+above it, the kick at each change; the saturation / orbit-limit ticks and the touchdown contacts
+(``lms_core/force_runup.py`` defines each figure).  ``--quick``: 6,000 → 20,000 rpm (both
+bearings still switch).
 
 ``python -m bench.run --only bench_envelope [--update]`` or ``python -m bench.bench_envelope``.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
-from lms_core.force_runup import format_table, runup_targets
+import numpy as np
+
+SHED_CASES = (("natural", 0.3, 0.0), ("natural", 1.0, 90.0), ("natural", 0.3, 90.0),
+              ("paper", 0.3, 0.0), ("paper", 1.0, 90.0), ("paper", 0.3, 90.0))
+#: measured on main before the detector (docs/lms.md, the same runs)
+SHED_BEFORE = {("natural", 0.3, 0.0): "0.49 s", ("natural", 1.0, 90.0): "0.24 s",
+               ("natural", 0.3, 90.0): "0.38 s", ("paper", 0.3, 0.0): "`displacement_limit` 1y",
+               ("paper", 1.0, 90.0): "`displacement_limit` 1x, 1y", ("paper", 0.3, 90.0): "`displacement_limit` 1y, 2y"}
 
 
-def run(quick: bool = False) -> str:
+def _shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
+    from hil_sim.plant import AUX_CONTACT, Plant
+    from lms_core import closed_loop as CL
+    from lms_core.measure import sync_amplitude
+
+    cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
+    pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
+    k_shed = int(round(t_shed * pl.fs))
+
+    def hook(k, p):
+        if k == k_shed:
+            p.set_imbalance(p.mass_ecc_kg_m * factor, p.imbalance_phase_rad + math.radians(dphase))
+
+    res, bank, _ = CL.run(pl, seconds, cfg, on_tick=hook)
+    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
+    before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
+    t20 = CL.time_to(res, t_shed, before * factor, 20.0, (0, 1, 2, 3))
+    faults = [bank.fault_name(a) for a in range(4)]
+    return {"t20": t20, "faults": faults, "events": [bank.reconverge_count(a) for a in range(4)],
+            "peak_um": float(np.max(np.abs(res.disp_m[k_shed:]))) * 1e6,
+            "contact": int(res.aux[k_shed:, AUX_CONTACT].sum())}
+
+
+def _shed_section(quick: bool) -> list[str]:
+    lines = ["### Mass shed at 12,000 rpm (issue 12 part 3)", "",
+             "Target: back to 20 dB within 0.3 s, no fault, no guard trip.", "",
+             "| imbalance | change | before the detector (main) | time to 20 dB | faults | events (1x,1y,2x,2y) | peak after | contact ticks |",
+             "|---|---|---|---|---|---|---|---|"]
+    for imb, f, d in SHED_CASES:
+        r = _shed_case(imb, f, d)
+        ch = " and ".join(x for x in ((f"× {f:g}" if f != 1.0 else ""), (f"{d:g}°" if d else "")) if x)
+        t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
+        fl = ", ".join(f"{a} {x}" for a, x in zip(("1x", "1y", "2x", "2y"), r["faults"]) if x) or "none"
+        lines.append(f"| {imb} | {ch} | {SHED_BEFORE[(imb, f, d)]} | {t} | {fl} | {r['events']} | "
+                     f"{r['peak_um']:.0f} µm | {r['contact']} |")
+    lines += ["", "The paper 90° step touches down 2 ms after the change whatever the balancer does (with the "
+              "exact new weights from the next tick on: contact at +4 ticks; docs/lms.md).", ""]
+    return lines
+
+
+def _force_section(quick: bool) -> list[str]:
+    from lms_core.force_runup import format_table, runup_targets
+
     rpm1 = 20000.0 if quick else 40000.0
     t0 = time.perf_counter()
     f = runup_targets(rpm0=6000.0, rpm1=rpm1, ramp=1000.0)
     wall = time.perf_counter() - t0
-    lines = ["## Automatic force mode: run-up targets (issue 12 item 1)", ""]
+    lines = ["### Automatic force mode: run-up targets (issue 12 item 1)", ""]
     lines += format_table(f)
-    lines += ["", f"Both runs together took {wall:.0f} s of wall time "
-              "(`python -m bench.run --only bench_envelope`).", ""]
-    return "\n".join(lines)
+    lines += ["", f"Both runs together took {wall:.0f} s of wall time.", ""]
+    return lines
+
+
+def run(quick: bool = False) -> str:
+    out = ["## Balancing envelope (issue 12)", ""]
+    out += _shed_section(quick)
+    out += _force_section(quick)
+    out.append("_(bench_envelope; `python -m bench.run --only bench_envelope`)_")
+    return "\n".join(out) + "\n"
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ from daemon.errors import ControlError
 from daemon.logsetup import RateLimiter
 from daemon.loop import N_AXES, loop_main, param_layout
 from lms_core.cli_args import package_version
+from recfile import RecordExists
 
 try:  # written by the service engineer; the daemon runs without it
     from daemon import notify as _notify
@@ -254,6 +255,8 @@ class Supervisor:
         # last one, whether the budget ran out for the latch now held
         self._fault_tick = {a: 0 for a in AXES}
         self._fault_code = {a: 0 for a in AXES}
+        self.reconverge_events = {a: 0 for a in AXES}   # entries into state "reconverging"
+        self._state_prev = np.zeros(N_AXES)
         self._ar_ticks: dict[str, list[int]] = {a: [] for a in AXES}
         self._ar_total = {a: 0 for a in AXES}
         self._ar_reset_tick = {a: -1 for a in AXES}
@@ -660,6 +663,7 @@ class Supervisor:
                 "mode": B.MODE_NAMES[mcode] if 0 <= mcode < len(B.MODE_NAMES) else str(mcode),
                 "headroom": head,
                 "orbit_margin": omarg,
+                "reconverge_events": self.reconverge_events[a],
             }
         from lms_core.tach import TACH_STATE_NAMES
         tcode = int(rec[shm.R_TACH_STATE]) if rec is not None else 0
@@ -1207,9 +1211,10 @@ class Supervisor:
                 self._subs.remove(sub)
 
     def record(self, action: str, path: str | None = None, seconds: float | None = None,
-               peer: dict | None = None, mkdir: bool = False) -> dict:
-        """``start`` (refused only while a recording is active), ``stop``, ``status``: each
-        returns the current or last recording (``daemon.recorder.TelemetryRecorder.status``)."""
+               peer: dict | None = None, mkdir: bool = False, overwrite: bool = False) -> dict:
+        """``start`` (refused while a recording is active, and for an existing file unless
+        ``overwrite``), ``stop``, ``status``: each returns the current or last recording
+        (``daemon.recorder.TelemetryRecorder.status``)."""
         with self._rec_lock:
             if action == "status":
                 return self._rec_status()
@@ -1244,10 +1249,16 @@ class Supervisor:
                     raise ControlError(f"seconds {seconds!r}: expected a finite number > 0")
             try:
                 self._recorder = R.TelemetryRecorder(
-                    full, seconds, self.cfg.fs, {"driver": self.cfg.driver.kind})
+                    full, seconds, self.cfg.fs, {"driver": self.cfg.driver.kind},
+                    overwrite=bool(overwrite))
+            except RecordExists as exc:
+                raise ControlError(f"record start: {exc.path} already exists; a record is never "
+                                   "overwritten unless asked (ambctl record --overwrite, or "
+                                   "\"overwrite\": true); nothing was written") from None
             except Exception as exc:  # noqa: BLE001 - RecordError, OSError
                 raise ControlError(f"record start: {exc}") from None
-            log.info("record_started", path=full, seconds=seconds, **self._peer_fields(peer))
+            log.info("record_started", path=full, seconds=seconds, overwrite=bool(overwrite),
+                     **self._peer_fields(peer))
             return self._rec_status()
 
     def _rec_status(self) -> dict:
@@ -1284,6 +1295,7 @@ class Supervisor:
             self._last = blk[-1].copy()       # one reference swap: readers never see a torn record
             self._have_last = True
             self._log_faults(blk)
+            self._count_reconverge(blk)
             h = np.empty((n, H_LEN))
             h[:, H_TICK] = blk[:, shm.R_TICK]
             h[:, H_T] = blk[:, shm.R_T]
@@ -1384,6 +1396,19 @@ class Supervisor:
                 log.warning("attenuation_baseline_unavailable", reason=f"{type(exc).__name__}: {exc}")
             return None
         return np.abs(s - g @ u)
+
+    def _count_reconverge(self, blk: np.ndarray) -> None:
+        """Count and log (info) each entry of an axis into state ``reconverging`` (the bank
+        detected a sudden imbalance change: a mass shed, a tool change) from the records."""
+        code = self._B.STATE_RECONVERGING
+        for i, a in enumerate(AXES):
+            col = blk[:, shm.R_STATE + i]
+            prev = np.concatenate(([self._state_prev[i]], col[:-1]))
+            for j in np.flatnonzero((col == code) & (prev != code)):
+                self.reconverge_events[a] += 1
+                log.info("axis_reconverge", axis=a, t=round(float(blk[j, shm.R_T]), 4),
+                         tick=int(blk[j, shm.R_TICK]), events=self.reconverge_events[a])
+            self._state_prev[i] = col[-1]
 
     def _log_faults(self, blk: np.ndarray) -> None:
         """One log line per axis fault raised (error) or cleared (info), found in the records'

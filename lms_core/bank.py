@@ -64,8 +64,10 @@ error in use, MODE_*), ST_HEADROOM (sync: 1 − the 1× correction displacement 
 the clamp), ST_ORBIT_MARGIN (1 − the 1× sensor runout over SET_ORBIT_LIMIT_V).
 
 State codes: STATE_IDLE (disabled), STATE_CONVERGING, STATE_LOCKED (runout steady), STATE_SATURATED
-(output held at the clamp), STATE_FAULTED (see ST_FAULT), STATE_ORBIT_LIMIT (error = auto: the
-orbit reached SET_ORBIT_LIMIT_V with the actuator at its limit).  ``STATE_NAMES`` gives the strings.
+(output held at the clamp), STATE_FAULTED (see ST_FAULT), STATE_RECONVERGING (5: for SHED_EVENT_S
+after a sudden imbalance change, _shed_tick), STATE_ORBIT_LIMIT (6, error = auto: the orbit
+reached SET_ORBIT_LIMIT_V with the actuator at its limit; RECONVERGING shows over it while an
+event lasts).  ``STATE_NAMES`` gives the strings.
 
 Fault codes (ST_FAULT): FAULT_NONE; latched until ``reset`` or a re-enable —
 FAULT_NONFINITE_INPUT (NaN/inf error signal), FAULT_NONFINITE_STATE (weights or output),
@@ -226,8 +228,9 @@ STATE_CONVERGING = 1
 STATE_LOCKED = 2
 STATE_SATURATED = 3
 STATE_FAULTED = 4
-STATE_ORBIT_LIMIT = 5  # error = auto: the orbit reached orbit_limit_v with the actuator at its limit
-STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted", "orbit_limit")
+STATE_RECONVERGING = 5  # a sudden imbalance change is being re-converged (_shed_tick)
+STATE_ORBIT_LIMIT = 6  # error = auto: the orbit reached orbit_limit_v with the actuator at its limit
+STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted", "reconverging", "orbit_limit")
 
 FAULT_NONE = 0
 FAULT_NONFINITE_INPUT = 1
@@ -287,6 +290,22 @@ AUTO_CONFIRM_S = 0.2
 #: change; docs/lms.md "Force mode, automatic").  A change to limit keeps the full μ
 AUTO_SOFT_S = 0.5
 AUTO_SOFT_MU = 0.25
+#: re-convergence after a sudden imbalance change (_shed_tick; docs/lms.md "After a mass shed"):
+#: armed SHED_ARM_S after enable (the slow error power has settled), an event when the error's AC
+#: part exceeds SHED_K × its running rms (τ TAU_SLOW_S) and SHED_FLOOR_V on SHED_TICKS ticks in
+#: a row; the error's 1× phasor is then measured over whole revolutions spanning at least
+#: SHED_BLOCK_S (adaptation frozen) and the weights take one full plane-inverse step
+#: ΔW = −Ĝ⁻¹E; for SHED_EVENT_S from the detection the state is RECONVERGING and the
+#: displacement guard's limit is SHED_DISP_FACTOR × disp_limit_v (0.8 → 1.2 V ≈ 200 µm, the
+#: touchdown clearance): the first revolutions' excursion after a shed is the plant's response
+#: to the force step, not the balancer's (docs/lms.md)
+SHED_ARM_S = 0.4
+SHED_K = 5.0
+SHED_FLOOR_V = 0.01
+SHED_TICKS = 2
+SHED_BLOCK_S = 0.02
+SHED_EVENT_S = 0.1
+SHED_DISP_FACTOR = 1.5
 SAT_FRAC = 0.1          # fraction of recent ticks (τ 50 ms) at the clamp (FIR: output; sync: weight
                         # amplitude) that counts as saturated
 
@@ -351,7 +370,16 @@ _AM_NEED = N_STATUS + 53         #   the 1× correction displacement mode needs 
 _AM_G = N_STATUS + 54            #   8: this axis's row of its plane's table at 1×, displacement
                                  #   (own, partner) then force (own, partner), re/im each,
 _AM_CONF = N_STATUS + 62         #   how long the bearing's change condition has held, s
-_W0 = N_STATUS + 63              # FIR weights start here
+_SH_OVER = N_STATUS + 63         # re-convergence (_shed_tick): consecutive ticks of innovation over threshold,
+_SH_K = N_STATUS + 64            #   block ticks left (0 = none), block length, block sums of 2e·e^{−jθ},
+_SH_N = N_STATUS + 65            #   event time left (s; state RECONVERGING, widened displacement guard),
+_SH_ER = N_STATUS + 66           #   events counted since construction or reset (Bank.reconverge_count),
+_SH_EI = N_STATUS + 67           #   the error's AC part this tick, the error signal the block measures
+_SH_T = N_STATUS + 68            #   (1 = control voltage: a block that sees an error = auto mode
+_SH_COUNT = N_STATUS + 69        #   change is dropped, its two signals are not one phasor)
+_EAC = N_STATUS + 70
+_SH_MODE = N_STATUS + 71
+_W0 = N_STATUS + 72              # FIR weights start here
 UPOW_EXACT_TICKS = 32  # the running power is re-summed exactly this often (no drift)
 RH_N = 64             # raw reference history for the filtered-x path filter
 
@@ -461,6 +489,10 @@ def _axis_reset(m, A, axl):
     m[A + _LOCK_S] = 0.0
     m[A + _UPOW] = 0.0
     m[A + _UPOW_ALGO] = 0.0
+    m[A + _SH_OVER] = 0.0
+    m[A + _SH_K] = 0.0
+    m[A + _SH_T] = 0.0
+    m[A + _SH_COUNT] = 0.0
 
 
 @njit(cache=True)
@@ -479,7 +511,8 @@ def _push_pow(m, A, base, pos, n, x):
 def _over_limit(m, S, A):
     """Sensor beyond ``disp_limit_v`` from its value at enable for 3 ticks in a row."""
     v = m[A + _VS]
-    if math.isfinite(v) and abs(v - m[A + _DC0]) > m[S + SET_DISP_LIMIT_V]:
+    lim = m[S + SET_DISP_LIMIT_V] * (SHED_DISP_FACTOR if m[A + _SH_T] > 0.0 else 1.0)
+    if math.isfinite(v) and abs(v - m[A + _DC0]) > lim:
         m[A + _OVER] += 1.0
     else:
         m[A + _OVER] = 0.0
@@ -677,11 +710,15 @@ def _auto_modes(m, n, axl, O_S, O_A, P, G, taps, omega, tach_ok, dt):
         else:
             want = need <= AUTO_OFF_FRAC or (orbf >= 0.0 and orbf <= LIMIT_BACK_FRAC)
         conf = 0.0
+        block = False
         for a in range(b, min(b + 2, n)):
             A = O_A + a * axl
             m[A + _AM_CONF] = m[A + _AM_CONF] + dt if want else 0.0
             conf = m[A + _AM_CONF]
-        ok = want and conf >= AUTO_CONFIRM_S and t >= AUTO_DWELL_S
+            block = block or m[A + _SH_K] > 0.0
+        # a non-urgent change waits while a re-convergence block measures this bearing's error
+        # (_shed_tick: a block that sees the error signal change is dropped, its step lost)
+        ok = want and conf >= AUTO_CONFIRM_S and t >= AUTO_DWELL_S and not block
         new = cur
         if cur == MODE_DISPLACEMENT:
             if ok:
@@ -727,6 +764,9 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
         m[A + _LOCK_S] = 0.0
         m[A + ST_SAT_S] = 0.0
         m[A + ST_BASELINE_RUNOUT_V] = m[A + ST_RUNOUT_V]
+        m[A + _SH_OVER] = 0.0
+        m[A + _SH_K] = 0.0
+        m[A + _SH_T] = 0.0
     m[A + _EN_PREV] = 1.0 if en else 0.0
     force = _force_error(m, S, A)
     raw = vc if force else vs
@@ -764,6 +804,7 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
     m[A + ST_RUNOUT_V] = m[A + ST_FORCE_RUNOUT_V] if force else m[A + ST_DISP_RUNOUT_V]
     dc = m[A + _DCF] if force else m[A + _DCS]
     e_ac = raw - dc
+    m[A + _EAC] = e_ac
     p = e_ac * e_ac
     _auto_power(m, A, vs, vc, dt)
     m[A + _PFAST] += (dt / TAU_FAST_S) * (p - m[A + _PFAST])
@@ -1169,7 +1210,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok and m[G + G_HOLD] == 0.0
     gain = K.fade_gain(m[A + ST_FADE], running, fade_step)
     m[A + ST_FADE] = gain
-    adapting = running and gain >= 1.0 and math.isfinite(e)
+    adapting = running and gain >= 1.0 and math.isfinite(e) and m[A + _SH_K] == 0.0
 
     # ---- reference and output -----------------------------------------------------------
     y = 0.0
@@ -1392,7 +1433,9 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         state = STATE_FAULTED
     elif not en:
         state = STATE_IDLE
-    elif m[A + ST_MODE] == MODE_LIMIT:
+    elif m[A + _SH_T] > 0.0:
+        state = STATE_RECONVERGING    # for SHED_EVENT_S, also in mode limit (ST_MODE still says
+    elif m[A + ST_MODE] == MODE_LIMIT:  # limit): the daemon counts the entries into this state
         state = STATE_ORBIT_LIMIT
     elif saturated:
         state = STATE_SATURATED
@@ -1402,6 +1445,139 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         state = STATE_CONVERGING
     m[A + ST_STATE] = state
     return o
+
+
+@njit(cache=True)
+def _shed_armed(m, S, A, G, tach_ok):
+    """The re-convergence detector runs on this axis: sync with the convergence schedule
+    (converge_s > 0), 1× in the mask, enabled, valid, not faulted, faded in, on ≥ SHED_ARM_S,
+    tach locked, no link hold."""
+    return (tach_ok and m[S + SET_ENABLE] > 0.5 and int(m[S + SET_ALGORITHM]) == ALGO_SYNC
+            and m[A + _SET_OK] != 0.0 and m[A + _LATCH] == 0.0 and m[S + SET_CONVERGE_S] > 0.0
+            and (int(m[S + SET_HARMONICS]) & 1) == 1 and m[A + ST_FADE] >= 1.0
+            and m[A + ST_ON_S] >= SHED_ARM_S and m[G + G_HOLD] == 0.0)
+
+
+@njit(cache=True)
+def _shed_step(m, A, taps, clamp_v, dr, di):
+    """Add ``dr + j·di`` to the 1× sync weight of the axis at ``A``, then project the weights
+    into the clamp (Σ|W_k| ≤ clamp_v) as the saturation rule does (RT-safe)."""
+    if not (math.isfinite(dr) and math.isfinite(di)):
+        return
+    so = A + _W0 + 5 * taps + 2 * RH_N
+    m[so] += dr
+    m[so + 1] += di
+    amp = 0.0
+    for k in range(MAX_HARMONICS):
+        amp += _hyp(m[so + 2 * k], m[so + 2 * k + 1])
+    if amp > clamp_v:
+        sc = clamp_v / amp
+        for i in range(2 * MAX_HARMONICS):
+            m[so + i] *= sc
+
+
+@njit(cache=True)
+def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
+    """Re-convergence after a sudden imbalance change (mass shed, tool change; RT-safe).
+
+    Between the first pass (errors) and the second (updates): a per-sample innovation test on
+    every armed axis (:func:`_shed_armed`): the error's AC part beyond SHED_K × its running rms
+    and SHED_FLOOR_V on SHED_TICKS ticks in a row is an *event* (not a fault) on every armed
+    axis at once: the state shows RECONVERGING for SHED_EVENT_S, the count goes up, the
+    displacement guard widens (:func:`_over_limit`), adaptation freezes while the new 1× error
+    phasor E = mean(2·e·e^{−jθ}) is measured over whole revolutions spanning SHED_BLOCK_S, and
+    then the 1× weights take one full Newton step ΔW = −Ĝ⁻¹E: the plane's 2×2 inverse from the
+    table where both axes of the plane measured, else −E/Ĝ_aa.  The LMS then goes on as before.
+    With error = auto the block measures the error in use (its mode's table gives Ĝ); a block
+    during which the mode changes (only the urgent force → limit change can: the others wait for
+    the block, :func:`_auto_modes`) is dropped without a step.
+    """
+    trigger = False
+    for a in range(n):
+        S = O_S + a * N_SETTINGS
+        A = O_A + a * axl
+        if m[A + _SH_T] > 0.0:
+            m[A + _SH_T] = max(0.0, m[A + _SH_T] - dt)
+        if not _shed_armed(m, S, A, G, tach_ok):
+            m[A + _SH_OVER] = 0.0
+            m[A + _SH_K] = 0.0
+            continue
+        if m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
+            x = abs(m[A + _EAC])
+            if x > SHED_K * math.sqrt(m[A + _PSLOW]) and x > SHED_FLOOR_V:
+                m[A + _SH_OVER] += 1.0
+            else:
+                m[A + _SH_OVER] = 0.0
+            if m[A + _SH_OVER] >= SHED_TICKS:
+                trigger = True
+    if trigger and omega > 0.0:
+        spr = 2.0 * math.pi / (omega * dt)           # samples per revolution
+        revs = math.ceil(SHED_BLOCK_S / (spr * dt))
+        nb = float(max(4, int(round(revs * spr))))
+        for a in range(n):
+            S = O_S + a * N_SETTINGS
+            A = O_A + a * axl
+            if _shed_armed(m, S, A, G, tach_ok) and m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
+                m[A + _SH_K] = nb
+                m[A + _SH_N] = nb
+                m[A + _SH_ER] = 0.0
+                m[A + _SH_EI] = 0.0
+                m[A + _SH_T] = SHED_EVENT_S
+                m[A + _SH_COUNT] += 1.0
+                m[A + _SH_OVER] = 0.0
+                m[A + _SH_MODE] = 1.0 if _force_error(m, S, A) else 0.0
+    f1 = omega / (2.0 * math.pi)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] > 0.0 and (1.0 if _force_error(m, O_S + a * N_SETTINGS, A) else 0.0) \
+                != m[A + _SH_MODE]:
+            m[A + _SH_K] = 0.0       # error = auto changed the error signal mid-block: no step
+        if m[A + _SH_K] > 0.0:
+            # Hann window over the block: the ring of the rigid modes (tens of Hz from 1×)
+            # that the force step starts leaks ~40 dB less into the 1× phasor than a flat block
+            nb = m[A + _SH_N]
+            w = 1.0 - math.cos(2.0 * math.pi * (nb - m[A + _SH_K] + 0.5) / nb)
+            e = m[A + _EAC] * w
+            m[A + _SH_ER] += 2.0 * e * c
+            m[A + _SH_EI] -= 2.0 * e * sn
+            m[A + _SH_K] -= 1.0
+            if m[A + _SH_K] == 0.0:
+                m[A + _SH_K] = -1.0                  # measured this tick: step below
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] != -1.0:
+            continue
+        S = O_S + a * N_SETTINGS
+        mode = int(m[A + _SH_MODE])              # the error the block measured (auto: its mode)
+        ea = complex(m[A + _SH_ER], m[A + _SH_EI]) / m[A + _SH_N]
+        p = a + 2 if a < 2 else a - 2
+        AP = O_A + p * axl
+        r, i = gain_at(m, P, mode, a, a, f1)
+        gaa = complex(r, i)
+        dw = 0j
+        done = False
+        if p < n and (m[AP + _SH_K] == -1.0 or m[AP + _SH_K] == -2.0) \
+                and m[AP + _SH_MODE] == m[A + _SH_MODE]:
+            ep = complex(m[AP + _SH_ER], m[AP + _SH_EI]) / m[AP + _SH_N]
+            r, i = gain_at(m, P, mode, a, p, f1)
+            gap = complex(r, i)
+            r, i = gain_at(m, P, mode, p, a, f1)
+            gpa = complex(r, i)
+            r, i = gain_at(m, P, mode, p, p, f1)
+            gpp = complex(r, i)
+            det = gaa * gpp - gap * gpa
+            if abs(det) > 1e-15:
+                dw = -(gpp * ea - gap * ep) / det
+                done = True
+        if not done and abs(gaa) > 1e-15:
+            dw = -ea / gaa
+        m[A + _SH_K] = -2.0                          # stepped (the partner reads E until the end)
+        clamp_v = m[S + SET_CLAMP_V]
+        _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] == -2.0:
+            m[A + _SH_K] = 0.0
 
 
 @njit(cache=True)
@@ -1458,6 +1634,7 @@ def _bank_tick(m, sample, out):
     for a in range(n):
         _axis_pre(m, O_S + a * N_SETTINGS, O_A + a * axl, sample[SENSOR + a], sample[CONTROL + a],
                   c1, s1, tach_ok, dt)
+    _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c1, s1, omega, dt)
     for a in range(n):
         p = a + 2 if a < 2 else a - 2
         if p >= n:
@@ -1690,6 +1867,11 @@ class Bank:
         self.path_model = path
 
     # -- introspection (not RT) -----------------------------------------------------------------
+    def reconverge_count(self, axis: int) -> int:
+        """Re-convergence events (a sudden imbalance change detected) on ``axis`` since
+        construction or its last reset (docs/lms.md, "After a mass shed")."""
+        return int(self._ax[axis, _SH_COUNT])
+
     def state_name(self, axis: int) -> str:
         return STATE_NAMES[int(self.status[axis, ST_STATE])]
 

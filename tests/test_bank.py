@@ -132,8 +132,27 @@ def runout(x, f, fs=FS):
     return np.hypot(coef[0], coef[1])
 
 
+def test_private_axis_state_columns_tile_the_row_without_overlap():
+    """The private per-axis columns (lms_core/bank.py, between "private per-axis state" and
+    _W0) start right after the status, one each (the 1× gain row _AM_G: 8), none shared, no
+    gap before the FIR weights: two branches adding columns cannot land on one offset."""
+    import re
+    src = Path(B.__file__).read_text()
+    blk = src[src.index("# --- private per-axis state"):src.index("UPOW_EXACT_TICKS")]
+    names = [n for n in re.findall(r"^(_[A-Z0-9_]+) = ", blk, re.M) if n != "_W0"]
+    width = {"_AM_G": 8}
+    offs = sorted((getattr(B, n), n) for n in names)
+    assert offs[0][0] == B.N_STATUS
+    nxt = B.N_STATUS
+    for off, name in offs:
+        assert off == nxt, f"{name} at {off}, expected {nxt} (overlap or gap)"
+        nxt = off + width.get(name, 1)
+    assert B._W0 == nxt
+
+
 def test_codes_and_columns_are_documented_and_distinct():
-    assert B.STATE_NAMES == ("idle", "converging", "locked", "saturated", "faulted", "orbit_limit")
+    assert B.STATE_NAMES == ("idle", "converging", "locked", "saturated", "faulted", "reconverging",
+                             "orbit_limit")
     assert len(B.SETTING_NAMES) == B.N_SETTINGS == len(B.DEFAULT_SETTINGS)
     assert len(set(B.FAULT_NAMES)) == len(B.FAULT_NAMES)
     assert B.validate_settings(np.tile(B.DEFAULT_SETTINGS, (4, 1))) == []
