@@ -103,6 +103,7 @@ def _auto(seconds, plant, extra=None):
     return CL.run(plant, seconds, cfg, record_status=True)
 
 
+@pytest.mark.needs_jit
 def test_below_the_switch_over_auto_is_displacement_mode():
     """8,000 rpm, paper imbalance: the correction fits the clamp; auto never leaves
     displacement mode and cancels the displacement as `error = displacement` does."""
@@ -116,6 +117,7 @@ def test_below_the_switch_over_auto_is_displacement_mode():
     assert all(bank.fault_name(a) is None for a in range(4))
 
 
+@pytest.mark.needs_jit
 def test_above_it_auto_goes_to_force_mode_per_bearing_without_saturating():
     """20,000 rpm, paper imbalance (displacement mode saturates bearing 1 there; with bearing 1
     in force mode bearing 2 would saturate too): both bearings go to force mode, each bearing's
@@ -136,6 +138,7 @@ def test_above_it_auto_goes_to_force_mode_per_bearing_without_saturating():
     assert all(bank.fault_name(a) is None for a in range(4))
 
 
+@pytest.mark.needs_jit
 def test_the_switch_is_bumpless_and_hysteretic_over_a_fast_ramp_up_and_down():
     """6,000 → 20,000 rpm at 8,000 rpm/s, 0.5 s there, then back to 6,000 rpm: each bearing
     switches to force mode on the way up and back to displacement on the way down at a lower
@@ -172,6 +175,7 @@ def test_the_switch_is_bumpless_and_hysteretic_over_a_fast_ramp_up_and_down():
     assert all(bank.fault_name(a) is None for a in range(4))
 
 
+@pytest.mark.needs_jit
 def test_past_the_orbit_limit_the_bearing_holds_the_displacement_at_the_actuator_limit():
     """20,000 rpm, paper imbalance, orbit limit 20 µm (force mode's orbit there is ~45 µm at
     bearing 1): bearing 1 ends in mode `limit`, state `orbit_limit` (not a silent force mode),
@@ -187,6 +191,7 @@ def test_past_the_orbit_limit_the_bearing_holds_the_displacement_at_the_actuator
     assert all(bank.fault_name(a) is None for a in range(4))
 
 
+@pytest.mark.needs_jit
 def test_physics_the_estimates_match_what_each_mode_reaches_on_the_plant():
     """The switch rests on two estimates from the 1× demodulators and the table: the correction
     displacement mode needs (W·fade − D/Ĝ_d for an axis whose plane partner is off) and the
