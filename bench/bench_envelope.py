@@ -1,20 +1,29 @@
-"""Issue 12, the balancing envelope: the target table measured in one run.
+"""Issue 12, the balancing envelope: the target tables measured in one run.
 
-This module's shed part (``_shed_section``; branch ``shed``): a sudden imbalance change at
-12,000 rpm (``plant.set_imbalance`` at 1.5 s, sync on all four axes with ``converge_s`` 0.2 s,
-on at 0.5 s), time back to 20 dB of the new uncontrolled runout (true displacement,
+The shed part (``_shed_section``; branch ``shed``): a sudden imbalance change at 12,000 rpm
+(``plant.set_imbalance`` at 1.5 s, sync on all four axes with ``converge_s`` 0.2 s, on at
+0.5 s), time back to 20 dB of the new uncontrolled runout (true displacement,
 ``closed_loop.time_to``), faults, re-convergence events, the largest true displacement after the
 change and the ticks in touchdown contact.  The same runs as
 ``amb-hil simulate --lms sync --converge-s 0.2 --imbalance I --seconds 2.3
---inject mass_shed@1.5:factor=F,phase_deg=P``.  Other parts of the envelope (force mode) keep
-their own functions.
+--inject mass_shed@1.5:factor=F,phase_deg=P``.
 
-``python -m bench.run --only bench_envelope [--update]``
+The force-mode part (``_force_section``; issue 12 item 1, branch ``force``): paper imbalance,
+run-up 6,000 → 40,000 rpm at 1,000 rpm/s, the sync canceller with ``error = auto`` on all four
+axes (on at 0.5 s, 1 s held at 40,000 rpm after the ramp), measured against the same run with
+the PIDs only (``--lms off``, same seed): per bearing the mode changes, the displacement
+attenuation below the switch-over, the synchronous control-voltage attenuation and the 1× orbit
+above it, the kick at each change; the saturation / orbit-limit ticks and the touchdown contacts
+(``lms_core/force_runup.py`` defines each figure).  ``--quick``: 6,000 → 20,000 rpm (both
+bearings still switch).
+
+``python -m bench.run --only bench_envelope [--update]`` or ``python -m bench.bench_envelope``.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -66,8 +75,27 @@ def _shed_section(quick: bool) -> list[str]:
     return lines
 
 
+def _force_section(quick: bool) -> list[str]:
+    from lms_core.force_runup import format_table, runup_targets
+
+    rpm1 = 20000.0 if quick else 40000.0
+    t0 = time.perf_counter()
+    f = runup_targets(rpm0=6000.0, rpm1=rpm1, ramp=1000.0)
+    wall = time.perf_counter() - t0
+    lines = ["### Automatic force mode: run-up targets (issue 12 item 1)", ""]
+    lines += format_table(f)
+    lines += ["", f"Both runs together took {wall:.0f} s of wall time.", ""]
+    return lines
+
+
 def run(quick: bool = False) -> str:
     out = ["## Balancing envelope (issue 12)", ""]
     out += _shed_section(quick)
+    out += _force_section(quick)
     out.append("_(bench_envelope; `python -m bench.run --only bench_envelope`)_")
     return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    import sys
+    print(run(quick="--quick" in sys.argv))

@@ -128,6 +128,8 @@ def settings_block(cfg: Config, axes_cfg: dict[str, AxisConfig], enabled: dict[s
         if hasattr(B, "SET_DISP_LIMIT_V"):
             x = cfg.safety.displacement_limit_m      # eq. 7: V = lin·X + cubic·X³
             s[i, B.SET_DISP_LIMIT_V] = cfg.sensor.lin_v_per_m * x + cfg.sensor.cubic_v_per_m3 * x ** 3
+        x = cfg.safety.orbit_limit_m
+        s[i, B.SET_ORBIT_LIMIT_V] = cfg.sensor.lin_v_per_m * x + cfg.sensor.cubic_v_per_m3 * x ** 3
     problems = B.validate_settings(s)
     if problems:  # the config validator should make this impossible
         raise ConfigError("settings rejected by the bank: " + "; ".join(problems))
@@ -145,6 +147,12 @@ def _runs(ok: np.ndarray, carry: int) -> tuple[np.ndarray, int]:
     run = idx - last_false
     run = np.where(last_false == 0, run + carry, run)
     return run, int(run[-1])
+
+
+def _finite_round(v, nd: int = 3):
+    """JSON-safe: a rounded float, or None for NaN/inf (headroom of a non-sync axis)."""
+    v = float(v)
+    return round(v, nd) if math.isfinite(v) else None
 
 
 class StopRequested(RuntimeError):
@@ -633,8 +641,12 @@ class Supervisor:
                 runout_um = self._v_to_um(rec[shm.R_RUNOUT + i])
                 corr = float(rec[shm.R_CORR + i])
                 wn = float(rec[shm.R_WNORM + i])
+                mcode = int(rec[shm.R_MODE + i])
+                head = _finite_round(rec[shm.R_HEADROOM + i])
+                omarg = _finite_round(rec[shm.R_ORBIT_MARGIN + i])
             else:
                 code, fcode, runout_um, corr, wn = 0, 0, None, 0.0, 0.0
+                mcode, head, omarg = 0, None, None
             base = self._baseline_v[a]
             att = None
             if self._enabled[a] and rec is not None and base == base and base > 0:
@@ -656,6 +668,10 @@ class Supervisor:
                 "attenuation_ref": ref,
                 "correction_v": round(corr, 5),
                 "weight_norm": round(wn, 5),
+                "error": ax.error,
+                "mode": B.MODE_NAMES[mcode] if 0 <= mcode < len(B.MODE_NAMES) else str(mcode),
+                "headroom": head,
+                "orbit_margin": omarg,
                 "reconverge_events": self.reconverge_events[a],
             }
         from lms_core.tach import TACH_STATE_NAMES
@@ -879,6 +895,15 @@ class Supervisor:
             if rpm > 0 and top * rpm / 60 >= nyq:
                 raise ControlError(f"harmonics {list(v)}: {top}× at {rpm:.0f} rpm is "
                                    f"{top * rpm / 60:.0f} Hz, not below fs/2 = {nyq:g} Hz")
+        for a in axes:           # error auto needs the sync canceller (its weight is the 1× correction)
+            ax = self._axes[a]
+            if field == "error" and v == "auto" and ax.algorithm != "sync":
+                raise ControlError(f"error 'auto' for {a}: needs algorithm sync (it has "
+                                   f"{ax.algorithm!r}); expected displacement or force, or set "
+                                   "algorithm sync first")
+            if field == "algorithm" and v != "sync" and ax.error == "auto":
+                raise ControlError(f"algorithm {v!r} for {a}: its error is 'auto', which needs "
+                                   "algorithm sync; set error displacement or force first")
         with self._lock:
             if field == "error":        # the attenuation reference was in the other signal
                 for a in axes:
@@ -1439,7 +1464,10 @@ class Supervisor:
         axes = {}
         for i, a in enumerate(AXES):
             code = int(rec[shm.R_STATE + i])
+            mcode = int(rec[shm.R_MODE + i])
             axes[a] = {"state": self._B.STATE_NAMES[code] if 0 <= code < len(self._B.STATE_NAMES) else code,
+                       "mode": self._B.MODE_NAMES[mcode] if 0 <= mcode < len(self._B.MODE_NAMES) else mcode,
+                       "headroom": _finite_round(rec[shm.R_HEADROOM + i]),
                        "runout_um": round(self._v_to_um(rec[shm.R_RUNOUT + i]), 3),
                        "sensor_v": float(rec[shm.R_SENSOR + i]),
                        "correction_v": float(rec[shm.R_CORR + i]),
