@@ -263,6 +263,7 @@ class _HardLoop:
 
     BLOCK = 256           # samples taken per drain at most (a backlog spans several drains)
     REARM_NS = 20_000_000  # an unanswered ARM is repeated after 20 ms (a board answers in ~1)
+    REARM_FADE_S = 0.2     # the fade back in after a watchdog trip (the bank's own fade_s: 0.05)
 
     def __init__(self, cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring,
                  status, status_cols, tach_cols, ident=None):
@@ -333,6 +334,8 @@ class _HardLoop:
         self.arm_pending = False  # the next command written goes with the ARM flag
         self.trip_run = 0         # tripped samples in a row (the board's trip fade position)
         self.trip_fade_n = max(1.0, round(P.TRIP_FADE_DEFAULT_S * fs))
+        self.ramp = 1.0           # the ceiling on the bank's fade gain after a trip (rises to 1)
+        self.ramp_step = 1.0 / max(1.0, self.REARM_FADE_S * fs)
         self.fs = float(fs)
         self.gaps_prev = 0
         self.bad_prev = 0
@@ -482,6 +485,17 @@ class _HardLoop:
                     bank.status[:, self.ST_FADE] = 0.0
                     self.rearm_at = 0
         self.last_bseq = bseq
+        if self.ramp < 1.0:
+            # back in after a trip, slower than the bank's own fade: the board's 20 ms trip
+            # fade set the rotor ringing in its rigid-body modes (45-70 Hz), and a 50 ms ramp
+            # straight back up on top of that swing (a stall that ended mid-fade) reached the
+            # 145 um guard (CAN, 50 ms stalls: displacement_limit); the ceiling rises over
+            # REARM_FADE_S, and the bank does not adapt until it is at full gain
+            self.ramp = min(1.0, self.ramp + self.ramp_step)
+            fade = bank.status
+            for a in range(N_AXES):
+                if fade[a, self.ST_FADE] > self.ramp:
+                    fade[a, self.ST_FADE] = self.ramp
         if holding:
             flags |= shm.F_SAFE
             if self.id_on:
@@ -521,6 +535,8 @@ class _HardLoop:
         for a in range(N_AXES):
             if fade[a, self.ST_FADE] > g:
                 fade[a, self.ST_FADE] = g
+        if g < self.ramp:
+            self.ramp = g
         self.arm_pending = True
 
     def _ident_step(self) -> None:
