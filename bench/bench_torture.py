@@ -51,6 +51,7 @@ STOPPER_PRIO = 90
 STALLS_MS = (1, 2, 5, 10, 20, 50, 100)
 QUICK_STALLS_MS = (1, 5, 20, 100)
 ENABLE_AT = 0.5
+QUIET_S = 56.0           # the quiet runs: 60 s in all (issue 10: serial and CAN, 60 s at 2 kHz)
 RECOVERED_X = 100.0      # issue 10: back to >= 100x ...
 RECOVERY_S = 1.0         # ... within 1 s of a 100 ms stall
 TRANSPORTS = ("sim", "serial", "can")
@@ -286,7 +287,8 @@ def run(quick: bool = False) -> str:
         t0 = time.monotonic()
         print(f"bench_torture: case {case} over {transport} ...", flush=True)
         try:
-            r = _run(tmp, transport, case, stalls, per_window, busy_s)
+            r = _run(tmp, transport, case, stalls, per_window,
+                     QUIET_S if case == "none" and not quick else busy_s)
         except Exception as exc:  # noqa: BLE001 - report it, run the others
             r = {"transport": transport, "case": case, "error": f"{type(exc).__name__}: {exc}"}
         r["took_s"] = time.monotonic() - t0
