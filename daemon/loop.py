@@ -320,7 +320,8 @@ class _HardLoop:
         # ``auto`` over a real link: deadlines until the board shows it does not run in real
         # time (a lockstep bench: its clock waits for the PC), judged once a second
         self.deadlines_auto = getattr(cfg.loop, "deadlines", "auto") == "auto" and self.deadlines
-        self.rt_prev = None       # (board s, host ns, backlogs) at the last link check
+        self.rt_prev = None       # (board s, host ns, backlogs, gaps + timeouts) at the last judgement
+        self.next_clock_ns = 0    # host ns of the next clock judgement (once a second)
         self.not_rt = 0           # link checks in a row with the board clock off real time
         # state
         self.tick = 0
@@ -341,7 +342,7 @@ class _HardLoop:
         self.bad_prev = 0
         self.in_prev = 0
         self.k_timer = 0
-        self.next_health = max(1, self.fs_ticks // 4)   # the first check early: the clock judgement (_judge_clock) starts from it
+        self.next_health = self.fs_ticks
         self.start_ns = 0
 
     # --- the steps ---------------------------------------------------------------------------
@@ -638,8 +639,6 @@ class _HardLoop:
         d_bad = fbad - self.bad_prev
         self.in_prev, self.bad_prev = fin, fbad
         rate = d_bad / max(1, d_in + d_bad)
-        if self.deadlines_auto:
-            self._judge_clock(d_gaps)
         if d_gaps > self.max_gaps or (d_bad > 0 and rate > self.max_bad_rate):
             self.hold_until = self.tick + self.fs_ticks
             st[shm.S_LINK_HOLDS] += 1
@@ -648,12 +647,12 @@ class _HardLoop:
             st[shm.S_SAFE] = 0
 
     NOT_RT_SLOW = 0.95    # board seconds per host second below this ...
-    NOT_RT_CHECKS = 1     # ... over one link check (a second of samples; no crystal is 5 % off)
+    NOT_RT_CHECKS = 1     # ... over one second of host time (no crystal is 5 % off)
 
-    def _judge_clock(self, d_gaps: int) -> None:
+    def _judge_clock(self) -> None:
         """``loop.deadlines: auto`` over a real link: a board whose clock runs slower than the
         host's (by more than 5 %) while the loop waited for every one of its samples (no
-        backlog drained, none lost) over a link check (a second of samples), is not a real-time board but a
+        backlog drained, none lost, no silence) over a second of host time, is not a real-time board but a
         lockstep bench (it makes the next sample when the PC has answered, at ~0.9x real time
         over CAN here): it has no deadline.  The deadline count stops and restarts from zero,
         and ``S_DEADLINES_ON`` goes to 0 (the summary and status say so; the supervisor stops
@@ -662,14 +661,18 @@ class _HardLoop:
         st = self.st
         tb = float(self.sample[S.T])
         th = time.monotonic_ns()
+        self.next_clock_ns = th + 1_000_000_000
         nb = int(st[shm.S_BACKLOGS])
+        ng = int(st[shm.S_SEQ_GAPS]) + int(st[shm.S_TIMEOUT_TICKS])
         prev = self.rt_prev
-        self.rt_prev = (tb, th, nb)
+        self.rt_prev = (tb, th, nb, ng)
         if prev is None:
             return
         dh = (th - prev[1]) * 1e-9
         db = tb - prev[0]
-        slow = dh > 0.0 and db < self.NOT_RT_SLOW * dh and nb == prev[2] and d_gaps == 0
+        # a second with a backlog, a lost sample or a silence (a board that died or restarted)
+        # says nothing about the board's clock
+        slow = dh > 0.0 and db < self.NOT_RT_SLOW * dh and nb == prev[2] and ng == prev[3]
         self.not_rt = self.not_rt + 1 if slow else 0
         if self.not_rt >= self.NOT_RT_CHECKS:
             self.deadlines = False
@@ -707,6 +710,8 @@ class _HardLoop:
                 self.params.ack()
             if self.tick >= self.next_health:
                 self.link_check()
+            if self.deadlines_auto and t_wake >= self.next_clock_ns:
+                self._judge_clock()
         self.stop()
 
     def stop(self) -> None:
