@@ -84,9 +84,19 @@ _OFF_RUN = 30         # consecutive accepted edges the locked loop did not predi
 C_LOSS_PERIODS = 31
 C_THRESHOLD = 32
 _OFF_T0 = 33          # time of the first edge of that run
+_OFF_P0 = 34          # the period that ended at the run's latest edge
+_OFF_P1 = 35          # the one before it
 TACH_LEN = 40
 MIN_EDGES = 8.0        # the loop memory spans at least this many revolutions
 OFF_EDGES = 3.0        # this many unpredicted edges in a row: the speed stepped, re-acquire
+#: a re-acquisition after such a run takes the acceleration the run's first and last periods
+#: show if it is within this (rad/s², 5,000 rpm/s: beyond any spindle's ramp; a speed step
+#: inside the run reads far larger and restarts with 0, as before)
+RAMP_ACC_MAX = 5000.0 * 2.0 * math.pi / 60.0
+#: ... and whose two periods differ by at least RAMP_DP_MIN samples (a 1,000 rpm/s ramp: 0.9 ms
+#: at 1,500 rpm, 0.13 ms at 3,000 rpm; a step: the two periods after it are equal up to the edge
+#: jitter, 6 µs at 9,000 rpm with 2 µs jitter, where two periods' acceleration reads -114 rad/s²)
+RAMP_DP_MIN = 0.2
 
 
 def new_tach_state(fs: float, rpm_min: float = 300.0, rpm_max: float = 60000.0, jump: float = 0.25,
@@ -130,6 +140,8 @@ def tach_reset(g, base):
     g[base + _ACCEL] = 0.0
     g[base + _OFF_RUN] = 0.0
     g[base + _OFF_T0] = 0.0
+    g[base + _OFF_P0] = 0.0
+    g[base + _OFF_P1] = 0.0
 
 
 @njit(cache=True)
@@ -210,11 +222,17 @@ def tach_tick(g, base, level, edge_age, edge_count):
                     # out against 4 revolutions at 12,000 and the loop stays at the old speed.
                     if ngood >= MIN_EDGES:
                         e_lim = dt if dt < 0.4 * period else 0.4 * period
+                        # (the period is the mean over the last revolution: compared with the
+                        # speed at its midpoint, ω − acc·period/2; with ω itself a 1,000 rpm/s
+                        # ramp failed the test on every edge below about 1,400 rpm)
+                        w_mid = omega - 0.5 * acc * period
                         off = (abs(phi) > e_lim * omega
-                               or abs(period * omega / two_pi - 1.0) * two_pi > 1.5 * dt * omega)
+                               or abs(period * w_mid / two_pi - 1.0) * two_pi > 1.5 * dt * omega)
                         if off:
                             if g[base + _OFF_RUN] == 0.0:
                                 g[base + _OFF_T0] = te
+                            g[base + _OFF_P1] = g[base + _OFF_P0]
+                            g[base + _OFF_P0] = period
                             g[base + _OFF_RUN] += 1.0
                         else:
                             g[base + _OFF_RUN] = 0.0
@@ -252,10 +270,29 @@ def tach_tick(g, base, level, edge_age, edge_count):
                     # the speed stepped: flag it and re-acquire at this edge, the speed from
                     # the mean period of the run (all its edges come after the step), the
                     # loop memory expanding again from there
+                    # (on a speed ramp the run is the loop lagging, not a step: the acceleration
+                    # is then the run's from its last two periods, both after a step if there
+                    # was one, so a step reads 0 (and the first period, across the step, would
+                    # not: 12,000 -> 9,000 rpm then locked at a wrong speed); the mean period's
+                    # speed, the speed at the run's midpoint, is carried to this edge with it.
+                    # Restarted with acc = 0, a 1,000 rpm/s ramp lagged past the gate again
+                    # within 8-20 edges, 13 times from 1,000 to 5,000 rpm, each time an angle
+                    # error of up to 9° and a fade of the correction; docs/lms.md "Crossing
+                    # the critical speeds")
                     n_off = g[base + _OFF_RUN]
-                    omega = two_pi * (n_off - 1.0) / (te - g[base + _OFF_T0])
+                    span = te - g[base + _OFF_T0]
+                    p0 = g[base + _OFF_P1]       # (_OFF_P0 is this edge's own period)
+                    w_run = two_pi * (n_off - 1.0) / span
+                    a_run = 0.0
+                    if p0 > 0.0 and span > 1.5 * period:
+                        a_run = (two_pi / period - two_pi / p0) / (0.5 * (p0 + period))
+                    if abs(a_run) <= RAMP_ACC_MAX and abs(p0 - period) >= RAMP_DP_MIN * dt:
+                        acc = a_run      # a lag on a ramp: the speed is still the loop's
+                        omega = w_run + 0.5 * a_run * span
+                    else:
+                        acc = 0.0        # a step
+                        omega = w_run
                     theta = omega * age
-                    acc = 0.0
                     g[base + _OFF_RUN] = 0.0
                     g[base + _NGOOD] = 1.0
                     g[base + TS_IMPLAUSIBLE] += 1.0
