@@ -91,6 +91,7 @@ from numba import njit
 from drivers.sample import CONTROL, N_AXES, SAMPLE_LEN, SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_sample
 from lms_core import kernels as K
 from lms_core.path import MAX_FIR, SecondaryPath, fir_tap, flat_len, gain_at
+from lms_core.tach import _ACCEL as _TACH_ACCEL
 from lms_core.tach import (C_DT, N_TACH_STATUS, TACH_ACQUIRING, TACH_IMPLAUSIBLE, TACH_LEN, TACH_LOCKED,
                            TACH_STATE_NAMES, TS_ANGLE, TS_OMEGA, TS_PULSE, TS_STATE, new_tach_state,
                            tach_reset, tach_tick)
@@ -267,6 +268,14 @@ STUCK_S = 0.05          # guard: a bit-identical sensor reading this long while 
 RHO_MIMO_MAX = 2.5
 AXIS_LOOP_MAX = 0.017
 SLOW_FLOOR = 0.1
+#: speed-change feed-forward of the 1× weight (converge_s > 0, displacement error;
+#: _ramp_feedforward, docs/lms.md "Crossing the critical speeds"): the correction that holds the
+#: rotor still at the sensors balances the imbalance force, me·ω², whatever the rotor dynamics
+#: (the critical speeds included), so the optimum weight grows as ω² along a ramp; each tick the
+#: weight is scaled by 1 + 2·α·dt/ω (α the tach's acceleration estimate).  A factor outside
+#: 1 ± RAMP_FF_MAX_STEP (a speed change of more than 0.5 % per tick: no real spindle, a tach
+#: transient) is not applied
+RAMP_FF_MAX_STEP = 0.01
 #: automatic force mode (error = auto, docs/lms.md "Force mode, automatic"): a bearing goes to
 #: force mode when the 1× correction displacement mode needs reaches AUTO_ON_FRAC of the clamp
 #: (a 15 % margin before the clamp's projection saturates it), back below AUTO_OFF_FRAC (the
@@ -1118,6 +1127,23 @@ def schedule_mu(g11r, g11i, g12r, g12i, g21r, g21i, g22r, g22i, coupled, converg
 
 
 @njit(cache=True)
+def _ramp_feedforward(m, so, omega, accel, dt):
+    """Scale the 1× sync weight at ``so`` (re, im) by the speed change of this tick,
+    ``1 + 2·accel·dt/omega``: the optimum displacement-mode weight is the bearing force that
+    balances the imbalance force me·ω² (measured on the plant from 1,000 to 30,000 rpm: |W*|/ω²
+    at bearing 1 within 15 % from 1,500 to 15,000 rpm, through both rigid-body criticals, while
+    the path's phase turns by up to 100°/s there).  Returns the factor applied (1 if none)."""
+    if not (omega > 0.0 and math.isfinite(accel)):
+        return 1.0
+    g = 2.0 * accel * dt / omega
+    if abs(g) > RAMP_FF_MAX_STEP:
+        return 1.0
+    m[so] *= 1.0 + g
+    m[so + 1] *= 1.0 + g
+    return 1.0 + g
+
+
+@njit(cache=True)
 def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     """Second pass for one axis: reference, output, update, guard, output stage; returns volts.
 
@@ -1302,6 +1328,9 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         ep = m[AP + _E]
         if not math.isfinite(ep):
             mimo = False
+        if adapting and (hmask & 1) and not force and m[S + SET_CONVERGE_S] > 0.0:
+            # the optimum 1× weight grows as ω² along a speed ramp: carry it forward
+            _ramp_feedforward(m, so, omega, m[G + _TACH_ACCEL], dt)
         amp = 0.0
         for k in range(1, MAX_HARMONICS + 1):
             if not ((hmask >> (k - 1)) & 1):
