@@ -17,6 +17,16 @@ above it, the kick at each change; the saturation / orbit-limit ticks and the to
 (``lms_core/force_runup.py`` defines each figure).  ``--quick``: 6,000 → 20,000 rpm (both
 bearings still switch).
 
+The critical-speed part (``_critical_section``; issue 12 item 4, branch ``crit``): natural
+imbalance, run-up 1,000 → 30,000 rpm and coast-down 30,000 → 1,000 rpm at ±1,000 rpm/s, sync on
+all four axes from 0.5 s, against the same run with the PIDs only: every 0.2 s window from 2 s
+on where the uncontrolled 1× amplitude is >= 1 µm (``lms_core/critical_runup.py``), raw μ 0.01
+and ``converge_s`` 0.2 s.  ``--quick``: 1,000 → 8,000 rpm.
+
+The uniform-convergence part (``_uniform_section``; item 2): time to 20 dB of the true 1×
+displacement (``closed_loop.time_to``) at constant speeds 1k-40k rpm, natural imbalance, four
+axes on at 0.5 s, one configuration per column (raw μ 0.01; ``converge_s`` 0.2 s), 2 s runs.
+
 ``python -m bench.run --only bench_envelope [--update]`` or ``python -m bench.bench_envelope``.
 """
 
@@ -88,10 +98,72 @@ def _force_section(quick: bool) -> list[str]:
     return lines
 
 
+def _critical_section(quick: bool) -> list[str]:
+    from lms_core.critical_runup import crossing, format_rows
+
+    top = 8000.0 if quick else 30000.0
+    lines = ["### Crossing the critical speeds (issue 12 item 4)", "",
+             "Target: >= 30 dB in every 0.2 s window from 2 s on where the uncontrolled 1× amplitude is "
+             ">= 1 µm (all four axes), natural imbalance, ±1,000 rpm/s, against the PIDs only (true "
+             "displacement). Rigid-body criticals: 2,742 rpm (pitch), 4,458 rpm (bounce).", "",
+             "| run | windows | worst (next) | faults | tach re-acquisitions | met |", "|---|---|---|---|---|---|"]
+    t0 = time.perf_counter()
+    for r0, r1 in ((1000.0, top), (top, 1000.0)):
+        for cs in (0.0, 0.2):
+            c = crossing(rpm0=r0, rpm1=r1, ramp=1000.0, converge_s=cs)
+            step = f"converge_s {cs:g} s" if cs else "raw μ 0.01"
+            lines += format_rows(c, f"{r0:,.0f} → {r1:,.0f} rpm, {step}")
+    lines += ["", f"The four runs (and their PIDs-only references) took {time.perf_counter() - t0:.0f} s of wall time.", ""]
+    return lines
+
+
+UNIFORM_RPM = (1000.0, 2700.0, 4200.0, 6000.0, 12000.0, 24000.0, 40000.0)
+
+
+def _uniform_section(quick: bool) -> list[str]:
+    from hil_sim.plant import Plant
+    from lms_core import closed_loop as CL
+    from lms_core.measure import sync_amplitude
+
+    speeds = (2700.0, 12000.0) if quick else UNIFORM_RPM
+    lines = ["### Uniform convergence across speed (issue 12 item 2)", "",
+             "Target: time to 20 dB within a factor 2 of each other, the slowest <= 0.3 s, one "
+             "configuration; natural imbalance, four axes on at 0.5 s, 2 s runs.", "",
+             "| rpm | raw μ 0.01 | `converge_s` 0.2 s | μ in use (1x) | faults |", "|---|---|---|---|---|"]
+    fmt = (lambda t: f"{t:.2f} s" if math.isfinite(t) else "never")
+    per = {0.0: [], 0.2: []}
+    for rpm in speeds:
+        row = [f"{rpm:,.0f}"]
+        fl, mu = [], ""
+        for cs in (0.0, 0.2):
+            cfg = CL.LmsConfig(on_at=0.5, converge_s=cs)
+            res, bank, _ = CL.run(Plant(rpm=rpm, imbalance="natural", seed=0), 2.0, cfg)
+            i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
+            before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
+            t = CL.time_to(res, 0.5, before, 20.0, (0, 1, 2, 3))
+            per[cs].append(t)
+            row.append(fmt(t))
+            fl += [f"{'cs' if cs else 'raw'} {a} {f}" for a, f in enumerate(bank.fault_name(x) for x in range(4)) if f]
+            if cs:
+                from lms_core import bank as B
+                mu = f"{bank.status[0, B.ST_MU]:.4f}"
+        lines.append(f"| {' | '.join(row)} | {mu} | {', '.join(fl) or 'none'} |")
+    for cs, ts in per.items():
+        fin = [t for t in ts if math.isfinite(t)]
+        name = f"converge_s {cs:g} s" if cs else "raw μ 0.01"
+        if fin:
+            lines.append(f"\n{name}: {len(fin)} of {len(ts)} speeds reach 20 dB, {min(fin):.2f}-{max(fin):.2f} s "
+                         f"(factor {max(fin) / min(fin):.2f})")
+    lines.append("")
+    return lines
+
+
 def run(quick: bool = False) -> str:
     out = ["## Balancing envelope (issue 12)", ""]
     out += _shed_section(quick)
     out += _force_section(quick)
+    out += _critical_section(quick)
+    out += _uniform_section(quick)
     out.append("_(bench_envelope; `python -m bench.run --only bench_envelope`)_")
     return "\n".join(out) + "\n"
 
