@@ -129,7 +129,7 @@ def _uniform_section(quick: bool) -> list[str]:
     lines = ["### Uniform convergence across speed (issue 12 item 2)", "",
              "Target: time to 20 dB within a factor 2 of each other, the slowest <= 0.3 s, one "
              "configuration; natural imbalance, four axes on at 0.5 s, 2 s runs.", "",
-             "| rpm | raw μ 0.01 | `converge_s` 0.2 s | μ in use (1x) | faults |", "|---|---|---|---|---|"]
+             "| rpm | raw μ 0.01 | `converge_s` 0.2 s | μ in use at the end (1x; locked: 0.25 × the schedule's) | faults |", "|---|---|---|---|---|"]
     fmt = (lambda t: f"{t:.2f} s" if math.isfinite(t) else "never")
     per = {0.0: [], 0.2: []}
     for rpm in speeds:

@@ -276,6 +276,12 @@ SLOW_FLOOR = 0.1
 #: 1 ± RAMP_FF_MAX_STEP (a speed change of more than 0.5 % per tick: no real spindle, a tach
 #: transient) is not applied
 RAMP_FF_MAX_STEP = 0.01
+#: with converge_s > 0, a locked axis (runout steady, STATE_LOCKED) adapts at LOCKED_MU × the
+#: schedule's step: the weights' noise from the sensor (0.4 µm rms) goes as √μ, and at the
+#: schedule's μ it left ~0.05 µm of 1× in the true displacement (27-28 dB of a 1.2-1.3 µm
+#: runout on the coast-down); a change (a mass shed, a mode change) unlocks the axis at once
+#: and the full step comes back
+LOCKED_MU = 0.25
 #: automatic force mode (error = auto, docs/lms.md "Force mode, automatic"): a bearing goes to
 #: force mode when the 1× correction displacement mode needs reaches AUTO_ON_FRAC of the clamp
 #: (a 15 % margin before the clamp's projection saturates it), back below AUTO_OFF_FRAC (the
@@ -1210,6 +1216,8 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
             m[A + _SC_MIMO] = 1.0 if smimo else 0.0
         mu = m[A + _SC_MU]
         sched_mimo = m[A + _SC_MIMO]
+        if m[A + _LOCK_S] > LOCK_HOLD_S:
+            mu *= LOCKED_MU     # converged: a quieter step (the ramp is fed forward)
 
     # model gain at the (lowest) cancelled harmonic, for status and fx/sync
     fk1 = k1 * f1

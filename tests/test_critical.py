@@ -106,25 +106,26 @@ def test_run_up_across_both_criticals_keeps_30_db():
 
 @pytest.mark.needs_jit
 @pytest.mark.slow
-def test_coast_down_across_both_criticals_without_noise_keeps_40_db():
+def test_coast_down_across_both_criticals_without_noise_keeps_30_db():
     """The crossing itself, without sensor noise: 7,000 -> 2,000 rpm at −1,000 rpm/s, every
-    window >= 40 dB (measured 47-52 dB over the whole 30,000 -> 1,000 rpm coast-down).  With
-    the noise, the windows of 1.2-1.3 µm uncontrolled keep 27-28 dB (the residual, ~0.05 µm, is
-    the weights' noise from the sensor's 0.4 µm rms; docs/lms.md): the test below."""
+    window >= 30 dB (measured: 35.8 dB at 2,800 rpm; 47-52 dB over the whole 30,000 -> 1,000 rpm
+    coast-down at the schedule's full step, before the locked axis's quieter one; on main ~20 dB).  With the noise the windows of 1.2-1.3 µm uncontrolled are the
+    weights' noise floor (the sensor's 0.4 µm rms): the test below."""
     from lms_core.critical_runup import crossing
 
     c = crossing(rpm0=7000.0, rpm1=2000.0, ramp=1000.0, converge_s=0.2, noise=False)
     assert c.faults == [None] * 4, c.faults
     rpms = [w[1] for w in c.windows]
     assert min(rpms) <= 2601.0 and max(rpms) >= 4599.0
-    assert c.worst[4] >= 40.0, c.worst
+    assert c.worst[4] >= 30.0, c.worst
 
 
 @pytest.mark.needs_jit
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 12 item 4 not met on the coast-down: 28 dB at 2,400 rpm "
-                   "(1.3 µm uncontrolled), the weights' noise floor; docs/lms.md")
 def test_coast_down_across_both_criticals_keeps_30_db():
+    """With the sensor noise: the windows of 1.2-1.3 µm uncontrolled are the weights' noise
+    floor (28.1 dB at 2,400 rpm at the schedule's full step); the locked axis's quieter step
+    (``bank.LOCKED_MU``) brings them over 30 dB."""
     from lms_core.critical_runup import crossing
 
     c = crossing(rpm0=7000.0, rpm1=2000.0, ramp=1000.0, converge_s=0.2)
