@@ -426,3 +426,193 @@ def test_firmware_loop_on_the_host_hal():
     assert late == trip - 100                         # every armed period after the last answer
     amp = [max(abs(x) for x in d) for d in dacs]
     assert amp[trip + 40] == 0.0 and amp[trip + 20] < 0.6 * max(amp[trip - 5:trip])
+
+
+# --- the daemon's re-arm: an ARM frame immediately followed by the command -------------------
+def _daemon_rearm_bytes(newest: int, bseq: int, corr, ahead, rot: float, lead: int) -> bytes:
+    """The bytes ambd's loop writes to a tripped (or restarted) board: daemon/loop.py ``write``
+    with ``arm_pending`` calls ``drv.arm()`` and then ``drv.write(out, ahead, rot, lead,
+    seq=bseq)``, back to back.  Made by the serial driver itself on a pty: ``newest`` is the
+    newest sample it read (the ARM echoes it), ``bseq`` the sample the command answers."""
+    import os
+    import tty
+
+    from drivers.serialport import SerialDriver
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    drv = SerialDriver(url=os.ttyname(slave), exclusive=False, low_latency=False)
+    try:
+        drv.open()
+        s = S.new_sample()
+        s[S.SEQ], s[S.T], s[S.FLAGS] = newest, newest / 2000.0, S.FLAG_WATCHDOG_TRIPPED
+        s[S.SENSOR:S.TACH + 1] = 0.0
+        s[S.TACH_EDGE_AGE], s[S.TACH_EDGES] = 0.001, 1
+        f = bytearray(P.SAMPLE_FRAME_LEN)
+        P.encode_sample_into(f, s)
+        os.write(master, bytes(f))
+        got = S.new_sample()
+        assert drv.read(got, 2.0) and int(got[S.SEQ]) == newest
+        drv.arm()
+        drv.write(np.asarray(corr, np.float64), ahead, rot, lead, seq=bseq)
+        out = b""
+        while len(out) < 2 * P.COMMAND_FRAME_LEN:
+            out += os.read(master, 4096)
+    finally:
+        drv._is_open = False             # no DISARM on close: the test reads only the pair
+        drv._close()
+        os.close(master)
+        os.close(slave)
+    assert len(out) == 2 * P.COMMAND_FRAME_LEN
+    return out
+
+
+def _tone(n: int, fs: float, g: float = 1.0):
+    c = [g * 0.96 * math.sin(2 * math.pi * 200 * n / fs + k) for k in range(4)]
+    ahead = np.array([[g * 0.96 * math.sin(2 * math.pi * 200 * (n + 1 + j) / fs + k)
+                       for k in range(4)] for j in range(S.AHEAD)])
+    return c, ahead
+
+
+# (periods after the trip when the pair arrives, how many periods late it answers, lead,
+#  the ARM's echo ahead of the command's seq (a backlog)); 10000: the board never armed
+_REARM_CASES = [(5, 0, 1, 0), (5, 4, 3, 0), (5, 2, 3, 0), (12, 9, 3, 0), (20, 1, 1, 4),
+                (60, 0, 1, 0), (10000, 0, 1, 0)]
+
+
+@pytest.mark.parametrize("after_trip,late,lead,backlog", _REARM_CASES,
+                         ids=["in-period", "late-bridged", "late-before-rows", "late-past-rows", "backlog",
+                              "after-fade", "never-armed"])
+def test_daemon_rearm_arm_then_command_both_boards_agree(after_trip, late, lead, backlog):
+    """daemon/loop.py re-arms a tripped board with an ARM frame (zero correction, version 3
+    with no rows, echoing the newest sample read) immediately followed by the command for the
+    sample it processes.  Both boards take the pair the same way: armed again, TRIPPED
+    cleared, the queue emptied by the ARM and then filled by the command's rows; the ARM's
+    zero never reaches a period (the period the pair lands in is re-evaluated with the
+    command); flags, counters and outputs equal (float32) over the trip, the fade, the pair
+    and the periods after it.  Checked on the watchdogs (BoardWatchdog / CWatchdog) and on the
+    firmware loop (amb_fw.c on the host HAL: both frames in one UART read, and as two CAN FD
+    frames), in the order a board runs: the sample clock, then each command as it arrives."""
+    fs = 2000.0
+    rot = math.cos(2 * math.pi * 200 / fs)
+    lib = _lib()
+    fws = {}
+    for link in (0, 1):                          # AMB_LINK_SERIAL, AMB_LINK_CAN
+        fw = (ct.c_uint8 * lib.amb_host_sizeof(3))()
+        lib.amb_fw_init(fw, fs, 50_000_000, 0.02, link, 0x100)
+        fws[link] = fw
+    now = ct.c_int64.in_dll(lib, "amb_host_now_ns")
+    dac = (ct.c_float * 4).in_dll(lib, "amb_host_dac")
+    txlen = ct.c_size_t.in_dll(lib, "amb_host_tx_len")
+    lib.amb_fw_on_can.argtypes = [ct.c_void_p, ct.c_uint32, ct.c_char_p, ct.c_size_t]
+    lib.amb_host_wd_state.argtypes = [ct.c_void_p, ct.c_void_p, ct.c_void_p]
+    py, c = P.BoardWatchdog(0.05, 0.02, fs), C.CWatchdog(0.05, 0.02, fs)
+    rec = _rec()
+    buf = bytearray(P.COMMAND_FRAME_LEN)
+    never = after_trip >= 10000
+    feed_until = -1 if never else 100            # the PC answers 0 .. 99, then stalls
+    t_pair = None
+    pair_n = None
+    worst = 0.0
+    fw_ints, fw_flts = np.zeros(17, np.int64), np.zeros(13, np.float32)
+
+    frames_in = 0
+    stale = 0
+
+    def deliver(frames: bytes, t: float, n: int) -> None:
+        nonlocal worst, frames_in
+        frames_in += len(frames) // P.COMMAND_FRAME_LEN
+        now.value = int(round(t * 1e9))
+        lib.amb_fw_on_rx(fws[0], frames, len(frames))
+        dac_ser = list(dac)
+        for k in range(0, len(frames), P.COMMAND_FRAME_LEN):
+            fr = frames[k:k + P.COMMAND_FRAME_LEN]
+            lib.amb_fw_on_can(fws[1], 0x100, fr[2:], len(fr) - 2)
+            assert P.decode_command_frame(fr, rec) == P.OK
+            for w in (py, c):
+                w.command_rec(rec, t)
+                w.output_for(n)                   # the board re-evaluates the running period
+        op, oc = list(py.out), list(c.out)
+        for o in (oc, dac_ser, list(dac)):
+            d = max(abs(a - b) for a, b in zip(op, o))
+            worst = max(worst, d)
+            assert d <= TOL_V, f"period {n}: python {op}, c {oc}, fw serial {dac_ser}, fw can {list(dac)}"
+        assert py.flags() == c.flags()
+
+    trip_n = None
+    for n in range(0, 400):
+        t = n / fs
+        now.value = int(round(t * 1e9))
+        for fw in fws.values():
+            lib.amb_fw_on_sample_clock(fw)
+        txlen.value = 0
+        for w in (py, c):
+            w.check(t)
+            w.output_for(n)
+        if trip_n is None and py.tripped:
+            trip_n = n
+        assert py.flags() == c.flags(), f"period {n}"
+        for o in (list(c.out), list(dac)):
+            assert max(abs(a - b) for a, b in zip(py.out, o)) <= TOL_V, f"period {n}"
+        if n < feed_until or (pair_n is not None and n > pair_n):
+            cv, ahead = _tone(n, fs, 0.5 if pair_n is not None else 1.0)
+            P.encode_command_into(buf, n, *cv, flags=P.CMD_ARM if n == 0 else 0, ahead=ahead,
+                                  rot=rot, lead=1)
+            deliver(bytes(buf), t + 0.0002, n)
+        elif pair_n is None and (never and n == 50 or trip_n is not None and n == trip_n + after_trip):
+            # the pair lands in period n; it answers sample n - late (the loop was late)
+            bseq = n - late
+            cv, ahead = _tone(bseq, fs, 0.5)      # the bank's output, faded down
+            pair = _daemon_rearm_bytes(bseq + backlog, bseq, cv, ahead, rot, lead)
+            a = np.zeros(P.COMMAND_REC_LEN)
+            assert P.decode_command_frame(pair[:66], a) == P.OK
+            assert a[P.CMD_FLAGS] == P.CMD_ARM and a[P.CMD_SEQ] == bseq + backlog
+            assert a[P.CMD_VERSION] == 3 and np.all(np.isnan(a[P.CMD_AHEAD:P.CMD_AHEAD + 16]))
+            assert list(a[P.CMD_CORR:P.CMD_CORR + 4]) == [0.0] * 4
+            was = (py.armed, py.tripped, py.fading)
+            before = max(abs(x) for x in py.out)
+            assert was == (False, not never, not never and after_trip < 40), was
+            deliver(pair, t + 0.0003, n)
+            stale = (bseq + backlog != n) + (bseq != n)
+            pair_n = n
+            t_pair = t
+            after = max(abs(x) for x in py.out)
+            assert py.armed and c.armed and not py.tripped and not c.tripped and not c.fading
+            # the ARM's zero never reached the period: it has the command's value (fresh), its
+            # row for n (bridged), or the continuation (late past the rows)
+            if late == 0:
+                np.testing.assert_allclose(list(c.out), np.float32(cv), atol=1e-6)
+                assert c.flags() == S.FLAG_WATCHDOG_ARMED
+            elif late < lead + S.AHEAD and late >= lead:
+                np.testing.assert_allclose(list(c.out), np.rint(ahead[late - lead] * 2000) / 2000,
+                                           atol=1e-6)
+                assert c.flags() == S.FLAG_WATCHDOG_ARMED | S.FLAG_BRIDGED
+            else:
+                assert c.flags() == S.FLAG_WATCHDOG_ARMED | S.FLAG_UNBRIDGED
+            for m in range(n + 1, n + 5):         # the command's rows, nothing of the ARM's
+                for ax in range(4):
+                    j = m - bseq - lead
+                    want = np.rint(ahead[j, ax] * 2000) / 2000 if 0 <= j < S.AHEAD else math.nan
+                    for w in (py, c):
+                        got = w.queued(m, ax)
+                        assert (math.isnan(got) and math.isnan(want)) or got == pytest.approx(want), \
+                            (type(w).__name__, m, ax, got, want)
+        for k in _COUNTERS:
+            assert getattr(py, k) == getattr(c, k), k
+        for fw in fws.values():
+            lib.amb_host_wd_state(fw, fw_ints.ctypes.data, fw_flts.ctypes.data)
+            assert (fw_ints[0], fw_ints[1], fw_ints[3], fw_ints[5], fw_ints[6], fw_ints[7]) == (
+                py.armed, py.tripped, py.trips, py.periods_fresh, py.periods_bridged,
+                py.periods_unbridged), f"period {n}"
+    assert pair_n is not None and t_pair is not None
+    assert py.trips == c.trips == (0 if never else 1)
+    assert py.armed and c.armed and py.cmd_seq == c.cmd_seq == 399
+    h = (ct.c_uint32 * 20)()
+    for fw in fws.values():
+        lib.amb_host_fw_health(fw, h)
+        assert h[7] == (1 if never else 2)        # arms: the first, the daemon's re-arm
+        assert h[3] == h[4] == frames_in                # every frame taken, every one live
+        assert h[6] == stale                          # the pair's frames not for the running period
+    print(f"re-arm after {after_trip} periods, {late} late, lead {lead}, backlog {backlog}: "
+          f"max |out| {before:.3f} V in the period before the pair, {after:.3f} V in its period; "
+          f"worst |py - c| {worst:.3g} V")
