@@ -362,21 +362,33 @@ def decode_command_can(data, out) -> int:
     return st
 
 
+_enc_vals = np.zeros(9, np.float32)
+_enc_tmp = None
+
+
 def encode_sample_into(buf, sample, offset: int = 0, *, sync: bool = True) -> int:
     """``drivers.protocol.encode_sample_into`` by the core (``amb_encode_sample``; the values
-    as float32, as the board's ADC path holds them)."""
+    as float32, as the board's ADC path holds them).  ``amb-hil serve --board c`` frames its
+    samples with it; allocates nothing but CPython's transient ints and floats."""
+    global _enc_tmp
     lib = load()
-    vals = np.asarray(sample[S.SENSOR:S.TACH + 1], np.float32)
+    if _enc_tmp is None:
+        _enc_tmp = _buf(P.SAMPLE_FRAME_LEN)
+    vals = _enc_vals
+    vals[:] = sample[S.SENSOR:S.TACH + 1]
     t = float(sample[S.T])
     t_ns = int(round(t * 1e9)) if math.isfinite(t) and t >= 0.0 else 0
     e, f = sample[S.TACH_EDGES], sample[S.FLAGS]
-    tmp = _buf(P.SAMPLE_FRAME_LEN)
+    tmp = _enc_tmp
     n = lib.amb_host_encode_sample(ct.addressof(tmp), int(sample[S.SEQ]) & 0xFFFFFFFF,
                                    t_ns & 0xFFFFFFFFFFFFFFFF, vals.ctypes.data,
                                    float(sample[S.TACH_EDGE_AGE]),
                                    int(e) & 0xFFFF if e == e else 0,
                                    int(f) & 0xFFFF if f == f else 0, 1 if sync else 0)
-    buf[offset:offset + n] = bytes(tmp)[:n]
+    if isinstance(buf, bytearray) and len(buf) >= offset + n:
+        ct.memmove((ct.c_char * n).from_buffer(buf, offset), tmp, n)
+    else:
+        buf[offset:offset + n] = bytes(tmp)[:n]
     return n
 
 

@@ -185,6 +185,7 @@ class CanLink:
         self.msg = can.Message(arbitration_id=self.sample_id, is_extended_id=False, is_fd=True,
                                bitrate_switch=True, data=bytearray(P.CAN_SAMPLE_DLEN))
         self._can = can
+        self.decode = P.decode_command_can   # --board c: the firmware core's (hil_sim/cboard.py)
         self.tx_dropped = 0
         self.frames_out = 0
 
@@ -230,7 +231,7 @@ class CanLink:
                 return
             if msg.arbitration_id != self.command_id or msg.is_extended_id or msg.is_error_frame:
                 continue
-            st = P.decode_command_can(msg.data, board.rec)
+            st = self.decode(msg.data, board.rec)
             board.on_status(st, time.monotonic() - t0)
             if board.answered:
                 return
@@ -262,6 +263,7 @@ class Bench:
         self.resends = 0
         self.starved = 0
         self.frames = bytearray(P.SAMPLE_FRAME_LEN)
+        self.encode = P.encode_sample_into   # --board c: the firmware core's (hil_sim/cboard.py)
         self._sync = link.kind == "serial"
         self.late_wakeups = 0       # real time: wake-ups after the period had ended ...
         self.max_late_s = 0.0       # ... the worst of them
@@ -289,7 +291,7 @@ class Bench:
                 return
         while fifo.count and link.ready():
             s = fifo.oldest()
-            n = P.encode_sample_into(self.frames, s, sync=self._sync)
+            n = self.encode(self.frames, s, sync=self._sync)
             view = memoryview(self.frames)[:n]
             if inj:
                 inj.transmit(view, s[S.T], link.send)
@@ -459,7 +461,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--board", choices=("py", "c"), default="py",
                    help="the board logic: py (the Python model, hil_sim/board.py; default) or c "
                         "(the firmware's C core, firmware/core via hil_sim/cboard.py: watchdog, "
-                        "queue, continuation, fade and, on serial, the command parser)")
+                        "queue, continuation, fade, the command parser (serial) or CAN FD "
+                        "decoder, and the sample frame encoder)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout at exit")
 
 
@@ -568,10 +571,14 @@ def run_serve(args: argparse.Namespace, *, plant=None, bus=None, ready=None, ben
         board_cls = cboard.CBoard
         if args.transport == "serial":
             link.parser = cboard.CStreamParser()         # the firmware's parser on the pty
+        else:
+            link.decode = cboard.decode_command_can      # ... its CAN FD command decoder
     board = board_cls(plant, args.fs, args.watchdog_ms, injector if injector else None,
                       args.trip_fade_ms)
     bench = Bench(board, link, lockstep=args.lockstep, seconds=args.seconds,
                   lockstep_timeout=args.lockstep_timeout)
+    if board_cls is not Board:
+        bench.encode = cboard.encode_sample_into         # ... and its sample frame encoder
     if bench_out is not None:
         bench_out.append(bench)
     old = {}

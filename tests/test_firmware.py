@@ -333,6 +333,12 @@ def test_board_and_cboard_same_samples_and_summary():
             fb = bytearray(62)
             enc(fb, b.sample)
             frames[i].append(bytes(fb))
+        # the C encoder (amb-hil serve --board c frames its samples with it) makes the same
+        # frame as the Python one from the same sample, every sample, serial and CAN layout
+        for sync in (True, False):
+            fp, fc = bytearray(62), bytearray(62)
+            assert P.encode_sample_into(fp, sc, sync=sync) == C.encode_sample_into(fc, sc, sync=sync)
+            assert fp == fc, f"sample {int(sc[S.SEQ])}"
         if silent:
             silent -= 1
             continue
