@@ -59,9 +59,12 @@ pytestmark = [
 ]
 
 
-def Bench(tmp: Path, name: str, transport: str, link=None, group=None) -> ServeProc:
-    """``amb-hil serve`` in real time at this module's bench priority."""
-    return ServeProc(tmp, name, transport, link=link, group=group, priority=BENCH_PRIO)
+def Bench(tmp: Path, name: str, transport: str, link=None, group=None,
+          board: str = "py") -> ServeProc:
+    """``amb-hil serve`` in real time at this module's bench priority; ``board``: ``py`` (the
+    Python board model) or ``c`` (the firmware's C core, docs/firmware.md)."""
+    return ServeProc(tmp, name, transport, link=link, group=group, priority=BENCH_PRIO,
+                     args=("--board", board))
 
 
 def Daemon(tmp: Path, name: str, transport: str, link=None, group=None, seconds: float = 6.0,
@@ -156,15 +159,24 @@ def _first_fault(rec_path, axes=AXES, window_s=0.05, kinds=None) -> dict | None:
             "missing_before": int(np.sum(d)), "longest_gap_before": int(d.max())}
 
 
-@pytest.fixture(scope="module", params=["serial", "can"])
+# (transport, board): every transport against the Python board model, and CAN FD against the
+# firmware's C core (amb-hil serve --board c: its watchdog, queue, continuation, fade and
+# codecs).  The C core on serial: tests/test_firmware_e2e.py (1x to 20 dB, the trip when the
+# daemon is killed; the watchdog there is the same C code).  Not every transport x board: on
+# the loaded 2-core development machine the two C-board runs per test (serial and CAN) cost
+# 211 s (converged) and 127 s (daemon killed) more, measured; CI is to stay near 10 min.
+RUNS = [("serial", "py"), ("can", "py"), ("can", "c")]
+
+
+@pytest.fixture(scope="module", params=RUNS, ids=[f"{t}-{b}" for t, b in RUNS])
 def converged(request, tmp_path_factory, cpu_noise_module):
-    """One run per transport beside the busy processes: bench up, ambd with all four axes on
-    after 0.5 s for 8 s, a full-rate record of the run, status polled every ~10 ms."""
-    transport = request.param
-    tmp = tmp_path_factory.mktemp(f"conv_{transport}")
+    """One run per transport and board beside the busy processes: bench up, ambd with all four
+    axes on after 0.5 s for 8 s, a full-rate record of the run, status polled every ~10 ms."""
+    transport, board = request.param
+    tmp = tmp_path_factory.mktemp(f"conv_{transport}_{board}")
     group = mcast_group() if transport == "can" else None
     link = str(tmp / "board") if transport == "serial" else None
-    bench = Bench(tmp, "bench", transport, link=link, group=group)
+    bench = Bench(tmp, "bench", transport, link=link, group=group, board=board)
     d = None
     try:
         bench.wait_ready()
@@ -178,12 +190,12 @@ def converged(request, tmp_path_factory, cpu_noise_module):
         summary = d.finish(timeout=60)
         b = bench.stop()
         fig = figures(summary, d.poller.obs, b)
-        res = {"transport": transport, "summary": summary, "bench": b, "figures": fig,
+        res = {"transport": transport, "board": board, "summary": summary, "bench": b, "figures": fig,
                "t20": _first_20db(d.poller.obs, t_on), "fault": _first_fault(tmp / "run.csv"),
                "latched": _first_fault(tmp / "run.csv", kinds=LATCHED),
                "events": d.events(), "noise_pids": cpu_noise_module}
         s = summary
-        print(f"\n{transport}: attenuation {fig['attenuation']}; runout after settling "
+        print(f"\n{transport}, board {board}: attenuation {fig['attenuation']}; runout after settling "
               f"{ {a: (round(r['worst_um'] or 0, 3), round(r['settled_um'], 3)) for a, r in fig['runout'].items()} } "
               f"(worst, settled um); samples {fig['samples']}; 20 dB after {res['t20']} s; "
               f"loop ticks {s['loop']['ticks']} overruns {s['loop']['overruns']} wake "
@@ -207,6 +219,7 @@ def test_lms_converges_through_the_real_bytes(converged):
     s = r["summary"]
     loop, drv = s["loop"], s["driver"]
     assert drv["kind"] == r["transport"]
+    assert r["bench"]["board"] == r["board"]      # the bench ran the board it was asked for
     # the data flowed at the board's rate and every frame was good
     assert drv["frames_bad"] == 0, drv
     assert loop["ticks"] > 0.8 * 2000 * RUN_S, loop
@@ -392,7 +405,8 @@ def test_bench_killed_safe_nothing_sent_keeps_running_and_recovers(tmp_path, cpu
 @pytest.mark.parametrize("transport", ["serial", "can"])
 def test_daemon_killed_board_watchdog_zeroes_the_correction(tmp_path, transport, cpu_noise):
     """SIGKILL the daemon's main process: its hard loop dies with it (PR_SET_PDEATHSIG) and the
-    bench's board watchdog trips within its timeout (+ one bench tick), outputs zero."""
+    bench's board watchdog trips within its timeout (+ one bench tick), outputs zero (the C
+    core's watchdog: tests/test_firmware_e2e.py)."""
     group = mcast_group() if transport == "can" else None
     link = str(tmp_path / "board") if transport == "serial" else None
     bench = Bench(tmp_path, "bench", transport, link=link, group=group)
@@ -422,6 +436,7 @@ def test_daemon_killed_board_watchdog_zeroes_the_correction(tmp_path, transport,
               f"{wd}; commands {summ['commands']}")
         # the trip after the kill is the last one, and nothing re-armed the board since
         assert wd["tripped"] and wd["trips"] >= 1 and wd["trip_delay_ms"], wd
+        assert wd["trip_fades"] >= 1, wd               # the fade ran (20 ms by default)
         assert wd["trip_delay_ms"][-1] <= wd["timeout_ms"] + 1000.0 / 2000 + 1.0, wd
         assert wd["trip_delay_ms"][-1] >= wd["timeout_ms"], wd
     finally:
