@@ -72,7 +72,11 @@ def run(quick: bool = False) -> str:
         f"| C core native (host `-O2`) | {r['native_us']:.3f} | {r['py_us'] / r['native_us']:.0f} |",
         "",
         "On the board the same core runs on a 170 MHz Cortex-M4F: see docs/firmware.md "
-        "(\"Timing budget\") for the budget per sample.",
+        "(\"Interrupts and the timing budget per sample\") for its instructions per sample "
+        "under QEMU and the budget.",
+        "",
+        "Reproduce: `python -m bench.run --only bench_firmware --update` (or `python -m "
+        "bench.bench_firmware`).",
     ])
 
 

@@ -2,7 +2,7 @@
 #   make -C firmware host      build/libambcore.so (the core for amb-hil serve --board c)
 #   make -C firmware fuzz      build/fuzz_parser (ASan + UBSan)
 #   make -C firmware firmware  the STM32G474 .elf/.bin (needs arm-none-eabi-gcc)
-#   make -C firmware qemu      the mps2-an386 smoke-test image
+#   make -C firmware qemu      the QEMU smoke-test image (lm3s6965evb with a Cortex-M4F)
 CC       ?= cc
 BUILD    ?= build
 CORE     := core/amb_wire.c core/amb_board.c core/amb_fw.c

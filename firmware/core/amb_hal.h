@@ -1,6 +1,7 @@
 /* amb_hal.h - what a board port provides to the core (firmware/core/amb_fw.c).
  * One implementation per board: firmware/stm32g474/hal_stm32g474.c (the Nucleo),
- * firmware/qemu/hal_mps2.c (the QEMU smoke test), firmware/host/hal_host.c (the host library).
+ * firmware/qemu/main.c (the QEMU smoke test, lm3s6965evb), firmware/host/hal_host.c (the host
+ * library).
  * docs/firmware.md, "Porting", says what each function must guarantee. */
 #ifndef AMB_HAL_H
 #define AMB_HAL_H
