@@ -622,3 +622,50 @@ def test_daemon_rearm_arm_then_command_both_boards_agree(after_trip, late, lead,
     print(f"re-arm after {after_trip} periods, {late} late, lead {lead}, backlog {backlog}: "
           f"max |out| {before:.3f} V in the period before the pair, {after:.3f} V in its period; "
           f"worst |py - c| {worst:.3g} V")
+
+
+def test_firmware_sample_fifo_on_a_stalled_link_matches_the_model():
+    """amb_fw.c's sample FIFO (amb_fifo_t, AMB_FIFO_LEN = 32) against the bench's
+    hil_sim.board.SampleFifo of the same capacity: the link takes nothing for a while (a full
+    UART ring), then everything.  Both keep the newest 32 samples, drop the oldest (counted),
+    and send them oldest first, contiguous up to now; the frames carry the sequence numbers."""
+    lib = _lib()
+    fw = (ct.c_uint8 * lib.amb_host_sizeof(3))()
+    fs = 2000.0
+    lib.amb_fw_init(fw, fs, 50_000_000, 0.02, 0, 0x100)
+    now = ct.c_int64.in_dll(lib, "amb_host_now_ns")
+    txlen = ct.c_size_t.in_dll(lib, "amb_host_tx_len")
+    limit = ct.c_size_t.in_dll(lib, "amb_host_tx_limit")
+    tx = (ct.c_uint8 * 8192).in_dll(lib, "amb_host_tx")
+    model = B.SampleFifo(32)
+    s = S.new_sample()
+    out = S.new_sample()
+    sent_c, sent_py = [], []
+    try:
+        for n in range(200):
+            now.value = int(n * 1e9 / fs)
+            stalled = 20 <= n < 120 or 150 <= n < 170
+            limit.value = 0 if stalled else 8192
+            txlen.value = 0
+            lib.amb_fw_on_sample_clock(fw)
+            lib.amb_fw_pump_tx(fw)
+            k = txlen.value
+            assert k % 62 == 0
+            for i in range(0, k, 62):
+                assert P.decode_sample_frame(bytes(tx[i:i + 62]), out) == P.OK
+                sent_c.append(int(out[S.SEQ]))
+            s[S.SEQ] = n
+            model.push(s)
+            while not stalled and model.pop_into(out):
+                sent_py.append(int(out[S.SEQ]))
+    finally:
+        limit.value = 8192
+        txlen.value = 0
+    h = (ct.c_uint32 * 20)()
+    lib.amb_host_fw_health(fw, h)
+    assert sent_c == sent_py
+    # the 100-period stall: its 100 samples and the one made as it ends, 32 kept; the 20-period
+    # stall (21 samples) fits
+    assert h[2] == model.overflow == 101 - 32
+    assert h[0] == 200 and h[1] == len(sent_c) == 200 - model.overflow
+    assert sent_c[20:52] == list(range(120 - 31, 121))    # the newest 32, oldest first
