@@ -211,7 +211,11 @@ def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
     assert log.events("axis_auto_reset", "1x") == []
     assert final["safety"]["auto_reset"]["axes"]["1x"]["auto_resets"] == 0
     assert final["axes"]["1x"]["enabled"] is False
-    others = [a for a in AXES[1:] if log.events("axis_fault", a)]
+    # the axes the kick latched with a fault that is reset automatically (not the tach_lost
+    # every axis enabled from tick 0 shows before the tach locks; which of the other axes the
+    # kick latches depends on where each one's correction stood)
+    others = [a for a in AXES[1:] if any(e["fault"] in ("displacement_limit", "error_growth")
+                                         for e in log.events("axis_fault", a))]
     assert others, "the kick latched no other axis"
     assert seen["safe_wall"], "the silence never showed as a safe state"
     safe_end = max(seen["safe_wall"])
