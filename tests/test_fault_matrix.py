@@ -259,7 +259,13 @@ def matrix(tmp_path_factory, cpu_noise_module):
         # displacement guard; the defined recovery of a latched fault is the operator's reset
         poller.wait_for(lambda s: s["t"] >= T_RESET2, 30, f"bench 2 at {T_RESET2} s")
         res["faults_before_reset2"] = {a: poller.latest()["axes"][a]["fault"] for a in AXES}
-        ctl.call("reset")
+        # the operator resets the axes the start-up latched -- not the healthy ones: a reset
+        # clears an axis's weights, and on a locked axis that steps its correction to zero (a
+        # kick: 1x displacement_limit and 2x weight fault 20 ms later, seen on a clean-clone
+        # run where bench 2 came up without a start-up fault)
+        latched = [a for a, f in res["faults_before_reset2"].items() if f]
+        if latched:
+            ctl.call("reset", axes=latched)
         res["reset2_t"] = ctl.call("status")["t"]
         poller.wait_for(lambda s: s["t"] >= T_STUCK - 0.1, 30, "bench 2 before the stuck sensor")
         # the stuck sensor: latched sensor_stuck on 2x, the operator's reset, recovery
