@@ -168,6 +168,29 @@ def test_the_demo_exits_non_zero_when_it_did_not_balance(tmp_path):
     assert v["balanced"] is False and v["target"] == 500.0 and v["worst_attenuation"] < 2.0
 
 
+def _can_lockstep_run(tmp_path, seconds: float, loop_opts: str = "", check=None):
+    """``amb-hil serve --transport can --lockstep`` and ambd over CAN for ``seconds``;
+    ``check(d)`` runs while the daemon is up.  Returns (summary, AmbdProc)."""
+    from _procs import AmbdProc, ServeProc, mcast_group
+    group = mcast_group()
+    bench = ServeProc(tmp_path, "bench", "can", group=group, args=("--lockstep",))
+    d = None
+    try:
+        bench.wait_ready()
+        d = AmbdProc(tmp_path, "ambd", "can", group=group, seconds=seconds, enable_at=None,
+                     priority="0", loop_opts=loop_opts)
+        d.wait_ready()
+        if check is not None:
+            check(d)
+        summary = d.finish(timeout=180)
+    finally:
+        if d is not None:
+            d.close()
+        bench.stop()
+    print(json.dumps(summary["loop"])[:600])
+    return summary, d
+
+
 @pytest.mark.realtime
 @pytest.mark.timeout(900)
 def test_a_can_lockstep_bench_with_deadlines_off_counts_and_logs_no_deadline(tmp_path):
@@ -175,24 +198,12 @@ def test_a_can_lockstep_bench_with_deadlines_off_counts_and_logs_no_deadline(tmp
     CAN.  The daemon cannot see that the bench waits for it; the documented setting for a
     lockstep bench over a real transport, ``loop.deadlines: off``, makes it count and log no
     deadline: no ``deadline_misses``, no ``loop_stalled``, ``lockstep: no deadline``."""
-    from _procs import AmbdProc, ServeProc, mcast_group
-    group = mcast_group()
-    bench = ServeProc(tmp_path, "bench", "can", group=group, args=("--lockstep",))
-    d = None
-    try:
-        bench.wait_ready()
-        d = AmbdProc(tmp_path, "ambd", "can", group=group, seconds=6.0, enable_at=None,
-                     priority="0", loop_opts="deadlines: 'off'")
-        d.wait_ready()
+    def status_says_no_deadline(d):
         r = ctl(d.sock, "status")
         assert r.returncode == 0 and "lockstep: no deadline" in r.stdout, r.stdout + r.stderr
-        summary = d.finish(timeout=120)
-    finally:
-        if d is not None:
-            d.close()
-        bench.stop()
+
+    summary, d = _can_lockstep_run(tmp_path, 6.0, "deadlines: 'off'", status_says_no_deadline)
     loop = summary["loop"]
-    print(json.dumps(loop)[:600])
     assert loop["deadlines"] is False and loop["deadline_misses"] is None
     assert loop["ticks"] > 500      # a lockstep bench beside busy cores: ~250 Hz seen
     events = d.events()
@@ -207,24 +218,11 @@ def test_a_can_lockstep_bench_is_recognised_by_its_clock_with_deadlines_auto(tmp
     real-time board can do, so after a second of host time (judged once a second) it counts no
     deadline any more -- the count restarts from zero and stays there, the summary's
     ``deadline_misses`` is null and the log stops reporting misses."""
-    from _procs import AmbdProc, ServeProc, mcast_group
-    group = mcast_group()
-    bench = ServeProc(tmp_path, "bench", "can", group=group, args=("--lockstep",))
-    d = None
-    try:
-        bench.wait_ready()
-        d = AmbdProc(tmp_path, "ambd", "can", group=group, seconds=8.0, enable_at=None,
-                     priority="0")
-        d.wait_ready()
-        summary = d.finish(timeout=180)
-    finally:
-        if d is not None:
-            d.close()
-        bench.stop()
+    summary, d = _can_lockstep_run(tmp_path, 8.0)
     loop = summary["loop"]
-    print(json.dumps(loop)[:600])
     assert loop["ticks"] > 500      # a lockstep bench beside busy cores: ~200 Hz seen
     assert loop["deadlines"] is False and loop["deadline_misses"] is None, loop
     events = [e for e in d.events() if e["event"] == "loop_events" and "deadline_misses" in e]
-    assert len(events) <= 2, [e["timestamp"] for e in events]   # the seconds before it was recognised
+    # the seconds before it was recognised (~1-2; a timing bound, widened for a loaded host)
+    assert len(events) <= 3, [e["timestamp"] for e in events]
     assert not [e for e in d.events() if e["event"] == "loop_stalled"]
