@@ -124,7 +124,7 @@ class LoopConfig:
     deadlines: Literal["auto", "on", "off"] = opt(
         "auto", "Count and report deadline misses (a command written after the next sample was "
         "due; the board bridges them): `auto` = not for the embedded rig in lockstep, where the "
-        "plant waits for the loop, nor for a board whose clock runs > 5 % slower than the host's "
+        "plant waits for the loop, nor for a board whose clock runs > 5 % slower or faster than the host's "
         "while the loop waits for each sample (a lockstep bench over a real transport: "
         "recognised after ~1 s of samples, the count then restarts from 0 and stays off); "
         "`off`: never; `on`: always.")

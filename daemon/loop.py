@@ -646,15 +646,15 @@ class _HardLoop:
         elif self.hold_until <= self.tick:
             st[shm.S_SAFE] = 0
 
-    NOT_RT_SLOW = 0.95    # board seconds per host second below this ...
+    NOT_RT_OFF = 0.05     # board seconds per host second further than this from 1 ...
     NOT_RT_CHECKS = 1     # ... over one second of host time (no crystal is 5 % off)
 
     def _judge_clock(self) -> None:
         """``loop.deadlines: auto`` over a real link: a board whose clock runs slower than the
-        host's (by more than 5 %) while the loop waited for every one of its samples (no
+        host's, or faster (by more than 5 %), while the loop waited for every one of its samples (no
         backlog drained, none lost, no silence) over a second of host time, is not a real-time board but a
-        lockstep bench (it makes the next sample when the PC has answered, at ~0.9x real time
-        over CAN here): it has no deadline.  The deadline count stops and restarts from zero,
+        lockstep bench (it makes the next sample when the PC has answered: ~0.9x real time
+        over CAN beside busy cores, ~1.1x on a quiet host): it has no deadline.  The deadline count stops and restarts from zero,
         and ``S_DEADLINES_ON`` goes to 0 (the summary and status say so; the supervisor stops
         logging misses).  A real-time board cannot do this: its samples come at its own pace,
         and a loop slower than them builds a backlog (then loses samples)."""
@@ -672,8 +672,9 @@ class _HardLoop:
         db = tb - prev[0]
         # a second with a backlog, a lost sample or a silence (a board that died or restarted)
         # says nothing about the board's clock
-        slow = dh > 0.0 and db < self.NOT_RT_SLOW * dh and nb == prev[2] and ng == prev[3]
-        self.not_rt = self.not_rt + 1 if slow else 0
+        off = (dh > 0.0 and abs(db - dh) > self.NOT_RT_OFF * dh
+               and nb == prev[2] and ng == prev[3])
+        self.not_rt = self.not_rt + 1 if off else 0
         if self.not_rt >= self.NOT_RT_CHECKS:
             self.deadlines = False
             self.deadlines_auto = False
