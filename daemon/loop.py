@@ -268,9 +268,10 @@ class _HardLoop:
     def __init__(self, cfg, drv, bank, params, pbuf, settings, resets, applied_resets, ring,
                  status, status_cols, tach_cols, ident=None):
         from daemon import identify as I
-        from lms_core.bank import ST_FADE
+        from lms_core.bank import SET_FADE_S, ST_FADE
         self.I = I
         self.ST_FADE = ST_FADE
+        self.SET_FADE_S = SET_FADE_S
         self.cfg = cfg
         self.drv = drv
         self.bank = bank
@@ -338,6 +339,9 @@ class _HardLoop:
         self.ramp = 1.0           # the ceiling on the bank's fade gain after a trip (rises to 1)
         self.ramp_step = 1.0 / max(1.0, self.REARM_FADE_S * fs)
         self.fs = float(fs)
+        self.reset_gain = np.full(N_AXES, -1.0)   # an axis' reset fading out (< 0: none)
+        self.reset_step = np.zeros(N_AXES)
+        self.resetting = False
         self.gaps_prev = 0
         self.bad_prev = 0
         self.in_prev = 0
@@ -418,10 +422,44 @@ class _HardLoop:
         bank = self.bank
         bank.apply(self.settings)
         resets, applied = self.resets, self.applied_resets
+        fade = bank.status
         for a in range(N_AXES):
             if resets[a] != applied[a]:
-                bank.reset(a)
                 applied[a] = resets[a]
+                if fade[a, self.ST_FADE] > 0.0:
+                    # a correction on the rotor: zeroing its weights at once is a step of the
+                    # whole correction (a kick); it fades out first (:meth:`_resetting`)
+                    fs_ = self.settings[a, self.SET_FADE_S]
+                    self.reset_step[a] = 1.0 if fs_ * self.fs <= 1.0 else 1.0 / (fs_ * self.fs)
+                    self.reset_gain[a] = fade[a, self.ST_FADE]
+                    self.resetting = True
+                else:
+                    bank.reset(a)
+                    self.reset_gain[a] = -1.0
+
+    def _resetting(self) -> None:
+        """An operator's (or the auto-reset's) reset of an axis with a correction on: the
+        correction fades out over the axis' ``fade_s`` with the weights frozen (the bank adapts
+        at full gain only), then the weights are zeroed and the faults cleared, then it fades
+        back in from zero weights.  Fade out -> clear -> fade in, never a step."""
+        bank = self.bank
+        fade = bank.status
+        left = False
+        for a in range(N_AXES):
+            g = self.reset_gain[a]
+            if g < 0.0:
+                continue
+            g -= self.reset_step[a]
+            if g <= 0.0:
+                bank.reset(a)
+                fade[a, self.ST_FADE] = 0.0
+                self.reset_gain[a] = -1.0
+            else:
+                self.reset_gain[a] = g
+                if fade[a, self.ST_FADE] > g:
+                    fade[a, self.ST_FADE] = g
+                left = True
+        self.resetting = left
 
     def update(self, row) -> int:
         """One sample, in order: the board's flags (watchdog re-arm, bridged / unbridged
@@ -497,6 +535,8 @@ class _HardLoop:
             for a in range(N_AXES):
                 if fade[a, self.ST_FADE] > self.ramp:
                     fade[a, self.ST_FADE] = self.ramp
+        if self.resetting:
+            self._resetting()
         if holding:
             flags |= shm.F_SAFE
             if self.id_on:

@@ -243,12 +243,13 @@ class AmbdProc:
     udp_multicast ``group`` (``"can"``); ``--seconds``, ``--enable-at`` for ``axes`` (a
     comma list; None: all), the loop at ``priority`` (None: ``loop.priority``, 80); ``config``
     more YAML for its file (not ``loop:``: that holds ``ready_timeout_s`` and ``loop_opts``,
-    more ``key: value`` of the loop mapping)."""
+    more ``key: value`` of the loop mapping); ``args`` more command-line arguments (e.g.
+    ``["--lockstep"]``)."""
 
     def __init__(self, tmp: Path, name: str, driver: str, link=None, group=None,
                  seconds: float = 8.0, enable_at: float | None = 0.5, axes: str | None = None,
                  priority: str | None = None, config: str = "", ready_timeout_s: float = 600.0,
-                 error=_failed, loop_opts: str = ""):
+                 error=_failed, loop_opts: str = "", args=()):
         tmp = Path(tmp)
         self.error = error
         self.sock = str(tmp / f"{name}.sock")
@@ -274,6 +275,7 @@ class AmbdProc:
             cmd += ["--enable-at", str(enable_at)]
             if axes:
                 cmd += ["--axes", axes]
+        cmd += list(args)
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True,
                                      env=child_env(), cwd=ROOT)
         self.poller = None
