@@ -134,7 +134,9 @@ def wait_ready_line(proc, err_path, timeout: float, *, mark: int = 0, poll_s: fl
 
 def wait_control(proc, sock: str, timeout: float, *, poll_s: float, exited, error=_failed):
     """Wait until ``ambd`` (``proc``) answers ``version`` on its control socket ``sock``; the
-    connected ``daemon.ambctl.Client`` (5 s call timeout).  Raises ``error(exited(returncode))``
+    connected ``daemon.ambctl.Client`` (5 s per call while waiting; 30 s per call once it
+    answered: a supervisor beside busy cores and other SCHED_FIFO loops has been seen silent for
+    more than 5 s).  Raises ``error(exited(returncode))``
     if ambd exits first, ``error("ambd did not become ready")`` once ``timeout`` s have passed;
     ``error`` defaults to a pytest failure."""
     from daemon.ambctl import Client
@@ -145,6 +147,7 @@ def wait_control(proc, sock: str, timeout: float, *, poll_s: float, exited, erro
             raise error(exited(proc.returncode))
         try:
             ctl.call("version")
+            ctl.timeout = 30.0
             return ctl
         except Exception:  # noqa: BLE001 - not listening yet
             ctl.close()
