@@ -24,7 +24,6 @@ _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARN
            "error": logging.ERROR}
 STDLIB_BRIDGED = ("can", "serial", "asyncio", "numba", "py.warnings")
 
-_configured = None
 _stream = None
 
 
@@ -49,7 +48,7 @@ def configure(fmt: str = "auto", level: str = "info", stream=None) -> str:
     ``stream`` is a terminal), ``json`` or ``console``.  Returns the format used.  Calling it
     again reconfigures (a SIGHUP may change the level); without ``stream`` it keeps the
     stream of the previous call (stderr under ``--summary-json``)."""
-    global _configured, _stream
+    global _stream
     if stream is None:          # a reconfiguration (SIGHUP) keeps the stream chosen at start
         stream = _stream if _stream is not None else sys.stdout
     _stream = stream
@@ -90,15 +89,16 @@ def configure(fmt: str = "auto", level: str = "info", stream=None) -> str:
         lg.propagate = True
     logging.getLogger("numba").setLevel(max(lvl, logging.WARNING))
     logging.captureWarnings(True)
-    _configured = fmt
     return fmt
 
 
 class RateLimiter:
-    """At most one emission per ``period`` s per key; counts what it suppressed.
+    """At most one emission per ``period`` s per key.
 
-    ``limiter.ready("overrun")`` is True when a line may be written now; the supervisor then
-    writes one summary line (e.g. the overruns of the last second)."""
+    ``limiter.ready("overrun")`` is True when a line may be written now, else False; it keeps
+    no count of the calls it turned down.  The caller's own counters say what happened in
+    between: the supervisor writes one summary line from them (e.g. the overruns of the last
+    second, from the loop's shm counters)."""
 
     def __init__(self, period: float = 1.0):
         self.period = period

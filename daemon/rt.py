@@ -66,6 +66,8 @@ def lock_memory() -> str | None:
 
 
 def unlock_memory() -> None:
+    """``munlockall()``: undo :func:`lock_memory` (the host probe locks only for its run);
+    silent when libc cannot be loaded."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
         libc.munlockall()

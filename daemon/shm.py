@@ -301,9 +301,6 @@ class TelemetryRing(_Segment):
         return int(self.hdr[T_WRITE])
 
     # --- reader (supervisor) -------------------------------------------------------------
-    def seek_latest(self) -> None:
-        self.pos = int(self.hdr[T_WRITE])
-
     def read(self, out: np.ndarray, primary: bool = True) -> tuple[int, int]:
         """Copy the records not yet read into ``out[:n]`` (oldest first, at most
         ``len(out)``); returns ``(n, lost)`` where ``lost`` counts the records overwritten
@@ -360,7 +357,6 @@ S_SEQ_GAPS = 5       # board sequence numbers missing
 S_SAMPLE_LOSS = 6    # loss-of-samples events (read timeouts)
 S_SAFE = 7           # 1 while in the safe state
 S_HEARTBEAT_NS = 8   # time.monotonic_ns() at the last tick (or safe-state wake)
-S_PARAM_SEQ = 9      # parameter block the loop runs with
 S_STOP = 10          # supervisor -> loop: 1 = stop now
 S_FRAMES_IN = 11     # driver health, refreshed about once per second
 S_FRAMES_BAD = 12
@@ -368,7 +364,6 @@ S_DRV_SEQ_GAPS = 13
 S_START_NS = 14      # monotonic ns of the first tick
 S_TIMEOUT_TICKS = 15  # read timeouts (each one safety.sample_timeout_s long)
 S_RT_FLAGS = 16      # bit 0 SCHED_FIFO, bit 1 affinity, bit 2 mlockall, bit 3 gc frozen
-S_LAST_TICK_TS = 17  # board time of the last sample, in ns
 S_ALIVE_NS = 18      # time.monotonic_ns() of the last wake-up (also while safe: alive, not ticking)
 S_LINK_HOLDS = 19    # one-second safe holds for a degraded link (gaps / bad frames)
 S_SAMPLES = 20       # samples processed (each board sample once, in order)
@@ -380,7 +375,7 @@ S_DEADLINES_ON = 25  # 1: deadline misses are counted; 0: no deadline (lockstep)
 S_HORIZON = 26       # the prediction horizon sent to the board, periods
 S_REARMS = 27        # ARMs sent to a tripped or unarmed board
 S_CMDS_SKIPPED = 28  # commands not sent: answering a sample deep in a backlog, all rows stale
-N_INT = 32
+N_INT = 32           # words 9 and 17 are free
 
 # loop states
 LS_STARTING, LS_WARMING, LS_TICKING, LS_SAFE, LS_STOPPING, LS_STOPPED, LS_FAILED = range(7)
@@ -388,7 +383,6 @@ LOOP_STATES = ("starting", "warming", "ticking", "safe", "stopping", "stopped", 
 
 H_WAKE, H_COMPUTE, H_IO = 0, 1, 2
 N_HIST = 3
-HIST_NAMES = ("wake_latency", "compute", "io_latency")
 
 
 class LoopStatus(_Segment):
