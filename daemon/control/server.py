@@ -1,11 +1,5 @@
-"""The control socket: newline-delimited JSON on a Unix-domain socket, in the supervisor process.
-
-Each request is one line holding a JSON object ``{"id": ..., "cmd": ..., ...}``; it gets exactly
-one reply line ``{"id": ..., "ok": true, ...}`` or ``{"id": ..., "ok": false, "error": "..."}``.
-A ``subscribe`` request, after its reply, also streams event lines
-``{"id": <the subscribe id>, "event": "telemetry", "dropped": d, "data": {...}}`` until
-the client goes (or sends ``unsubscribe``).  The protocol and every command are documented in
-``docs/operating.md``; the methods called are the ``ControlAPI`` of ``docs/architecture.md``.
+"""The control server: the JSON-lines protocol (``daemon.control.protocol``) on a Unix socket,
+in the supervisor process; each request calls the ``ControlAPI`` of ``docs/architecture.md``.
 
 :class:`ControlServer` runs an asyncio loop in its own thread.  API calls may block (``set``
 waits for the hard loop's acknowledgement), so they run in small thread pools and never hold up
@@ -19,458 +13,35 @@ connections a newcomer gets an error and is closed.
 
 Access: the socket file gets ``mode`` and ``group`` (chmod/chown before it appears under its
 name), so the kernel refuses anyone without write permission; in addition each peer's
-credentials (``SO_PEERCRED``) are checked by :func:`authorize` and passed to the API as
-``peer = {"uid", "gid", "pid"}``.
+credentials (``SO_PEERCRED``) are checked by ``daemon.control.access.authorize`` and passed to
+the API as ``peer = {"uid", "gid", "pid"}``.
 
-Nothing here is real-time code: it never runs in, or shares a process with, the hard loop.
+Owns: the connections, subscriptions and thread pools.  Imports ``daemon.control.protocol``,
+``daemon.control.access``, ``daemon.errors`` and structlog (the logger only: the entry point
+configures it).  Nothing here is real-time code: it never runs in, or shares a process with,
+the hard loop.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import dataclasses
-import errno
-import grp
-import json
-import math
 import os
 import socket
 import stat
-import struct
 import threading
 import time
-from typing import Any
 
 import structlog
 
+from daemon.control.access import (SUN_PATH_MAX, authorize, check_socket_path, peer_credentials,
+                                   peer_groups, prepare_socket_dir, resolve_group)
+from daemon.control.protocol import (PROTOCOL_VERSION, Request, RequestError, encode,
+                                     error_reply, ok_reply, parse_request, shorten)
 from daemon.errors import ConfigError, ControlError
-
-AXES: tuple[str, ...] = ("1x", "1y", "2x", "2y")   # = drivers.sample.AXES
-PROTOCOL_VERSION = 1
-SUN_PATH_MAX = 107          # Linux sockaddr_un.sun_path is 108 bytes including the NUL
-
-COMMANDS = ("status", "get", "set", "enable", "disable", "reset", "identify",
-            "subscribe", "unsubscribe", "record", "version")
-RECORD_ACTIONS = ("start", "stop", "status")
-DEFAULT_SUBSCRIBE_HZ = 10.0
-MAX_SUBSCRIBE_HZ = 100_000.0
 
 _log = structlog.get_logger("ambd.control")
 
-
-# ------------------------------------------------------------------------------------------
-# request parsing (pure; fuzzed by tests/test_control.py)
-
-class RequestError(Exception):
-    """A request that cannot be served; ``id`` is the request's id when it could be read."""
-
-    def __init__(self, message: str, req_id: Any = None):
-        super().__init__(message)
-        self.message = message
-        self.id = req_id
-
-
-@dataclasses.dataclass(frozen=True)
-class Request:
-    id: Any
-    cmd: str
-    args: dict
-
-
-def _reject_constant(name: str):
-    raise ValueError(f"{name} is not valid JSON (values must be finite numbers)")
-
-
-def _short(value: Any, limit: int = 60) -> str:
-    try:
-        text = json.dumps(value, allow_nan=False)
-    except (TypeError, ValueError, RecursionError):
-        text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _type_name(value: Any) -> str:
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "a boolean"
-    if isinstance(value, (int, float)):
-        return "a number"
-    if isinstance(value, str):
-        return "a string"
-    if isinstance(value, list):
-        return "an array"
-    if isinstance(value, dict):
-        return "an object"
-    return type(value).__name__
-
-
-def _axis_name(value: Any, field: str) -> str | None:
-    if not isinstance(value, str):
-        raise ValueError(f"{field} must be an axis name string (one of {', '.join(AXES)} or all), "
-                         f"got {_type_name(value)} {_short(value)}")
-    name = value.strip().lower()
-    if name == "all":
-        return None
-    if name not in AXES:
-        raise ValueError(f"{field} {_short(value)} is not an axis; expected one of "
-                         f"{', '.join(AXES)} or all")
-    return name
-
-
-def _axes_field(obj: dict) -> list[str] | None:
-    """``axis`` (one name) or ``axes`` (a list, or one name); ``all``/absent/null = every axis."""
-    if "axis" in obj and "axes" in obj:
-        raise ValueError("give either axis or axes, not both")
-    if "axis" in obj:
-        if obj["axis"] is None:
-            return None
-        one = _axis_name(obj["axis"], "axis")
-        return None if one is None else [one]
-    if "axes" not in obj or obj["axes"] is None:
-        return None
-    val = obj["axes"]
-    if isinstance(val, str):
-        one = _axis_name(val, "axes")
-        return None if one is None else [one]
-    if not isinstance(val, list):
-        raise ValueError(f"axes must be a list of axis names, got {_type_name(val)} {_short(val)}")
-    if not val:
-        raise ValueError("axes is an empty list; omit it (or give \"all\") for every axis")
-    out: list[str] = []
-    for i, item in enumerate(val):
-        name = _axis_name(item, f"axes[{i}]")
-        if name is None:
-            return None
-        if name not in out:
-            out.append(name)
-    return [a for a in AXES if a in out]     # canonical order
-
-
-def _positive_number(obj: dict, field: str, upper: float | None = None) -> float | None:
-    if field not in obj or obj[field] is None:
-        return None
-    val = obj[field]
-    if isinstance(val, bool) or not isinstance(val, (int, float)):
-        raise ValueError(f"{field} must be a number, got {_type_name(val)} {_short(val)}")
-    val = float(val)
-    if not math.isfinite(val) or val <= 0.0:
-        raise ValueError(f"{field} must be a finite number > 0, got {_short(obj[field])}")
-    if upper is not None and val > upper:
-        raise ValueError(f"{field} must be at most {upper:g}, got {_short(obj[field])}")
-    return val
-
-
-def _check_fields(obj: dict, cmd: str, allowed: tuple[str, ...]) -> None:
-    extra = sorted(k for k in obj if k not in ("id", "cmd") and k not in allowed)
-    if extra:
-        ok = ", ".join(allowed) if allowed else "none"
-        raise ValueError(f"unknown field{'s' if len(extra) > 1 else ''} "
-                         f"{', '.join(repr(k) for k in extra)} for {cmd} (allowed: {ok})")
-
-
-def _finite_json(value: Any, path: str = "value", depth: int = 0) -> None:
-    if depth > 8:
-        raise ValueError(f"{path} nests too deeply")
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(f"{path} must be finite, got {value!r}")
-    if isinstance(value, list):
-        for i, v in enumerate(value):
-            _finite_json(v, f"{path}[{i}]", depth + 1)
-    elif isinstance(value, dict):
-        for k, v in value.items():
-            _finite_json(v, f"{path}.{k}", depth + 1)
-
-
-def _parse_args(cmd: str, obj: dict) -> dict:
-    if cmd in ("status", "identify", "version", "unsubscribe"):
-        _check_fields(obj, cmd, ())
-        return {}
-    if cmd == "get":
-        _check_fields(obj, cmd, ("key", "axis"))
-        key = obj.get("key")
-        if key is not None and (not isinstance(key, str) or not key.strip()):
-            raise ValueError(f"key must be a setting name string or null, got {_type_name(key)} "
-                             f"{_short(key)}")
-        axis = obj.get("axis")
-        axis = None if axis is None else _axis_name(axis, "axis")
-        return {"key": None if key is None else key.strip(), "axis": axis}
-    if cmd == "set":
-        _check_fields(obj, cmd, ("key", "value", "axis", "axes"))
-        key = obj.get("key")
-        if not isinstance(key, str) or not key.strip():
-            raise ValueError("set needs key: a setting name string (mu, leakage, clamp, ...), got "
-                             + ("nothing" if "key" not in obj else f"{_type_name(key)} {_short(key)}"))
-        if "value" not in obj or obj["value"] is None:
-            raise ValueError(f"set {key.strip()} needs a value")
-        _finite_json(obj["value"])
-        return {"key": key.strip(), "value": obj["value"], "axes": _axes_field(obj)}
-    if cmd in ("enable", "disable", "reset"):
-        _check_fields(obj, cmd, ("axis", "axes"))
-        return {"axes": _axes_field(obj)}
-    if cmd == "subscribe":
-        _check_fields(obj, cmd, ("rate_hz",))
-        rate = _positive_number(obj, "rate_hz", MAX_SUBSCRIBE_HZ)
-        return {"rate_hz": DEFAULT_SUBSCRIBE_HZ if rate is None else rate}
-    if cmd == "record":
-        _check_fields(obj, cmd, ("action", "path", "seconds", "mkdir", "overwrite"))
-        action = obj.get("action")
-        if action not in RECORD_ACTIONS:
-            raise ValueError(f"record action must be one of {', '.join(RECORD_ACTIONS)}, got "
-                             + ("nothing" if "action" not in obj else _short(action)))
-        path = obj.get("path")
-        if path is not None:
-            if not isinstance(path, str) or not path or "\x00" in path:
-                raise ValueError(f"record path must be a non-empty file path string, got "
-                                 f"{_type_name(path)} {_short(path)}")
-            if not os.path.isabs(path) and ".." in path.replace("\\", "/").split("/"):
-                raise ValueError(f"record path {_short(path)} must be absolute or a name "
-                                 "inside the daemon's record directory (no '..')")
-        if action == "start" and path is None:
-            raise ValueError("record start needs path")
-        seconds = _positive_number(obj, "seconds")
-        if action != "start" and seconds is not None:
-            raise ValueError(f"seconds only goes with record start, not {action}")
-        mkdir = obj.get("mkdir", False)
-        if not isinstance(mkdir, bool):
-            raise ValueError(f"record mkdir must be true or false, got {_type_name(mkdir)} "
-                             f"{_short(mkdir)}")
-        if mkdir and action != "start":
-            raise ValueError(f"record mkdir only goes with start, not {action}")
-        overwrite = obj.get("overwrite", False)
-        if not isinstance(overwrite, bool):
-            raise ValueError(f"record overwrite must be true or false, got "
-                             f"{_type_name(overwrite)} {_short(overwrite)}")
-        if overwrite and action != "start":
-            raise ValueError(f"record overwrite only goes with start, not {action}")
-        return {"action": action, "path": path, "seconds": seconds, "mkdir": mkdir,
-                "overwrite": overwrite}
-    raise AssertionError(cmd)  # pragma: no cover - guarded by the caller
-
-
-def parse_request(line: bytes | str) -> Request:
-    """Parse and validate one request line.  Raises :class:`RequestError` naming the problem
-    (with the request's id when it could be read); never raises anything else."""
-    try:
-        text = line.decode("utf-8") if isinstance(line, (bytes, bytearray)) else str(line)
-    except UnicodeDecodeError as exc:
-        raise RequestError(f"request is not valid UTF-8 ({exc.reason} at byte {exc.start})") from None
-    try:
-        obj = json.loads(text, parse_constant=_reject_constant)
-    except RecursionError:
-        raise RequestError("request nests too deeply") from None
-    except ValueError as exc:       # json.JSONDecodeError, NaN/Infinity, >4300-digit integers
-        raise RequestError(f"malformed JSON: {exc}") from None
-    if not isinstance(obj, dict):
-        raise RequestError(f"request must be a JSON object {{\"id\": ..., \"cmd\": ...}}, got "
-                           f"{_type_name(obj)}")
-    req_id = obj.get("id")
-    if isinstance(req_id, (dict, list)) or isinstance(req_id, bool) or (
-            isinstance(req_id, float) and not math.isfinite(req_id)):
-        raise RequestError(f"id must be a string, a number or null, got {_type_name(req_id)}")
-    if isinstance(req_id, str) and len(req_id) > 256:
-        raise RequestError("id is longer than 256 characters")
-    cmd = obj.get("cmd")
-    if not isinstance(cmd, str):
-        raise RequestError("request needs cmd: a command name string (one of "
-                           f"{', '.join(COMMANDS)})" + ("" if "cmd" not in obj else
-                                                         f", got {_type_name(cmd)}"), req_id)
-    if cmd not in COMMANDS:
-        raise RequestError(f"unknown command {_short(cmd)}; expected one of {', '.join(COMMANDS)}",
-                           req_id)
-    try:
-        args = _parse_args(cmd, obj)
-    except ValueError as exc:
-        raise RequestError(str(exc), req_id) from None
-    return Request(req_id, cmd, args)
-
-
-# ------------------------------------------------------------------------------------------
-# replies
-
-def _jsonable(value: Any, depth: int = 0) -> Any:
-    """Plain-JSON copy of an API result: numpy scalars/arrays to Python, non-finite to null."""
-    if depth > 32:
-        return None
-    if value is None or isinstance(value, (bool, str, int)):
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v, depth + 1) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v, depth + 1) for v in value]
-    if hasattr(value, "tolist"):          # numpy array or scalar
-        return _jsonable(value.tolist(), depth + 1)
-    if hasattr(value, "item"):
-        return _jsonable(value.item(), depth + 1)
-    return str(value)
-
-
-def encode(obj: dict) -> bytes:
-    """One protocol line (UTF-8 JSON + newline)."""
-    return (json.dumps(_jsonable(obj), separators=(",", ":"), allow_nan=False) + "\n").encode()
-
-
-def error_reply(req_id: Any, message: str) -> dict:
-    return {"id": req_id, "ok": False, "error": message}
-
-
-def ok_reply(req_id: Any, result: Any) -> dict:
-    reply: dict = {"id": req_id, "ok": True}
-    if isinstance(result, dict):
-        for k, v in result.items():
-            if k not in ("id", "ok"):
-                reply[k] = v
-    elif result is not None:
-        reply["result"] = result
-    return reply
-
-
-# ------------------------------------------------------------------------------------------
-# access control
-
-def peer_credentials(sock: socket.socket) -> dict:
-    """``{"uid", "gid", "pid"}`` of the process at the other end (``SO_PEERCRED``)."""
-    raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
-    pid, uid, gid = struct.unpack("3i", raw)
-    return {"uid": uid, "gid": gid, "pid": pid}
-
-
-def peer_groups(pid: int) -> set[int]:
-    """Supplementary group ids of a process (from ``/proc/PID/status``); empty if unknown."""
-    try:
-        with open(f"/proc/{int(pid)}/status", encoding="ascii", errors="replace") as fh:
-            for line in fh:
-                if line.startswith("Groups:"):
-                    return {int(g) for g in line.split()[1:] if g.isdigit()}
-    except (OSError, ValueError):
-        pass
-    return set()
-
-
-def authorize(peer: dict, *, owner_uid: int, group_gid: int, mode: int,
-              groups: set[int] | None = None) -> str | None:
-    """Decide whether a peer may use the socket, mirroring its file mode and group.
-
-    Root always may; the daemon's own user may if the mode grants the owner write; a member of
-    ``group_gid`` (primary or supplementary, ``groups``) if it grants the group write; anyone if
-    it grants others write.  Returns ``None`` when allowed, else the reason for the refusal.
-    """
-    uid, gid = peer.get("uid"), peer.get("gid")
-    if uid == 0:
-        return None
-    if uid == owner_uid and mode & stat.S_IWUSR:
-        return None
-    in_group = gid == group_gid or group_gid in (groups or set())
-    if in_group and mode & stat.S_IWGRP:
-        return None
-    if mode & stat.S_IWOTH:
-        return None
-    return (f"peer uid {uid} gid {gid} (pid {peer.get('pid')}) is not allowed: the socket admits "
-            f"root, the daemon's user (uid {owner_uid}) and members of group {group_gid} "
-            f"(mode {mode:04o})")
-
-
-def resolve_group(group: int | str | None) -> int:
-    """A group name or gid as a gid (``None`` = the daemon's effective gid)."""
-    if group is None:
-        return os.getegid()
-    if isinstance(group, bool):
-        raise ConfigError(f"control socket group must be a group name or gid, got {group!r}")
-    if isinstance(group, int):
-        if group < 0:
-            raise ConfigError(f"control socket group gid must be >= 0, got {group}")
-        return group
-    if isinstance(group, str) and group.isdigit():
-        return int(group)
-    try:
-        return grp.getgrnam(str(group)).gr_gid
-    except KeyError:
-        raise ConfigError(f"control socket group {group!r} does not exist on this system") from None
-
-
-# ------------------------------------------------------------------------------------------
-# socket path safety
-
-def _check_dir(path: str) -> None:
-    st = os.lstat(path)
-    if stat.S_ISLNK(st.st_mode):
-        raise ControlError(f"socket directory {path} is a symbolic link; refusing to use it")
-    if not stat.S_ISDIR(st.st_mode):
-        raise ControlError(f"socket directory {path} exists and is not a directory")
-    if st.st_uid not in (0, os.geteuid()):
-        raise ControlError(f"socket directory {path} is owned by uid {st.st_uid}, not by this "
-                           f"daemon (uid {os.geteuid()}) or root; refusing to use it")
-    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not st.st_mode & stat.S_ISVTX:
-        raise ControlError(f"socket directory {path} is writable by others (mode "
-                           f"{stat.S_IMODE(st.st_mode):04o}) without the sticky bit; someone else "
-                           "could replace the socket")
-
-
-def prepare_socket_dir(path: str, mode: int, gid: int | None) -> None:
-    """Make sure the socket's parent directory exists and is safe.
-
-    A directory created here gets permissions derived from the socket's ``mode`` (the group or
-    others get search permission only if the socket admits them) and the socket's group; an
-    existing one must be a real directory owned by this user or root and not writable by others.
-    """
-    parent = os.path.dirname(path)
-    if not os.path.isdir(parent):
-        grand = os.path.dirname(parent)
-        if not os.path.isdir(grand):
-            os.makedirs(grand, mode=0o755, exist_ok=True)
-        dmode = 0o700 | (0o050 if mode & 0o060 else 0) | (0o005 if mode & 0o006 else 0)
-        try:
-            os.mkdir(parent, dmode)
-        except FileExistsError:
-            pass
-        else:
-            os.chmod(parent, dmode)          # mkdir's mode is filtered by the umask
-            if gid is not None and gid != os.getegid():
-                try:
-                    os.chown(parent, -1, gid)
-                except PermissionError as exc:
-                    raise ControlError(f"cannot give socket directory {parent} group {gid}: "
-                                       f"{exc.strerror}") from None
-    _check_dir(parent)
-
-
-def check_socket_path(path: str) -> None:
-    """Refuse a path that would replace anything but a stale socket; remove a stale socket.
-
-    A live socket (a daemon answers on it) is refused too: two daemons must not share one.
-    """
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        return
-    if not stat.S_ISSOCK(st.st_mode):
-        kind = ("a symbolic link" if stat.S_ISLNK(st.st_mode) else
-                "a directory" if stat.S_ISDIR(st.st_mode) else "a regular file"
-                if stat.S_ISREG(st.st_mode) else "not a socket")
-        raise ControlError(f"control socket path {path} exists and is {kind}; refusing to "
-                           "replace it (choose another path or remove it)")
-    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    probe.settimeout(0.5)
-    try:
-        probe.connect(path)
-    except (ConnectionRefusedError, FileNotFoundError):
-        return                                  # stale: nobody listens; bind replaces it
-    except OSError as exc:
-        if exc.errno not in (errno.ECONNREFUSED, errno.ENOENT):
-            raise ControlError(f"control socket {path} exists and cannot be probed: "
-                               f"{exc.strerror}") from None
-        return
-    finally:
-        probe.close()
-    raise ControlError(f"control socket {path} is in use by another running process "
-                       "(another ambd?); refusing to take it over")
-
-
-# ------------------------------------------------------------------------------------------
-# the server
 
 class _Client:
     __slots__ = ("peer", "writer", "sub", "sub_id", "sub_task", "sub_thread", "dropped",
@@ -877,7 +448,7 @@ class ControlServer:
     async def _subscribe(self, client: _Client, req: Request) -> bool:
         if client.sub is not None:
             return await self._reply(client, error_reply(
-                req.id, f"already subscribed on this connection (id {_short(client.sub_id)}); "
+                req.id, f"already subscribed on this connection (id {shorten(client.sub_id)}); "
                         "send unsubscribe first or open another connection"))
         loop = asyncio.get_running_loop()
         rate = req.args["rate_hz"]
