@@ -25,20 +25,26 @@ The socket: ``--socket``, else ``$AMBD_SOCKET``, else ``/run/ambd/control.sock``
 (the systemd service), else the per-user path ``ambd`` uses by default
 (``$XDG_RUNTIME_DIR/ambd/control.sock`` or ``/tmp/ambd-$UID/control.sock``).
 
+The parts: :mod:`daemon.ambctl_client` (the socket and :class:`Client`),
+:mod:`daemon.ambctl_format` (what is printed), :mod:`daemon.recplot` (``plot``); this module
+holds the commands, the parser and :func:`main` (the exit codes).
+
 Not real-time code (a client process).
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import math
 import os
-import socket
 import sys
 import time
-from typing import Any, Iterator
+from typing import Any
+
+from daemon.ambctl_client import AXES, CannotConnect, Client, Refused, default_socket_path
+from daemon.ambctl_format import (describe_change, fmt_value, print_json, print_tree,
+                                  render_status)
 
 EXIT_OK = 0
 EXIT_REFUSED = 1
@@ -46,303 +52,8 @@ EXIT_USAGE = 2
 EXIT_CONNECT = 3
 EXIT_LOCAL = 4
 
-AXES = ("1x", "1y", "2x", "2y")
-SYSTEM_SOCKET_PATH = "/run/ambd/control.sock"
 SETTABLE_HELP = ("mu, converge_s, leakage, clamp, reference, harmonics, error, algorithm, ... "
                  "(the daemon validates the key, the type and the configured range)")
-MAX_REPLY = 16 * 1024 * 1024
-
-
-def default_socket_path(env: dict | None = None) -> str:
-    """``$AMBD_SOCKET``; else ``/run/ambd/control.sock`` if it exists; else the per-user path
-    (``$XDG_RUNTIME_DIR/ambd/control.sock``, else ``/tmp/ambd-$UID/control.sock``) — the same
-    place ``ambd`` binds when its config leaves ``control.socket`` null."""
-    env = os.environ if env is None else env
-    if env.get("AMBD_SOCKET"):
-        return env["AMBD_SOCKET"]
-    if os.path.exists(SYSTEM_SOCKET_PATH):
-        return SYSTEM_SOCKET_PATH
-    xdg = env.get("XDG_RUNTIME_DIR")
-    if xdg:
-        return os.path.join(xdg, "ambd", "control.sock")
-    return f"/tmp/ambd-{os.getuid()}/control.sock"
-
-
-# ------------------------------------------------------------------------------------------
-# the client
-
-def _refused_why(path: str) -> str:
-    """Why a connect() to ``path`` was refused: a socket nobody listens on (stale), or a path
-    that is not a socket at all (the kernel refuses both alike)."""
-    import stat
-    try:
-        mode = os.stat(path).st_mode
-    except OSError:
-        mode = None
-    if mode is not None and not stat.S_ISSOCK(mode):
-        kind = ("a regular file" if stat.S_ISREG(mode) else "a directory" if stat.S_ISDIR(mode)
-                else "not a socket")
-        return (f"connection refused: it is {kind}, not a socket (give --socket the path ambd "
-                "prints at start, or set AMBD_SOCKET)")
-    return "connection refused (a stale socket: ambd is not running)"
-
-
-class CannotConnect(Exception):
-    """The daemon could not be reached or stopped answering (exit 3)."""
-
-
-class Refused(Exception):
-    """The daemon answered ``ok: false`` (exit 1)."""
-
-
-class Client:
-    """A blocking control-socket client (one connection, requests answered in order)."""
-
-    def __init__(self, path: str, timeout: float = 10.0):
-        self.path = path
-        self.timeout = timeout
-        self._sock: socket.socket | None = None
-        self._buf = bytearray()
-        self._ids = itertools.count(1)
-        self.pending_events: list[dict] = []
-
-    def connect(self) -> "Client":
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        sock.settimeout(self.timeout)
-        try:
-            sock.connect(self.path)
-        except FileNotFoundError:
-            sock.close()
-            raise CannotConnect(f"cannot connect to {self.path}: no such socket (is ambd running? "
-                                "give --socket PATH or set AMBD_SOCKET)") from None
-        except PermissionError:
-            sock.close()
-            raise CannotConnect(f"cannot connect to {self.path}: permission denied (the socket "
-                                "admits root, the daemon's user and its group; are you in it?)") from None
-        except ConnectionRefusedError:
-            sock.close()
-            raise CannotConnect(f"cannot connect to {self.path}: {_refused_why(self.path)}") \
-                from None
-        except socket.timeout:
-            sock.close()
-            raise CannotConnect(f"cannot connect to {self.path}: timed out after "
-                                f"{self.timeout:g} s") from None
-        except OSError as exc:
-            sock.close()
-            raise CannotConnect(f"cannot connect to {self.path}: {exc.strerror or exc}") from None
-        self._sock = sock
-        return self
-
-    def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-
-    def __enter__(self):
-        return self.connect() if self._sock is None else self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def send(self, obj: dict) -> None:
-        assert self._sock is not None, "connect() first"
-        data = (json.dumps(obj, allow_nan=False) + "\n").encode()
-        try:
-            self._sock.sendall(data)
-        except OSError as exc:
-            raise CannotConnect(f"lost the connection to {self.path}: {exc.strerror or exc}") from None
-
-    def read_message(self, timeout: float | None = None) -> dict:
-        """The next line from the daemon as an object (a reply or an event)."""
-        assert self._sock is not None, "connect() first"
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0:
-                line = bytes(self._buf[:nl])
-                del self._buf[: nl + 1]
-                if not line.strip():
-                    continue
-                try:
-                    msg = json.loads(line)
-                except ValueError:
-                    raise CannotConnect(f"the daemon at {self.path} sent a line that is not "
-                                        f"JSON: {line[:80]!r}") from None
-                if not isinstance(msg, dict):
-                    raise CannotConnect(f"the daemon at {self.path} sent a non-object: {line[:80]!r}")
-                return msg
-            if len(self._buf) > MAX_REPLY:
-                raise CannotConnect(f"the daemon at {self.path} sent a line over {MAX_REPLY} bytes")
-            if deadline is not None:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise CannotConnect(f"no answer from {self.path} within {timeout:g} s")
-                self._sock.settimeout(left)
-            else:
-                self._sock.settimeout(None)
-            try:
-                chunk = self._sock.recv(65536)
-            except socket.timeout:
-                raise CannotConnect(f"no answer from {self.path} within {timeout:g} s") from None
-            except OSError as exc:
-                raise CannotConnect(f"lost the connection to {self.path}: "
-                                    f"{exc.strerror or exc}") from None
-            if not chunk:
-                raise CannotConnect(f"the daemon closed the connection on {self.path}")
-            self._buf += chunk
-
-    def call(self, cmd: str, timeout: float | None = None, **fields) -> dict:
-        """Send one request and return the reply's fields (without ``id``/``ok``).
-        Raises :class:`Refused` with the daemon's message, or :class:`CannotConnect`."""
-        if self._sock is None:
-            self.connect()
-        req_id = next(self._ids)
-        self.send({"id": req_id, "cmd": cmd, **{k: v for k, v in fields.items() if v is not None}})
-        timeout = self.timeout if timeout is None else timeout
-        while True:
-            msg = self.read_message(timeout)
-            if "ok" not in msg:                 # an event of a subscription on this connection
-                self.pending_events.append(msg)
-                continue
-            if msg.get("id") not in (req_id, None):
-                continue
-            if not msg.get("ok"):
-                raise Refused(str(msg.get("error", "refused (no reason given)")))
-            return {k: v for k, v in msg.items() if k not in ("id", "ok")}
-
-    def subscribe(self, rate_hz: float, timeout: float | None = None) -> Iterator[dict]:
-        """Subscribe on this connection; yields each telemetry event's ``data`` (with the
-        ``dropped`` count added as ``_dropped``) until the stream ends."""
-        self.call("subscribe", rate_hz=rate_hz)
-        while True:
-            msg = self.pending_events.pop(0) if self.pending_events else self.read_message(timeout)
-            ev = msg.get("event")
-            if ev == "telemetry":
-                data = dict(msg.get("data") or {})
-                data["_dropped"] = msg.get("dropped", 0)
-                yield data
-            elif ev == "end":
-                return
-
-
-# ------------------------------------------------------------------------------------------
-# output helpers
-
-def _print_json(obj: Any) -> None:
-    print(json.dumps(obj, indent=2, sort_keys=False))
-
-
-def _mode_text(a: dict) -> str:
-    """The error mode in use; with `error: auto` marked so (`auto:force`)."""
-    mode = a.get("mode")
-    if mode is None:
-        return "-"
-    return f"auto:{mode}" if a.get("error") == "auto" else str(mode)
-
-
-def _fmt(v: Any, spec: str = "") -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float) and spec:
-        return format(v, spec)
-    if isinstance(v, (list, tuple)):
-        return ",".join(_fmt(x) for x in v)
-    return str(v)
-
-
-def _print_tree(obj: Any, indent: int = 0) -> None:
-    pad = "  " * indent
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            if isinstance(v, dict):
-                print(f"{pad}{k}:")
-                _print_tree(v, indent + 1)
-            else:
-                print(f"{pad}{k}: {_fmt(v)}")
-    else:
-        print(f"{pad}{_fmt(obj)}")
-
-
-def _pct(d: Any, key: str) -> str:
-    if isinstance(d, dict):
-        return _fmt(d.get(key), ".0f")
-    return "-"
-
-
-def render_status(st: dict) -> str:
-    """A terminal rendering of the status object (used by ``status`` and ``watch``)."""
-    lines = []
-    drv = st.get("driver") or {}
-    lines.append(f"ambd {st.get('state', '?')}   driver {drv.get('kind', '?')} "
-                 f"(frames {_fmt(drv.get('frames_in'))}, bad {_fmt(drv.get('frames_bad'))}, "
-                 f"seq gaps {_fmt(drv.get('seq_gaps'))})")
-    lines.append(f"speed {_fmt(st.get('rpm'), '.0f')} rpm   tach {_fmt(st.get('tach'))}")
-    lp = st.get("loop") or {}
-    wl, cu = lp.get("wake_latency_us"), lp.get("compute_us")
-    dl = (f"deadline misses {_fmt(lp.get('deadline_misses'))}"
-          if lp.get("deadlines", True) else "lockstep: no deadline")
-    lines.append(f"loop {_fmt(lp.get('rate_hz'), '.0f')} Hz   ticks {_fmt(lp.get('ticks'))}   "
-                 f"{dl}   wake p99 {_pct(wl, 'p99')} us "
-                 f"max {_pct(wl, 'max')} us   compute p99 {_pct(cu, 'p99')} us max {_pct(cu, 'max')} us")
-    lines.append(f"samples sent {_fmt(lp.get('samples_sent'))}   processed "
-                 f"{_fmt(lp.get('samples_processed'))}   lost {_fmt(lp.get('samples_lost'))}   "
-                 f"commands late {_fmt(lp.get('commands_late'))} (bridged)   unbridged "
-                 f"{_fmt(lp.get('periods_unbridged'))}   horizon {_fmt(lp.get('horizon_ms'))} ms   "
-                 f"host p99.9 {_pct(lp.get('host_latency_us'), 'p999')} us")
-    lines.append("")
-    lines.append(f"{'axis':<5}{'on':<4}{'algorithm':<11}{'mu':>10}  {'state':<11}{'fault':<15}"
-                 f"{'runout um':>10}{'atten dB':>10}{'corr V':>9}{'|w|':>9}  {'mode':<13}"
-                 f"{'headroom':>9}{'orbit mgn':>10}")
-    axes = st.get("axes") or {}
-    for name in AXES:
-        a = axes.get(name)
-        if not isinstance(a, dict):
-            continue
-        lines.append(f"{name:<5}{_fmt(a.get('enabled')):<4}{_fmt(a.get('algorithm')):<11}"
-                     f"{_fmt(a.get('mu'), '.4g'):>10}  {_fmt(a.get('state')):<11}"
-                     f"{_fmt(a.get('fault')):<15}{_fmt(a.get('runout_um'), '.2f'):>10}"
-                     f"{_fmt(a.get('attenuation_db'), '.1f'):>10}{_fmt(a.get('correction_v'), '.3f'):>9}"
-                     f"{_fmt(a.get('weight_norm'), '.3g'):>9}  {_mode_text(a):<13}"
-                     f"{_fmt(a.get('headroom'), '+.2f'):>9}{_fmt(a.get('orbit_margin'), '+.2f'):>10}")
-    ar = (st.get("safety") or {}).get("auto_reset")
-    if isinstance(ar, dict) and isinstance(ar.get("axes"), dict):
-        faults = ", ".join(ar.get("faults") or []) or "none"
-        parts = []
-        for name in AXES:
-            x = ar["axes"].get(name)
-            if not isinstance(x, dict):
-                continue
-            txt = f"{name} {_fmt(x.get('auto_resets'))}"
-            if x.get("exhausted"):
-                txt += " EXHAUSTED (ambctl reset)"
-            elif x.get("pending"):
-                txt += f" pending {x['pending']}"
-            parts.append(txt)
-        lines.append("")
-        lines.append(f"auto reset of {faults} after {_fmt(ar.get('after_s'), 'g')} s, at most "
-                     f"{_fmt(ar.get('max_resets'))} per {_fmt(ar.get('window_s'), 'g')} s: "
-                     + ", ".join(parts))
-    ident = st.get("identify")
-    if isinstance(ident, dict) and ident.get("running"):
-        lines.append("")
-        lines.append(f"identify: {_fmt(ident.get('phase'))}, {_fmt(ident.get('ticks'))}/"
-                     f"{_fmt(ident.get('ticks_total'))} probe ticks")
-    return "\n".join(lines)
-
-
-def _describe_change(key: str, res: dict) -> str:
-    axes = res.get("axes")
-    if isinstance(axes, dict) and axes:
-        parts = []
-        for name, ch in axes.items():
-            if isinstance(ch, dict) and ("old" in ch or "new" in ch):
-                parts.append(f"{name} {_fmt(ch.get('old'))} -> {_fmt(ch.get('new'))}")
-            else:
-                parts.append(f"{name} {_fmt(ch)}")
-        return f"{res.get('key', key)}: " + ", ".join(parts)
-    return f"{key}: " + json.dumps(res)
 
 
 # ------------------------------------------------------------------------------------------
@@ -396,7 +107,7 @@ def _axis_type(text: str) -> str:
 def cmd_status(args, client: Client) -> int:
     st = client.call("status")
     if args.json:
-        _print_json(st)
+        print_json(st)
     else:
         print(render_status(st))
     return EXIT_OK
@@ -406,9 +117,9 @@ def cmd_get(args, client: Client) -> int:
     axes = _axes_arg([args.axis] if args.axis else None)
     res = client.call("get", key=args.key, axis=axes[0] if axes else None)
     if args.json:
-        _print_json(res)
+        print_json(res)
     else:
-        _print_tree(res)
+        print_tree(res)
     return EXIT_OK
 
 
@@ -420,9 +131,9 @@ def cmd_set(args, client: Client) -> int:
         return EXIT_USAGE
     res = client.call("set", key=args.key, value=value, axes=_axes_arg(args.axis))
     if args.json:
-        _print_json(res)
+        print_json(res)
     else:
-        print(_describe_change(args.key, res))
+        print(describe_change(args.key, res))
     return EXIT_OK
 
 
@@ -433,7 +144,7 @@ def _cmd_axes(name: str):
         axes = _axes_arg(args.axes)
         res = client.call(name, axes=axes)
         if args.json:
-            _print_json(res)
+            print_json(res)
         else:
             done = res.get("axes")
             if isinstance(done, dict):
@@ -451,9 +162,9 @@ def cmd_identify(args, client: Client) -> int:
     else:
         res = client.call("identify", timeout=args.wait)
     if args.json:
-        _print_json(res)
+        print_json(res)
     else:
-        _print_tree(res)
+        print_tree(res)
     return EXIT_OK
 
 
@@ -517,16 +228,16 @@ def cmd_version(args, client: None) -> int:
             res = c.call("version")
     except CannotConnect as exc:
         if args.json:
-            _print_json({"ambctl": mine, "daemon": None, "error": str(exc)})
+            print_json({"ambctl": mine, "daemon": None, "error": str(exc)})
         else:
             print(f"ambctl {mine}")
         print(f"ambctl: no daemon version: {exc}", file=sys.stderr)
         return EXIT_CONNECT
     if args.json:
-        _print_json({"ambctl": mine, "daemon": res})
+        print_json({"ambctl": mine, "daemon": res})
     else:
         print(f"ambctl {mine}")
-        print("ambd " + " ".join(f"{k}={_fmt(v)}" for k, v in res.items()))
+        print("ambd " + " ".join(f"{k}={fmt_value(v)}" for k, v in res.items()))
     return EXIT_OK
 
 
@@ -560,7 +271,7 @@ def cmd_watch(args, client: Client) -> int:
 def cmd_record(args, client: Client) -> int:
     if args.stop:
         res = client.call("record", action="stop")
-        _print_json(res) if args.json else _print_tree(res)
+        print_json(res) if args.json else print_tree(res)
         return EXIT_OK
     if not args.file:
         print("ambctl record: argument FILE: required (or --stop)", file=sys.stderr)
@@ -596,17 +307,17 @@ def cmd_record(args, client: Client) -> int:
         st = client.call("record", action="stop")
         print("ambctl record: interrupted; recording stopped", file=sys.stderr)
     if args.json:
-        _print_json(st)
+        print_json(st)
     else:
-        print(f"wrote {st.get('path', path)}: {_fmt(st.get('rows'))} rows, "
-              f"{_fmt(st.get('gaps'))} gaps, {_fmt(st.get('missing_ticks'))} ticks missing, "
-              f"{_fmt(st.get('missed_samples'))} board samples missed"
+        print(f"wrote {st.get('path', path)}: {fmt_value(st.get('rows'))} rows, "
+              f"{fmt_value(st.get('gaps'))} gaps, {fmt_value(st.get('missing_ticks'))} ticks missing, "
+              f"{fmt_value(st.get('missed_samples'))} board samples missed"
               + (", complete" if st.get("complete") else ", INCOMPLETE"))
     if st.get("error"):
         print(f"ambctl record: the daemon reports: {st['error']}", file=sys.stderr)
     if not st.get("complete"):
-        print(f"ambctl record: incomplete: {_fmt(st.get('missing_ticks'))} of "
-              f"{_fmt(st.get('span_ticks'))} ticks have no row (ended: {st.get('ended')}); "
+        print(f"ambctl record: incomplete: {fmt_value(st.get('missing_ticks'))} of "
+              f"{fmt_value(st.get('span_ticks'))} ticks have no row (ended: {st.get('ended')}); "
               f"the sidecar {st.get('path', path)}.json lists them", file=sys.stderr)
         return EXIT_REFUSED
     return EXIT_OK
@@ -622,7 +333,7 @@ def cmd_plot(args, client: None) -> int:
         print(f"ambctl plot: {exc}", file=sys.stderr)
         return EXIT_LOCAL
     if args.json:
-        _print_json(info)
+        print_json(info)
         return EXIT_OK
     missing = []
     if info["missing_ticks"] is not None:

@@ -134,10 +134,10 @@ def wait_ready_line(proc, err_path, timeout: float, *, mark: int = 0, poll_s: fl
 
 def wait_control(proc, sock: str, timeout: float, *, poll_s: float, exited, error=_failed):
     """Wait until ``ambd`` (``proc``) answers ``version`` on its control socket ``sock``; the
-    connected ``daemon.ambctl.Client`` (5 s call timeout).  Raises ``error(exited(returncode))``
+    connected ``daemon.ambctl_client.Client`` (5 s call timeout).  Raises ``error(exited(returncode))``
     if ambd exits first, ``error("ambd did not become ready")`` once ``timeout`` s have passed;
     ``error`` defaults to a pytest failure."""
-    from daemon.ambctl import Client
+    from daemon.ambctl_client import Client
     end = time.monotonic() + timeout
     ctl = Client(sock, timeout=5.0)
     while True:
@@ -160,7 +160,7 @@ class Poller(threading.Thread):
 
     def __init__(self, sock: str, period_s: float = 0.01):
         super().__init__(daemon=True)
-        from daemon.ambctl import Client
+        from daemon.ambctl_client import Client
         self.client = Client(sock, timeout=5.0)
         self.period_s = period_s
         self.obs: list[tuple[float, dict]] = []

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from daemon import ambctl
+from daemon import ambctl, ambctl_client
 from daemon.control import ControlServer
 from test_control import AXES, FakeAPI
 
@@ -201,19 +201,26 @@ def test_console_script_exit_codes(tmp_path):
 
 
 def test_default_socket_path(tmp_path):
-    assert ambctl.default_socket_path({"AMBD_SOCKET": "/x/y.sock"}) == "/x/y.sock"
-    if not os.path.exists(ambctl.SYSTEM_SOCKET_PATH):
-        assert ambctl.default_socket_path({"XDG_RUNTIME_DIR": "/run/user/7"}) == \
+    assert ambctl_client.default_socket_path({"AMBD_SOCKET": "/x/y.sock"}) == "/x/y.sock"
+    if not os.path.exists(ambctl_client.SYSTEM_SOCKET_PATH):
+        assert ambctl_client.default_socket_path({"XDG_RUNTIME_DIR": "/run/user/7"}) == \
             "/run/user/7/ambd/control.sock"
-        assert ambctl.default_socket_path({}) == f"/tmp/ambd-{os.getuid()}/control.sock"
+        assert ambctl_client.default_socket_path({}) == f"/tmp/ambd-{os.getuid()}/control.sock"
+
+
+def test_ambctl_axes_are_the_drivers_axes():
+    """ambctl spells the axis names itself (importing drivers would cost it a second per
+    command); they must stay the project's."""
+    from drivers.sample import AXES as DRIVER_AXES
+    assert ambctl_client.AXES == DRIVER_AXES
 
 
 def test_default_socket_path_agrees_with_the_daemon():
     from daemon import config
     env = {"XDG_RUNTIME_DIR": "/run/user/7"}
-    if not os.path.exists(ambctl.SYSTEM_SOCKET_PATH):
-        assert ambctl.default_socket_path(env) == config.default_socket_path(env)
-        assert ambctl.default_socket_path({}) == config.default_socket_path({})
+    if not os.path.exists(ambctl_client.SYSTEM_SOCKET_PATH):
+        assert ambctl_client.default_socket_path(env) == config.default_socket_path(env)
+        assert ambctl_client.default_socket_path({}) == config.default_socket_path({})
 
 
 def test_parse_value():
@@ -461,11 +468,11 @@ def test_live_daemon_mu_and_twenty_clients(tmp_path, cpu_noise):
         c = None
         while time.monotonic() < deadline and proc.poll() is None:
             try:
-                c = ambctl.Client(sock, timeout=10).connect()
+                c = ambctl_client.Client(sock, timeout=10).connect()
                 if c.call("status")["loop"]["ticks"] > 2000:
                     break
                 c.close()
-            except (ambctl.CannotConnect, ambctl.Refused):
+            except (ambctl_client.CannotConnect, ambctl_client.Refused):
                 pass
             time.sleep(0.3)
         assert proc.poll() is None, (tmp_path / "ambd.err").read_text()[-2000:]
@@ -561,7 +568,7 @@ def test_live_daemon_mu_and_twenty_clients(tmp_path, cpu_noise):
 
         def worker(k):
             try:
-                with ambctl.Client(sock, timeout=10) as w:
+                with ambctl_client.Client(sock, timeout=10) as w:
                     for i in range(15):
                         t_0 = time.monotonic()
                         st_ = w.call("status")

@@ -333,7 +333,7 @@ def test_saturation_fault_zero_is_never(monkeypatch):
 
 
 def test_ambctl_status_shows_the_automatic_resets():
-    from daemon.ambctl import render_status
+    from daemon.ambctl_format import render_status
     ar = {"faults": ["displacement_limit", "error_growth"], "after_s": 1.0, "max_resets": 3,
           "window_s": 600.0,
           "axes": {"1x": {"auto_resets": 3, "in_window": 3, "exhausted": True, "pending": None,

@@ -187,7 +187,7 @@ def converged(request, tmp_path_factory, cpu_noise_module):
         bench.wait_ready()
         d = Daemon(tmp, "ambd", transport, link=link, group=group, seconds=RUN_S, axes=None)
         d.wait_ready()
-        from daemon.ambctl import Client
+        from daemon.ambctl_client import Client
         with Client(d.sock, timeout=5.0) as ctl:
             _record(ctl, tmp / "run.csv", RUN_S)
         t_on, _ = d.poller.wait_for(lambda s: all(s["axes"][a]["enabled"] for a in AXES), 10,
@@ -274,7 +274,7 @@ def _converge(d: "Daemon", timeout=5.0, max_resets=3):
     the way (a late sample kicks this plant: see test_lms_stays_converged...) is cleared the
     way an operator would, by ``reset``, at most ``max_resets`` times.  (seconds, status,
     resets); seconds is None if 20 dB was not reached."""
-    from daemon.ambctl import Client
+    from daemon.ambctl_client import Client
     resets = 0
     t0 = time.monotonic()
     i = len(d.poller.obs)
@@ -332,7 +332,7 @@ def test_bench_killed_safe_nothing_sent_keeps_running_and_recovers(tmp_path, cpu
         adapting = (lambda s: s["axes"]["1x"]["state"] in ("converging", "locked")  # noqa: E731
                     and s["axes"]["1x"]["fault"] is None and abs(s["axes"]["1x"]["weight_norm"]) > 0)
         if t20a is None:          # the OS spoiled it (a latched guard fault): live again at least
-            from daemon.ambctl import Client
+            from daemon.ambctl_client import Client
             with Client(d.sock, timeout=5.0) as ctl:
                 ctl.call("reset", axes=["1x"])
             d.poller.wait_for(adapting, 10, "1x adapting again after a reset", d.proc)

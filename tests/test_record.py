@@ -270,17 +270,17 @@ def lockstep(tmp_path_factory):
     proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "--config", str(cfg), "--sim",
                              "--lockstep", "--socket", sock, "--log-format", "json"],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
-    from daemon import ambctl
+    from daemon.ambctl_client import CannotConnect, Client, Refused
     deadline = time.monotonic() + 700
     try:
         while True:
             assert proc.poll() is None, (d / "ambd.err").read_text()[-3000:]
             assert time.monotonic() < deadline, "ambd did not start"
             try:
-                with ambctl.Client(sock, timeout=10).connect() as c:
+                with Client(sock, timeout=10).connect() as c:
                     if c.call("status")["loop"]["ticks"] > 2000:
                         break
-            except (ambctl.CannotConnect, ambctl.Refused):
+            except (CannotConnect, Refused):
                 pass
             time.sleep(0.3)
         yield {"proc": proc, "sock": sock, "dir": rec_dir, "env": env, "tmp": d}
@@ -354,8 +354,8 @@ def test_stalled_supervisor_loses_telemetry_and_the_sidecar_counts_it(lockstep):
         while not sidecar_path(path).exists():
             assert time.monotonic() - t0 < 60 and cmd.poll() is None, cmd.communicate()
             time.sleep(0.01)
-        from daemon import ambctl
-        with ambctl.Client(lockstep["sock"], timeout=10).connect() as c:
+        from daemon.ambctl_client import Client
+        with Client(lockstep["sock"], timeout=10).connect() as c:
             os.kill(loop, signal.SIGCONT)
             # the first rows drained fix the span's start; stall the supervisor right then
             while c.call("record", action="status")["rows"] == 0:
