@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.sample import AXES
 from recfile import Record, RecordError, read_record
 
-AXES = ("1x", "1y", "2x", "2y")
 SEQ_MOD = 1 << 32
 MIN_REVS = 3              # shortest runout window, whole revolutions
 MIN_SPECTRUM_REVS = 10    # shortest spectrum window (resolution: a tenth of the running speed)
@@ -304,18 +304,40 @@ def _panel(fig, ax, name: str) -> dict:
             "bbox_px": [int(bb.x0), int(h - bb.y1), int(math.ceil(bb.x1)), int(math.ceil(h - bb.y0))]}
 
 
-def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> dict:
-    """Write the PNG of a record to ``out``; return the summary (docs/operating.md)."""
-    rec = read_record(path)
-    t, disp, source = record_displacement_um(rec)
-    cols, meta = rec.columns, rec.meta
+@dataclass
+class _Prepared:
+    """A record made ready to draw: its time base, gaps, speed and LMS switch-on."""
+
+    rec: Record
+    t: np.ndarray             # record time, s (the ``t`` column or from fs_hz)
+    t_rel: np.ndarray         # time from the record's first finite time, s
+    disp: dict                # {axis: displacement µm}
+    dt: float
+    fs: float
+    br: Breaks
+    segs: list                # gap-free stretches [a, b) of rows
+    rpm_col: str | None
+    rpm: float | None
+    spr: float | None         # samples per revolution (None without a speed)
+    span: float               # seconds covered, the time lost at the end included
+    merge: float              # gap / fault spans closer than this are merged when shaded
+    on: list                  # [(axes, t_rel)] where the LMS went on
+    i_on: int | None          # row of the first switch-on
+    faults: list
+
+
+def _pyplot():
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
         raise RecordError("plotting needs matplotlib: pip install 'ambalance[plot]'") from None
-    from lms_core.measure import sync_amplitude
+    return plt
+
+
+def _prepare(path: str, rec: Record, t: np.ndarray, disp: dict) -> _Prepared:
+    cols, meta = rec.columns, rec.meta
     fin = np.isfinite(t)
     if fin.sum() < 8:
         raise RecordError(f"{path}: fewer than eight rows with a time")
@@ -326,73 +348,85 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
     fs = 1.0 / dt
     t_rel = t - t[fin][0]
     br = find_breaks(rec, t, disp, dt)
-    segs = segments(br.irregular)
     rpm_col = next((c for c in cols if c.lower() in ("rpm", "speed_rpm")), None)
     rpm = float(np.nanmedian(cols[rpm_col])) if rpm_col is not None else meta.get("rpm")
     rpm = rpm if isinstance(rpm, (int, float)) and math.isfinite(rpm) and rpm > 0 else None
-    spr = fs * 60.0 / rpm if rpm else None
-    n = len(t)
     span = float(np.nanmax(t_rel)) + dt + br.tail_s
     merge = span / MAX_SHADES
     on = lms_on_times(rec, t_rel, float(t[fin][0]))
-    i_on = int(np.searchsorted(t_rel, on[0][1])) if on else None
-    faults = fault_spans(rec, t_rel, merge)
+    return _Prepared(rec=rec, t=t, t_rel=t_rel, disp=disp, dt=dt, fs=fs, br=br,
+                     segs=segments(br.irregular), rpm_col=rpm_col, rpm=rpm,
+                     spr=fs * 60.0 / rpm if rpm else None, span=span, merge=merge, on=on,
+                     i_on=int(np.searchsorted(t_rel, on[0][1])) if on else None,
+                     faults=fault_spans(rec, t_rel, merge))
 
-    # --- the windows: whole revolutions of gap-free samples --------------------------------
-    def window(want_revs, before=None, prefer="latest", seconds=None, min_revs=MIN_REVS):
-        if spr is None:          # no speed: no revolutions; a plain gap-free stretch
-            k = int(round((seconds or window_s) * fs))
-            best = [(a, min(b, before or b)) for a, b in segs if min(b, before or b) - a >= 8]
-            if not best:
-                return None, "no gap-free stretch of 8 samples"
-            a, b = best[-1] if prefer == "latest" else best[0]
-            k = min(k, b - a)
-            return ((b - k, b, None) if prefer == "latest" else (a, a + k, None)), None
-        w = whole_rev_window(segs, spr, want_revs, before, prefer, min_revs)
-        if w is None:
-            return None, (f"no gap-free stretch of {min_revs} whole revolutions"
-                          + ("" if before is None else " before the LMS went on")
-                          + f" (longest: {_longest_revs(segs, spr, before):.1f})")
-        return w, None
 
-    rev_hz = rpm / 60.0 if rpm else None
+def _window(p: _Prepared, want_revs: int, window_s: float, before=None, prefer="latest",
+            seconds=None, min_revs=MIN_REVS):
+    """``((i0, i1, revs), None)``: whole revolutions of gap-free samples (a plain gap-free
+    stretch without a speed), or ``(None, why not)``."""
+    if p.spr is None:          # no speed: no revolutions; a plain gap-free stretch
+        k = int(round((seconds or window_s) * p.fs))
+        best = [(a, min(b, before or b)) for a, b in p.segs if min(b, before or b) - a >= 8]
+        if not best:
+            return None, "no gap-free stretch of 8 samples"
+        a, b = best[-1] if prefer == "latest" else best[0]
+        k = min(k, b - a)
+        return ((b - k, b, None) if prefer == "latest" else (a, a + k, None)), None
+    w = whole_rev_window(p.segs, p.spr, want_revs, before, prefer, min_revs)
+    if w is None:
+        return None, (f"no gap-free stretch of {min_revs} whole revolutions"
+                      + ("" if before is None else " before the LMS went on")
+                      + f" (longest: {_longest_revs(p.segs, p.spr, before):.1f})")
+    return w, None
+
+
+def _windows(p: _Prepared, window_s: float) -> dict:
+    """The runout, orbit and spectrum windows (each ``(window or None, why not)``) and the
+    labels of the before/after pair."""
+    rev_hz = p.rpm / 60.0 if p.rpm else None
     want_runout = max(MIN_REVS, int(round(window_s * rev_hz))) if rev_hz else 0
     want_spec = max(MIN_SPECTRUM_REVS, int(round(SPECTRUM_S * rev_hz))) if rev_hz else 0
-    run_w, run_why = window(want_runout, seconds=window_s)
-    spec_after, why_after = window(want_spec, seconds=SPECTRUM_S, min_revs=MIN_SPECTRUM_REVS)
-    orb_after, why_oa = window(ORBIT_REVS)
-    if i_on is not None:
-        orb_before, why_ob = window(ORBIT_REVS, before=i_on)
-        spec_before, why_before = window(want_spec, before=i_on, seconds=SPECTRUM_S,
-                                         min_revs=MIN_SPECTRUM_REVS)
-        before_label, after_label = "before the LMS went on", "at the end"
+    w = {"runout": _window(p, want_runout, window_s, seconds=window_s),
+         "spec_after": _window(p, want_spec, window_s, seconds=SPECTRUM_S,
+                               min_revs=MIN_SPECTRUM_REVS),
+         "orbit_after": _window(p, ORBIT_REVS, window_s)}
+    if p.i_on is not None:
+        w["orbit_before"] = _window(p, ORBIT_REVS, window_s, before=p.i_on)
+        w["spec_before"] = _window(p, want_spec, window_s, before=p.i_on, seconds=SPECTRUM_S,
+                                   min_revs=MIN_SPECTRUM_REVS)
+        w["labels"] = ("before the LMS went on", "at the end")
     else:
-        orb_before, why_ob = window(ORBIT_REVS, prefer="first")
-        spec_before, why_before = window(want_spec, prefer="first", seconds=SPECTRUM_S,
-                                         min_revs=MIN_SPECTRUM_REVS)
-        before_label, after_label = "at the start", "at the end"
+        w["orbit_before"] = _window(p, ORBIT_REVS, window_s, prefer="first")
+        w["spec_before"] = _window(p, want_spec, window_s, prefer="first", seconds=SPECTRUM_S,
+                                   min_revs=MIN_SPECTRUM_REVS)
+        w["labels"] = ("at the start", "at the end")
+    return w
 
-    # --- runout -----------------------------------------------------------------------------
+
+def _runout(p: _Prepared, run_w) -> tuple[dict, str]:
+    """``({axis: runout µm}, method)`` over the runout window (empty without one)."""
+    from lms_core.measure import sync_amplitude
     runout: dict = {}
     method = "synchronous 1x, zero-to-peak"
-    angle = None
     if run_w is not None:
         i0, i1, _ = run_w
-        angle = _angle(rec, t, i0, i1, rpm_col, rpm)
+        angle = _angle(p.rec, p.t, i0, i1, p.rpm_col, p.rpm)
         if angle is None:
             method = "half peak-to-peak"
-        for a, d in disp.items():
+        for a, d in p.disp.items():
             seg = d[i0:i1]
             runout[a] = float(sync_amplitude(seg, angle, 1)[0]) if angle is not None \
                 else float((seg.max() - seg.min()) / 2.0)
+    return runout, method
 
-    # --- the figure -------------------------------------------------------------------------
-    fig = plt.figure(figsize=(12, 14), dpi=dpi)
-    gs = fig.add_gridspec(4, 4, height_ratios=(1, 1, 1.1, 1), hspace=0.55, wspace=0.45,
-                          left=0.07, right=0.83, top=0.96, bottom=0.05)
+
+def _draw_time(fig, gs, p: _Prepared, path: str):
+    """The X and Y displacement against time (paper Fig. 11); returns the two axes."""
+    br, t_rel, disp, dt = p.br, p.t_rel, p.disp, p.dt
     ax_x = fig.add_subplot(gs[0, :])
     ax_y = fig.add_subplot(gs[1, :], sharex=ax_x)
-    gap_spans = _spans(br.irregular, t_rel, merge)
+    gap_spans = _spans(br.irregular, t_rel, p.merge)
     for ax, plane in ((ax_x, "x"), (ax_y, "y")):
         # the larger trace first, so the smaller one is not hidden under it
         order = sorted((b + plane for b in ("1", "2") if b + plane in disp),
@@ -410,43 +444,44 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
             end = float(np.nanmax(t_rel))
             ax.axvspan(end, end + br.tail_s, color="0.55", alpha=0.35, lw=0,
                        label=None if gap_spans else "missing samples")
-        for k, f in enumerate(faults):
+        for k, f in enumerate(p.faults):
             ax.axvspan(f["t0_s"], f["t1_s"] + dt, color="red", alpha=0.18, lw=0,
                        label="fault" if k == 0 else None)
-        for k, (axes_on, t_on) in enumerate(on):
+        for k, (axes_on, t_on) in enumerate(p.on):
             ax.axvline(t_on, color="k", ls="--", lw=1.0,
                        label=f"LMS on ({axes_on})" if k < 3 else None)
         ax.set_ylabel(f"{plane.upper()} displacement (µm)")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0)
-    ax_x.set_xlim(0, span)
+    ax_x.set_xlim(0, p.span)
     ax_x.set_title(f"{os.path.basename(path)}: displacement against time (cf. paper Fig. 11)"
                    + (f"; {br.gap_rows} gap(s), {br.missing_samples} samples missing"
                       if br.gap_rows or br.missing_samples else ""))
     ax_y.set_xlabel("time from the start of the record (s)")
+    return ax_x, ax_y
 
-    def wlabel(w, label):
-        i0, i1, revs = w
-        r = f"{revs} rev, " if revs else ""
-        return f"{label}: {r}{t_rel[i0]:.3f}–{t_rel[i1 - 1] + dt:.3f} s"
 
+def _draw_orbits(fig, gs, p: _Prepared, w: dict) -> list:
+    """Each bearing's orbit before and after; returns ``[(axes, panel name)]``."""
+    t_rel, disp, dt, spr = p.t_rel, p.disp, p.dt, p.spr
+    before_label, after_label = w["labels"]
     orbit_axes = []
-    for col, (b, (w, why, label, color)) in enumerate(
-            (b, o) for b in ("1", "2") for o in ((orb_before, why_ob, before_label, "C0"),
-                                                (orb_after, why_oa, after_label, "C1"))):
+    for col, (b, (win, why, label, color)) in enumerate(
+            (b, o) for b in ("1", "2") for o in ((*w["orbit_before"], before_label, "C0"),
+                                                (*w["orbit_after"], after_label, "C1"))):
         ax = fig.add_subplot(gs[2, col])
         orbit_axes.append((ax, f"orbit_{b}_{'before' if color == 'C0' else 'after'}"))
         x, y = disp.get(b + "x"), disp.get(b + "y")
         ax.set_title(f"bearing {b} orbit, {label}", fontsize=9)
-        if x is None or y is None or w is None:
+        if x is None or y is None or win is None:
             ax.text(0.5, 0.5, "no orbit:\n" + textwrap.fill(why or f"no {b}x/{b}y columns", 30),
                     ha="center", va="center", transform=ax.transAxes, fontsize=8)
         else:
-            i0, i1, revs = w
+            i0, i1, revs = win
             nrev = revs if spr is not None else None
             ax.plot(x[i0:i1], y[i0:i1], ".", ms=2.5, color=color, alpha=0.7,
                     label=f"samples, {nrev} rev" if nrev else "samples")
-            ang = _angle(rec, t, i0, i1, rpm_col, rpm)
+            ang = _angle(p.rec, p.t, i0, i1, p.rpm_col, p.rpm)
             if ang is not None and spr is not None:
                 # the synchronous orbit: 1×..4× of the rotor angle fitted to every sample of
                 # the window, drawn over a whole revolution at 240 points
@@ -460,28 +495,41 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
         ax.set_xlabel("X (µm)")
         ax.set_ylabel("Y (µm)")
         ax.grid(True, alpha=0.3)
+    return orbit_axes
+
+
+def _draw_spectra(fig, gs, p: _Prepared, w: dict) -> tuple[list, list]:
+    """The displacement spectrum before and at the end; returns ``(spectra summary, axes)``."""
+    t_rel, dt, rpm = p.t_rel, p.dt, p.rpm
+    rev_hz = rpm / 60.0 if rpm else None
+    before_label, after_label = w["labels"]
+
+    def wlabel(win, label):
+        i0, i1, revs = win
+        r = f"{revs} rev, " if revs else ""
+        return f"{label}: {r}{t_rel[i0]:.3f}–{t_rel[i1 - 1] + dt:.3f} s"
 
     spectra = []
     spec_axes = []
-    for col, (w, why, label) in enumerate(((spec_before, why_before, before_label),
-                                          (spec_after, why_after, after_label))):
+    for col, (win, why, label) in enumerate(((*w["spec_before"], before_label),
+                                            (*w["spec_after"], after_label))):
         ax = fig.add_subplot(gs[3, 2 * col:2 * col + 2], sharey=spec_axes[0] if spec_axes else None)
         spec_axes.append(ax)
         info = {"label": label}
-        if w is None:
+        if win is None:
             ax.text(0.5, 0.5, f"no spectrum {label}:\n" + textwrap.fill(why, 60), ha="center", va="center",
                     transform=ax.transAxes, fontsize=9)
             ax.set_title(f"spectrum {label}: none")
             info["reason"] = why
         else:
-            i0, i1, revs = w
+            i0, i1, revs = win
             peaks = {}
-            for a, d in disp.items():
+            for a, d in p.disp.items():
                 f, spec = _spectrum(d[i0:i1], dt)
                 ax.semilogy(f[1:], np.maximum(spec[1:], 1e-6), lw=0.7, label=a.upper())
                 if rev_hz:
                     peaks[a] = round(float(spec[int(np.argmin(np.abs(f - rev_hz)))]), 4)
-            ax.set_title("spectrum " + wlabel(w, label), fontsize=10)
+            ax.set_title("spectrum " + wlabel(win, label), fontsize=10)
             info.update({"t0_s": round(float(t_rel[i0]), 6), "t1_s": round(float(t_rel[i1 - 1] + dt), 6),
                          "revolutions": revs, "samples": i1 - i0, "peak_1x_um": peaks})
         if rpm:
@@ -490,9 +538,28 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
         ax.set_xlabel("frequency (Hz)" + (f"; dotted: 1×, 2×, 3× of {rpm:.0f} rpm" if rpm else ""))
         ax.set_ylabel("amplitude, zero-to-peak (µm)")
         ax.grid(True, which="both", alpha=0.3)
-        if w is not None:
+        if win is not None:
             ax.legend(loc="upper right", fontsize=8)
         spectra.append(info)
+    return spectra, spec_axes
+
+
+def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> dict:
+    """Write the PNG of a record to ``out``; return the summary (docs/operating.md)."""
+    rec = read_record(path)
+    t, disp, source = record_displacement_um(rec)
+    plt = _pyplot()
+    p = _prepare(path, rec, t, disp)
+    w = _windows(p, window_s)
+    run_w, run_why = w["runout"]
+    runout, method = _runout(p, run_w)
+
+    fig = plt.figure(figsize=(12, 14), dpi=dpi)
+    gs = fig.add_gridspec(4, 4, height_ratios=(1, 1, 1.1, 1), hspace=0.55, wspace=0.45,
+                          left=0.07, right=0.83, top=0.96, bottom=0.05)
+    ax_x, ax_y = _draw_time(fig, gs, p, path)
+    orbit_axes = _draw_orbits(fig, gs, p, w)
+    spectra, spec_axes = _draw_spectra(fig, gs, p, w)
     fig.canvas.draw()
     panels = [_panel(fig, ax_x, "x_time"), _panel(fig, ax_y, "y_time"),
               *(_panel(fig, ax, name) for ax, name in orbit_axes),
@@ -504,17 +571,19 @@ def plot_record(path: str, out: str, window_s: float = 0.2, dpi: int = 90) -> di
         raise RecordError(f"cannot write {out}: {exc.strerror}") from None
     finally:
         plt.close(fig)
+    t_rel, dt, fs = p.t_rel, p.dt, p.fs
     if run_w is not None:
         i0, i1, revs = run_w
         run_info = {"t0_s": round(float(t_rel[i0]), 6), "t1_s": round(float(t_rel[i1 - 1] + dt), 6),
                     "revolutions": revs, "samples": i1 - i0}
     else:
         run_info = {"reason": run_why}
-    return {"png": out, "png_size": size, "rows": n, "gaps": br.gap_rows,
+    br = p.br
+    return {"png": out, "png_size": size, "rows": len(t), "gaps": br.gap_rows,
             "missing_ticks": br.missing_ticks, "missed_samples": br.missed_samples,
             "missing_samples": br.missing_samples,
-            "seconds": round(span, 6), "fs_hz": round(fs, 6), "rpm": rpm, "source": source,
+            "seconds": round(p.span, 6), "fs_hz": round(fs, 6), "rpm": p.rpm, "source": source,
             "window_s": None if run_w is None else round((run_w[1] - run_w[0]) / fs, 6),
             "runout_window": run_info, "runout_method": method, "runout_um": runout,
-            "lms_on_s": [{"axes": a, "t_s": tt} for a, tt in on], "faults": faults,
+            "lms_on_s": [{"axes": a, "t_s": tt} for a, tt in p.on], "faults": p.faults,
             "spectra": spectra, "panels": panels}
