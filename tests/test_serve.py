@@ -8,7 +8,6 @@ Two processes (the real plant): serial over a pty in real time at 2 kHz (watchdo
 from __future__ import annotations
 
 import json
-import math
 import os
 import random
 import signal
@@ -25,24 +24,12 @@ import drivers
 from drivers import protocol as P
 from drivers import sample as S
 from hil_sim import serve
+from tests._fakes import FakePlant
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(120)
 # the real plant steps in ~3 µs jitted but ~1.2 ms interpreted: 2 kHz real time needs the JIT
 # (needs_jit, conftest.py); the real-time runs go with a busy process per core (cpu_noise)
-
-
-class FakePlant:
-    def __init__(self, fs=2000.0):
-        self.fs = fs
-        self.n = 0
-        self.u_log = []
-
-    def step(self, u, sample):
-        self.n += 1
-        self.u_log.append(np.array(u))
-        sample[S.SENSOR:S.SENSOR + 4] = 0.3 * math.sin(2 * math.pi * 200 * self.n / self.fs) + 0.5 * u
-        sample[S.TACH_EDGE_AGE] = math.nan
 
 
 def parse(argv):
