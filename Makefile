@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba-cache
 
-.PHONY: all venv demo test bench soak clean install-service install-tools verify-service cli-docs firmware-host firmware firmware-tools qemu-smoke
+.PHONY: all venv demo test test-fast bench soak clean install-service install-tools verify-service cli-docs firmware-host firmware firmware-tools qemu-smoke
 
 all: test
 
@@ -22,6 +22,11 @@ demo: $(STAMP)
 
 test: $(STAMP) firmware-host firmware-tools
 	$(BIN)/python -m pytest -q
+
+# while developing: the suite without the tests marked realtime (wall-clock 2 kHz, pty/CAN,
+# QEMU) or slow (closed-loop runs of seconds); the markers are declared in pyproject.toml
+test-fast: $(STAMP) firmware-host firmware-tools
+	$(BIN)/python -m pytest -q -m "not realtime and not slow"
 
 # --- firmware/ (docs/firmware.md) ----------------------------------------------------------------
 # the C core as a shared library for amb-hil serve --board c and the conformance tests (system cc)
