@@ -21,8 +21,7 @@ from hypothesis import given, settings, strategies as st
 from daemon import control
 from daemon.control import ControlServer, RequestError, authorize, parse_request
 from daemon.errors import ControlError
-
-AXES = ("1x", "1y", "2x", "2y")
+from drivers.sample import AXES
 
 
 # ------------------------------------------------------------------------------------------
