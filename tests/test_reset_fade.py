@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from _procs import AmbdProc
 
-from daemon.ambctl import Client
+from daemon.ambctl_client import Client
 from lms_core.measure import sync_amplitude
 from recfile import read_record
 
