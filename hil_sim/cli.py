@@ -272,15 +272,15 @@ def _cmd_simulate(args) -> int:
         params = _load_params(args.params)
     except ParamError as exc:
         return _fail(args, f"argument --params: {exc}")
-    from .inject import EVENT_KINDS, InjectError, Injector
+    from .inject import PLANT_EVENT_KINDS, InjectError, Injector
     try:
         inj = Injector(args.inject, seed=args.seed, fs=args.fs)
-    except InjectError as exc:
-        return _fail(args, f"argument --inject: {exc}")
-    bad = [f.kind for f in inj.faults if f.kind not in EVENT_KINDS - {"die"}]
+    except InjectError as exc:      # the message already names the option and its spec
+        return _fail(args, str(exc))
+    bad = [(spec, f.kind) for spec, f in zip(args.inject, inj.faults) if f.kind not in PLANT_EVENT_KINDS]
     if bad:
-        return _fail(args, f"argument --inject: {bad[0]!r} is a link or sample fault; simulate takes "
-                           "the plant events mass_shed and speed_step")
+        return _fail(args, f"--inject {bad[0][0]!r}: {bad[0][1]!r} is a link or sample fault; simulate "
+                           "takes the plant events mass_shed and speed_step")
     plant = Plant(params, fs=args.fs, rpm=args.rpm, rpm_ramp=args.rpm_ramp, rpm_end=args.rpm_end,
                   imbalance=args.imbalance, seed=args.seed, noise=not args.no_noise)
     hook = (lambda k, pl: inj.before_step(pl, k / args.fs)) if inj else None

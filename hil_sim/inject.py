@@ -117,6 +117,28 @@ def parse_spec(spec: str) -> Fault:
     return Fault(kind, start, dur, params)
 
 
+#: the kinds a bench-less run takes (``amb-hil simulate --inject``, ``driver.sim.inject``): the
+#: plant events; ``die`` would kill the process that runs the plant (there: the daemon itself)
+PLANT_EVENT_KINDS = EVENT_KINDS - {"die"}
+
+
+def plant_event_problem(spec) -> str | None:
+    """None if ``spec`` is a valid plant event (:data:`PLANT_EVENT_KINDS`), else what is wrong
+    with it (one line, without the ``--inject SPEC:`` prefix of :class:`InjectError`)."""
+    if not isinstance(spec, str):
+        return "a spec string KIND@START[:KEY=VALUE,...]"
+    try:
+        f = parse_spec(spec)
+    except InjectError as e:
+        prefix = f"--inject {spec!r}: "
+        msg = str(e)
+        return msg[len(prefix):] if msg.startswith(prefix) else msg
+    if f.kind not in PLANT_EVENT_KINDS:
+        return (f"{f.kind!r} is not a plant event; expected one of "
+                f"{', '.join(sorted(PLANT_EVENT_KINDS))}")
+    return None
+
+
 def _imbalance_phase(plant) -> float:
     """The plant's current imbalance phase (a mass shed keeps it)."""
     ph = getattr(plant, "imbalance_phase_rad", None)

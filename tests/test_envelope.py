@@ -264,6 +264,12 @@ def test_mass_shed_inject_phase_and_simulate_option(capsys):
     code = main(["simulate", "--inject", "drop@1", "--seconds", "0.1"])
     err = capsys.readouterr().err
     assert code == 2 and "'drop'" in err and "mass_shed and speed_step" in err
+    assert err.count("--inject") == 1 and "'drop@1'" in err, err
+    # a bad spec: the option named once, with the spec and what was expected
+    code = main(["simulate", "--inject", "mass_shed@1:phase_deg=400", "--seconds", "0.1"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("--inject") == 1, err
+    assert "'mass_shed@1:phase_deg=400'" in err and "expected -360 .. 360" in err, err
 
 
 @pytest.mark.needs_jit
@@ -285,3 +291,4 @@ def test_simulate_converge_s_json(capsys):
     out, err = capsys.readouterr()
     assert code == 0, err
     assert json.loads(out)["lms"]["converge_s"] == 0.2
+
