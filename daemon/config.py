@@ -65,6 +65,10 @@ class SimConfig:
     mode: Literal["realtime", "lockstep"] = opt(
         "realtime", "`realtime`: each sample is delivered at its wall-clock instant; "
         "`lockstep`: the plant advances one period per read (as fast as the loop runs).")
+    inject: tuple[str, ...] = opt(
+        (), "Plant events to rehearse without a bench, as `amb-hil serve --inject`: "
+        "`mass_shed@T[:factor=F,me=M,phase_deg=P]`, `speed_step@T:rpm=R` (T: seconds of board "
+        "time; hil_sim/inject.py).  Link and sample faults are refused.")
 
 
 @dataclass(frozen=True)
@@ -359,7 +363,7 @@ class Config:
             s = d.sim
             return {"fs": self.fs, "rpm": s.rpm, "rpm_ramp": s.rpm_ramp, "rpm_end": s.rpm_end,
                     "imbalance": s.imbalance, "seed": s.seed, "noise": s.noise,
-                    "realtime": s.mode == "realtime"}
+                    "realtime": s.mode == "realtime", "inject": s.inject}
         if d.kind == "serial":
             return {"url": d.serial.url, "baudrate": d.serial.baudrate,
                     "exclusive": d.serial.exclusive}
@@ -653,6 +657,12 @@ def _build(cls, data, path: str, errs: _Errors, sources: dict, text_paths: set):
 
 
 def _cross_checks(cfg: Config, errs: _Errors):
+    if cfg.driver.sim.inject:
+        from hil_sim.inject import plant_event_problem
+        for i, spec in enumerate(cfg.driver.sim.inject):
+            problem = plant_event_problem(spec)
+            if problem:
+                errs.add(f"driver.sim.inject[{i}]", spec, f"a plant event spec ({problem})")
     for a, ax in cfg.axes.items():
         p = f"axes.{a}"
         if ax.mu_min > ax.mu_max:

@@ -30,8 +30,10 @@ Config: ``fs``, ``rpm``, ``rpm_ramp``, ``rpm_end``, ``imbalance``, ``seed``, ``n
 ``hil_sim/params.yaml``), ``realtime`` (bool) or ``lockstep`` (bool, its opposite),
 ``spin_us`` (real time: busy-wait this long before each due instant, default 0),
 ``watchdog_ms``, ``trip_fade_ms`` (the board's fade-out at a watchdog trip, default 20 ms, 0 =
-cut at once), ``fifo_s`` (the sample FIFO's depth in seconds, default 1.0), and ``plant`` (an
-already built object with ``step(u, sample)``; for tests).
+cut at once), ``fifo_s`` (the sample FIFO's depth in seconds, default 1.0), ``inject`` (plant
+events as ``amb-hil serve --inject`` specs, ``mass_shed`` / ``speed_step`` only: the board's
+``hil_sim.inject.Injector``, applied at their board time, to rehearse a shed without a bench),
+and ``plant`` (an already built object with ``step(u, sample)``; for tests).
 """
 
 from __future__ import annotations
@@ -56,8 +58,15 @@ class SimDriver(Driver):
                  realtime: bool | None = None, lockstep: bool | None = None,
                  spin_us: float = 0.0, watchdog_ms: float = P.WATCHDOG_DEFAULT_S * 1e3,
                  trip_fade_ms: float = P.TRIP_FADE_DEFAULT_S * 1e3, fifo_s: float = 1.0,
-                 plant=None):
+                 inject=(), plant=None):
         super().__init__(watchdog_ms=watchdog_ms)
+        from hil_sim.inject import plant_event_problem
+        for i, spec in enumerate(inject):
+            problem = plant_event_problem(spec)
+            if problem:
+                raise DriverConfigError(f"inject[{i}]={spec!r}: {problem}")
+        self._inject = tuple(inject)
+        self._injector = None
         try:
             fs = float(fs)
         except (TypeError, ValueError):
@@ -106,8 +115,11 @@ class SimDriver(Driver):
             self.plant = Plant(self._params, **self._plant_kwargs)
             if hasattr(self.plant, "warmup"):
                 self.plant.warmup()            # compile before the first read
-        self._board = Board(self.plant, self.fs, self._wd_us * 1e-3, None, self.trip_fade_ms,
-                            fifo=fifo_capacity(self.fs, self.fifo_s))
+        if self._inject and self._injector is None:     # one schedule for the plant's life
+            from hil_sim.inject import Injector
+            self._injector = Injector(self._inject, seed=self._plant_kwargs["seed"], fs=self.fs)
+        self._board = Board(self.plant, self.fs, self._wd_us * 1e-3, self._injector,
+                            self.trip_fade_ms, fifo=fifo_capacity(self.fs, self.fifo_s))
         self._wd = self._board.wd
         self._samples_read = 0
         if not self.realtime:

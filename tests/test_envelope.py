@@ -292,3 +292,40 @@ def test_simulate_converge_s_json(capsys):
     assert code == 0, err
     assert json.loads(out)["lms"]["converge_s"] == 0.2
 
+
+def test_sim_driver_rehearses_a_mass_shed_without_a_bench():
+    """``driver.sim.inject``: the embedded rig applies a plant event at its board time, as
+    ``amb-hil serve --inject`` does (the same ``hil_sim.inject.Injector`` in the same board
+    model); anything but a plant event is refused by the driver and by the config, naming the
+    spec and what was expected."""
+    import drivers
+    from _fakes import FakePlant
+    from daemon.config import build_config
+    from daemon.errors import ConfigError
+    from drivers.base import DriverConfigError
+    from drivers.sample import new_sample
+
+    class Plant(FakePlant):
+        mass_ecc_kg_m = 1e-5
+        imbalance_phase_rad = 0.0
+
+        def set_imbalance(self, me, phase):
+            self.mass_ecc_kg_m, self.imbalance_phase_rad = me, phase
+            self.shed_at = self.n
+
+    plant = Plant()
+    smp = new_sample()
+    with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0,
+                             inject=("mass_shed@0.05:factor=0.3,phase_deg=90",)) as drv:
+        for _ in range(200):
+            assert drv.read(smp, 0.0)
+    assert plant.mass_ecc_kg_m == pytest.approx(3e-6) and plant.imbalance_phase_rad == pytest.approx(math.pi / 2)
+    assert plant.shed_at == 100                    # the step that starts at t = 0.05 s
+    for bad, want in (("die@1", "'die' is not a plant event"), ("drop@1", "'drop' is not a plant event"),
+                      ("mass_shed@1:phase_deg=400", "expected -360 .. 360")):
+        with pytest.raises(DriverConfigError, match=f"inject\\[0\\]={bad!r}: .*{want}"):
+            drivers.make_driver("sim", plant=Plant(), inject=(bad,))
+        with pytest.raises(ConfigError, match=rf"driver\.sim\.inject\[0\]: got '{bad}'; expected a plant event spec \(.*{want}"):
+            build_config({"driver": {"sim": {"inject": [bad]}}})
+    cfg = build_config({"driver": {"sim": {"inject": ["mass_shed@3:factor=0.3"]}}})
+    assert cfg.driver_kwargs()["inject"] == ("mass_shed@3:factor=0.3",)
