@@ -8,6 +8,11 @@ change and the ticks in touchdown contact.  The same runs as
 ``amb-hil simulate --lms sync --converge-s 0.2 --imbalance I --seconds 2.3
 --inject mass_shed@1.5:factor=F,phase_deg=P``.
 
+The real-time shed part (``_shed_rt_section``; branch ``shedrt``): the same sheds through
+``ambd --driver serial`` and ``amb-hil serve --inject mass_shed@45:...`` in real time, measured
+from the daemon's record by ``tests/_shed_rt.py`` (what ``tests/test_shed_realtime.py`` asserts
+on), one busy process per core beside each run.
+
 The force-mode part (``_force_section``; issue 12 item 1, branch ``force``): paper imbalance,
 run-up 6,000 → 40,000 rpm at 1,000 rpm/s, the sync canceller with ``error = auto`` on all four
 axes (on at 0.5 s, 1 s held at 40,000 rpm after the ramp), measured against the same run with
@@ -33,6 +38,7 @@ axes on at 0.5 s, one configuration per column (raw μ 0.01; ``converge_s`` 0.2 
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import numpy as np
@@ -82,6 +88,52 @@ def _shed_section(quick: bool) -> list[str]:
                      f"{r['peak_um']:.0f} µm | {r['contact']} |")
     lines += ["", "The paper 90° step touches down 2 ms after the change whatever the balancer does (with the "
               "exact new weights from the next tick on: contact at +4 ticks; docs/lms.md).", ""]
+    return lines
+
+
+def _shed_rt_section(quick: bool) -> list[str]:
+    """The same sheds through the daemon in real time (``tests/_shed_rt.py``, which the e2e test
+    ``tests/test_shed_realtime.py`` asserts on), with one busy process per core beside each run
+    (the tests' ``cpu_noise``).  ``--quick``: the natural × 0.3 and the paper 90° cases only."""
+    import tempfile
+
+    from tests._procs import busy_cores, warm_numba_cache
+    from tests._shed_rt import CASES, WINDOW_S, change_label, run_shed, shed_figures
+
+    warm_numba_cache()
+    cases = (CASES[0], CASES[4]) if quick else CASES
+    lines = ["### Mass shed through the daemon in real time (issue 12 item 3)", "",
+             "`amb-hil serve --transport serial --rpm 12000 --imbalance I --inject "
+             "mass_shed@45:factor=F,phase_deg=P` in real time, `ambd --driver serial` over its pty "
+             "with `axes.default.converge_s: 0.2`, enabled once up (6-25 s of plant time), one busy "
+             "process per core beside it.  From the daemon's full-rate record: the 1× runout of "
+             f"the sensors on {WINDOW_S:g} s windows every 10 ms (the sensor noise puts a floor "
+             "under shorter ones; *floor*: the largest window in the converged second before the "
+             "shed), time back to 20 dB of the new uncontrolled runout (window ends), the fault "
+             "codes in any row from the enable on, the daemon's `reconverge_events`, the largest "
+             "sensor excursion after the shed, the samples the loop lost, and the time the periods "
+             "after the shed were *unbridged* (no fresh command and no prediction at the board: "
+             "the loaded chain held the correction).", "",
+             "| imbalance | change | 20 dB limit (1x,1y,2x,2y) | floor | time to 20 dB | faults | "
+             "events | peak after (sensor) | samples lost | unbridged after |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for imb, f, d in cases:
+        with tempfile.TemporaryDirectory(prefix="shed_rt_") as tmp, busy_cores():
+            try:
+                r = shed_figures(run_shed(tmp, imb, f, d, error=RuntimeError))
+            except RuntimeError as e:
+                lines.append(f"| {imb} | {change_label(f, d)} | run failed: {str(e)[:200]} ||||||||")
+                continue
+        print(f"bench_envelope: real-time shed {imb} {change_label(f, d)}: "
+              f"{ {k: v for k, v in r.items() if k != 'axis_faults'} }", file=sys.stderr)
+        t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
+        fl = ", ".join(r["fault_codes"]) or "none"
+        lim = ", ".join(f"{x:.2f}" for x in r["lim_um"])
+        floor = ", ".join(f"{x:.2f}" for x in r["floor_um"] or ())
+        lines.append(f"| {imb} | {change_label(f, d)} | {lim} µm | {floor} µm | {t} | {fl} | "
+                     f"{r['reconverge_events']} | {r['peak_um']:.0f} µm | {r['samples_lost']} | "
+                     f"{r['unbridged_after_s']:.2f} s |")
+    lines.append("")
     return lines
 
 
@@ -161,6 +213,7 @@ def _uniform_section(quick: bool) -> list[str]:
 def run(quick: bool = False) -> str:
     out = ["## Balancing envelope (issue 12)", ""]
     out += _shed_section(quick)
+    out += _shed_rt_section(quick)
     out += _force_section(quick)
     out += _critical_section(quick)
     out += _uniform_section(quick)

@@ -1,0 +1,62 @@
+"""Issue 12 item 3 through the daemon in real time: a mass shed at 12,000 rpm, ``ambd --driver
+serial`` against ``amb-hil serve --inject mass_shed@...`` over a pty, measured from the daemon's
+own full-rate record (``tests/_shed_rt.py`` runs it and computes the figures; the bench table
+``bench/bench_envelope.py`` ``_shed_rt_section`` prints the same).
+
+Target (issue 12): back to 20 dB of the new uncontrolled runout within 0.3 s, no fault, no guard
+trip; a re-convergence event on every axis at the shed.  Measured on the shared machine: the
+loaded chain (periods with neither a fresh command nor a prediction at the board, a link hold)
+kicks the rotor now and then, which the detector may take for an event and, once, the growth
+guard for growth (1.7 s before a shed); those are asserted to be the chain's, not ignored.  With one busy process per core beside each run
+(conftest ``cpu_noise``).  The time bound is widened on a loaded machine only as far as its
+chain allows (``T20_SLACK_S`` and the unbridged periods): the balance figure itself (20 dB of
+the new runout, held to the end of the record) is asserted as is.
+
+Cases: the natural imbalance with × 0.3, a 90° step and both; the paper imbalance with × 0.3 and
+with × 0.3 and 90°.  The paper 90° step alone is not among them: in ``amb-hil simulate`` it
+touches down 2 ms after the change whatever the balancer does (docs/lms.md, "After a mass
+shed"); the bench table reports what the daemon does with it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from _shed_rt import AXES, TARGET_S, run_shed, shed_figures
+
+pytestmark = [pytest.mark.realtime, pytest.mark.needs_jit, pytest.mark.slow, pytest.mark.timeout(900)]
+
+#: the target is 0.3 s; 0.1 s of slack on the time, none on the level, plus the time the loaded
+#: machine's chain spent unbridged after the shed (periods with neither a fresh command nor a
+#: prediction, flag 32 in the record: the board held the correction, the balancer could not act;
+#: measured: 0 to 0.6 s of the 1.2 s after the shed, with a CI run and other work beside it)
+T20_SLACK_S = 0.1
+
+
+@pytest.mark.parametrize("imbalance,factor,phase_deg", [
+    ("natural", 0.3, 0.0), ("natural", 1.0, 90.0), ("natural", 0.3, 90.0),
+    ("paper", 0.3, 0.0), ("paper", 0.3, 90.0)])
+def test_mass_shed_through_the_daemon_in_real_time(tmp_path, cpu_noise, imbalance, factor, phase_deg):
+    run = run_shed(tmp_path, imbalance, factor, phase_deg)
+    f = shed_figures(run)
+    print(f"{imbalance} x{factor:g} {phase_deg:g} deg: {f}")
+    # the run is usable: one bench's samples, the LMS on well before the shed and converged at
+    # it (the 0.2 s window that ends at the shed at or below the 20 dB limit; the loaded chain
+    # kicked the rotor to 1.4 µm for 0.2 s half a second before a shed once: f["floor_um"])
+    assert f["seq_restarts"] == 0, f
+    assert f["on_before_shed_s"] >= 1.0, f
+    assert all(math.isfinite(x) and x > 0 for x in f["before_um"]), f
+    assert all(a <= b for a, b in zip(f["at_shed_um"], f["lim_um"])), f
+    # no fault, no guard trip from the shed on (none in any row, none at the end); a fault
+    # before it is the loaded chain's (issue 10's territory), reported in f["fault_codes"]
+    assert f["fault_codes_after"] == [], f
+    assert f["faults_final"] == {a: None for a in AXES}, f
+    # detected: an event on every axis within 10 ms of the shed, shown as the state; any other
+    # event must follow the chain's own trouble (unbridged or held-safe periods in the 0.2 s
+    # before it: a late command's kick), never a quiet rotor
+    assert f["events_at_shed"] == 4, f
+    assert f["reconverging_rows"] > 0, f
+    assert all(rows > 0 for _, rows in f["other_events"]), f
+    # back to 20 dB of the new runout (the balance figure: not widened), in time
+    assert f["t20"] <= TARGET_S + T20_SLACK_S + f["unbridged_after_s"], f
