@@ -12,8 +12,9 @@ guard for growth (1.7 s before a shed); those are asserted to be the chain's, no
 chain allows (``T20_SLACK_S`` and the unbridged periods): the balance figure itself (20 dB of
 the new runout, held to the end of the record) is asserted as is.
 
-Cases: the natural imbalance with × 0.3, a 90° step and both; the paper imbalance with × 0.3.
-Not here, the bench table reports them: the paper 90° step (in ``amb-hil simulate`` it touches
+Case here: the natural imbalance with × 0.3 and a 90° step at once (the suite's time: a run is a
+minute); the bench table also runs × 0.3 and 90° alone, and the paper imbalance.  Not met, the
+bench table reports them: the paper 90° step (in ``amb-hil simulate`` it touches
 down 2 ms after the change whatever the balancer does; docs/lms.md, "After a mass shed"), and
 the paper × 0.3 and 90° step, which ``amb-hil simulate`` solves but the daemon in real time did
 not in 2 of 3 runs: ``error_growth`` on 2y 33 ms after the shed in one, ``error_growth`` and
@@ -36,8 +37,10 @@ pytestmark = [pytest.mark.realtime, pytest.mark.needs_jit, pytest.mark.slow, pyt
 T20_SLACK_S = 0.1
 
 
-@pytest.mark.parametrize("imbalance,factor,phase_deg", [
-    ("natural", 0.3, 0.0), ("natural", 1.0, 90.0), ("natural", 0.3, 90.0), ("paper", 0.3, 0.0)])
+#: one case in the suite (each run is ~50 s of board time, the shed at 45 s: a minute of the
+#: suite's ~10): the natural imbalance with both changes at once; the bench table
+#: (``bench/bench_envelope.py`` ``_shed_rt_section``) runs all six
+@pytest.mark.parametrize("imbalance,factor,phase_deg", [("natural", 0.3, 90.0)])
 def test_mass_shed_through_the_daemon_in_real_time(tmp_path, cpu_noise, imbalance, factor, phase_deg):
     run = run_shed(tmp_path, imbalance, factor, phase_deg)
     # the run is usable: the daemon's record is complete (a supervisor that fell behind loses
