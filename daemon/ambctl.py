@@ -444,7 +444,7 @@ def _cmd_axes(name: str):
 
 
 def cmd_identify(args, client: Client) -> int:
-    from lms_core.cli_progress import Progress
+    from cliutil.progress import Progress
     bar = Progress("identify", 0, "ticks", enabled=sys.stderr.isatty() and not args.json)
     if bar.enabled:
         res = _identify_with_progress(args, client, bar)
@@ -510,7 +510,7 @@ def _identify_with_progress(args, client: Client, bar) -> dict:
 
 def cmd_version(args, client: None) -> int:
     """ambctl's own version always; the daemon's when one answers (exit 3 when none does)."""
-    from lms_core.cli_args import package_version
+    from cliutil.args import package_version
     mine = package_version()
     try:
         with Client(args.socket_path, timeout=args.timeout) as c:
@@ -654,7 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ambctl", description="Control a running ambd over its control socket.",
         epilog="Exit codes: 0 ok, 1 the daemon refused (or a recording is incomplete), 2 usage "
                "error, 3 cannot connect, 4 local file error.  See docs/operating.md.")
-    from lms_core.cli_args import add_version
+    from cliutil.args import add_version
     add_version(p)
     p.add_argument("--socket", metavar="PATH", default=None,
                    help="control socket (default: $AMBD_SOCKET, /run/ambd/control.sock if it "

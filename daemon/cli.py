@@ -29,7 +29,7 @@ import time
 
 from daemon.config import AXES, default_socket_path, load_config, override
 from daemon.errors import ConfigError
-from lms_core.cli_args import OneLineParser, add_version, nonneg, number, positive
+from cliutil.args import OneLineParser, add_version, nonneg, number, positive
 
 
 def _axes_list(text: str) -> list[str]:

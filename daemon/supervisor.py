@@ -41,7 +41,7 @@ from daemon.config import AXES, AxisConfig, Config, ConfigError, _convert, _Erro
 from daemon.errors import ControlError
 from daemon.logsetup import RateLimiter
 from daemon.loop import N_AXES, loop_main, param_layout
-from lms_core.cli_args import package_version
+from cliutil.args import package_version
 from recfile import RecordExists
 
 try:  # written by the service engineer; the daemon runs without it

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from drivers.sample import AXES
-from lms_core.cli_args import OneLineParser, add_version, nonneg, number, positive
+from cliutil.args import OneLineParser, add_version, nonneg, number, positive
 
 
 _Parser = OneLineParser   # one-line error (no usage block), exit status 2
@@ -206,7 +206,7 @@ def _cmd_frf(args) -> int:
         print(f"amb-hil frf: note: --fmax {args.fmax:g} Hz is at the Nyquist frequency, where a "
               f"sine is sampled at its zeros; the top point is measured at {top:g} Hz "
               f"({frf.NYQUIST_MARGIN:g} fs/2)", file=sys.stderr)
-    from lms_core.cli_progress import Progress
+    from cliutil.progress import Progress
     bar = Progress("frf", args.points, "frequencies", enabled=sys.stderr.isatty() and not args.json)
     t0 = time.monotonic()
     bar.note("amb-hil frf: compiling the plant model (numba; cached after the first run) ...")

@@ -21,7 +21,7 @@ import numpy as np
 
 from drivers.sample import AXES
 from lms_core import bank as B
-from lms_core.cli_args import nonneg, number
+from cliutil.args import nonneg, number
 from lms_core.measure import sync_amplitude
 
 LMS_CHOICES = ("off", "paper", "fxlms", "sync")

@@ -45,7 +45,7 @@ def parser_of(prog: str) -> argparse.ArgumentParser:
 
 def _version() -> str:
     sys.path.insert(0, str(ROOT))
-    from lms_core.cli_args import package_version
+    from cliutil.args import package_version
     return package_version()
 
 

@@ -1,9 +1,8 @@
 """argparse helpers shared by the command lines: ``amb-hil`` (hil_sim.cli), its ``--lms`` options
-(lms_core.closed_loop) and ``ambd`` (daemon.cli).
+(hil_sim.closed_loop) and ``ambd``/``ambctl`` (daemon.cli, daemon.ambctl).
 
-They live in ``lms_core`` because it is the one package all three may import under the layering
-in docs/architecture.md (``lms_core`` imports nothing of ours but ``drivers.sample``; ``hil_sim``
-and ``daemon`` may import ``lms_core``).  Pure Python, no numba; not real-time code.
+Owns the converters, the parser class and the version lookup; imports the standard library only
+(``cliutil`` is a leaf: see its package docstring).  Pure Python, no numba; not real-time code.
 
 ``number(parse, accept, not_parsed, rejected, name)`` makes an argparse ``type=`` converter:
 ``parse(text)`` (``float`` or ``int``), then ``accept(value)``; either failing raises

@@ -6,8 +6,8 @@ In the manner of pip and cargo: :class:`Progress` draws one self-overwriting lin
 stream is not a terminal (piped, a log, journald) or the caller turns it off (``--json``), it
 writes nothing at all, so scripts see only the command's own output.
 
-Lives in ``lms_core`` beside ``cli_args`` for the same reason: the one package that ``hil_sim``
-and ``daemon`` may both import.  Pure Python; not real-time code.
+Lives in ``cliutil`` beside ``cliutil.args``: the leaf that ``hil_sim`` and ``daemon`` may both
+import; imports the standard library only.  Pure Python; not real-time code.
 """
 
 from __future__ import annotations
