@@ -14,13 +14,13 @@ axes (on at 0.5 s, 1 s held at 40,000 rpm after the ramp), measured against the 
 the PIDs only (``--lms off``, same seed): per bearing the mode changes, the displacement
 attenuation below the switch-over, the synchronous control-voltage attenuation and the 1× orbit
 above it, the kick at each change; the saturation / orbit-limit ticks and the touchdown contacts
-(``lms_core/force_runup.py`` defines each figure).  ``--quick``: 6,000 → 20,000 rpm (both
+(``hil_sim/force_runup.py`` defines each figure).  ``--quick``: 6,000 → 20,000 rpm (both
 bearings still switch).
 
 The critical-speed part (``_critical_section``; issue 12 item 4, branch ``crit``): natural
 imbalance, run-up 1,000 → 30,000 rpm and coast-down 30,000 → 1,000 rpm at ±1,000 rpm/s, sync on
 all four axes from 0.5 s, against the same run with the PIDs only: every 0.2 s window from 2 s
-on where the uncontrolled 1× amplitude is >= 1 µm (``lms_core/critical_runup.py``), raw μ 0.01
+on where the uncontrolled 1× amplitude is >= 1 µm (``hil_sim/critical_runup.py``), raw μ 0.01
 and ``converge_s`` 0.2 s.  ``--quick``: 1,000 → 8,000 rpm.
 
 The uniform-convergence part (``_uniform_section``; item 2): time to 20 dB of the true 1×
@@ -47,7 +47,7 @@ SHED_BEFORE = {("natural", 0.3, 0.0): "0.49 s", ("natural", 1.0, 90.0): "0.24 s"
 
 def _shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
     from hil_sim.plant import AUX_CONTACT, Plant
-    from lms_core import closed_loop as CL
+    from hil_sim import closed_loop as CL
     from lms_core.measure import sync_amplitude
 
     cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
@@ -86,7 +86,7 @@ def _shed_section(quick: bool) -> list[str]:
 
 
 def _force_section(quick: bool) -> list[str]:
-    from lms_core.force_runup import format_table, runup_targets
+    from hil_sim.force_runup import format_table, runup_targets
 
     rpm1 = 20000.0 if quick else 40000.0
     t0 = time.perf_counter()
@@ -99,7 +99,7 @@ def _force_section(quick: bool) -> list[str]:
 
 
 def _critical_section(quick: bool) -> list[str]:
-    from lms_core.critical_runup import crossing, format_rows
+    from hil_sim.critical_runup import crossing, format_rows
 
     top = 8000.0 if quick else 30000.0
     lines = ["### Crossing the critical speeds (issue 12 item 4)", "",
@@ -122,7 +122,7 @@ UNIFORM_RPM = (1000.0, 2700.0, 4200.0, 6000.0, 12000.0, 24000.0, 40000.0)
 
 def _uniform_section(quick: bool) -> list[str]:
     from hil_sim.plant import Plant
-    from lms_core import closed_loop as CL
+    from hil_sim import closed_loop as CL
     from lms_core.measure import sync_amplitude
 
     speeds = (2700.0, 12000.0) if quick else UNIFORM_RPM

@@ -156,7 +156,7 @@ def _convergence(quick: bool) -> list[tuple[str, str, str, str, str]]:
     and all four axes: time from LMS on to the runout staying 20 dB / 40 dB below its value
     before."""
     try:
-        from lms_core.closed_loop import convergence_times
+        from hil_sim.closed_loop import convergence_times
     except ImportError as exc:  # phase 2 not there
         return [("(closed loop unavailable)", str(exc), "", "", "")]
     return convergence_times(quick=quick)
@@ -229,7 +229,7 @@ def run(quick: bool = False) -> str:
         lines.append("| " + " | ".join(r) + " |")
     lines.append("")
     if not quick:
-        from lms_core.closed_loop import speed_sweep
+        from hil_sim.closed_loop import speed_sweep
         lines.append("One default configuration (sync canceller, μ 0.01, shipped path table, all four "
                      "axes, on at 0.5 s of 3 s) at constant speeds, natural imbalance: attenuation of the "
                      "1× runout (`amb-hil simulate` measure: sensor volts, last 0.2 s) — target ≥ 10× "
@@ -250,7 +250,7 @@ def run(quick: bool = False) -> str:
             lines.append(f"| {rpm:,.0f} | " + " | ".join(f"{att[n]:.1f}×" for n in AXES) + " | "
                          + ", ".join(sorted(set(st))) + " |")
         lines.append("")
-        from lms_core.closed_loop import runup_attenuation
+        from hil_sim.closed_loop import runup_attenuation
         t0 = time.perf_counter()
         worst, per = runup_attenuation()
         lines.append("Run-up 6,000 → 30,000 rpm at 1,000 rpm/s, natural imbalance, default sync canceller on "

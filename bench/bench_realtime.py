@@ -2,7 +2,7 @@
 OS's own limit, at 2, 10 and 20 kHz.
 
 For each sample rate: the secondary path is identified at that rate (``python -m
-lms_core.identify --fs``; the shipped table is for 2 kHz, and a path identified at another rate
+hil_sim.identify --fs``; the shipped table is for 2 kHz, and a path identified at another rate
 adapts against the wrong phase), μ is scaled as 0.01 × 2000 / fs (μ is per sample: the same
 adaptation per second), and the same settings run
 
@@ -87,7 +87,7 @@ def _path_for(fs: float) -> Path:
     CACHE.mkdir(exist_ok=True)
     p = CACHE / f"secondary_path_{int(fs)}.json"
     if not p.exists():
-        subprocess.run([sys.executable, "-m", "lms_core.identify", "--fs", str(fs), "--out", str(p)],
+        subprocess.run([sys.executable, "-m", "hil_sim.identify", "--fs", str(fs), "--out", str(p)],
                        cwd=ROOT, check=True, capture_output=True, timeout=900)
     return p
 

@@ -1034,7 +1034,7 @@ class Supervisor:
                 self._path_mismatch = (
                     f"the shipped secondary-path table was identified at fs {shipped.fs_hz:g} Hz "
                     f"and the loop runs at {cfg.fs:g} Hz; identify the path at this rate first "
-                    f"(`ambctl identify`, or `python -m lms_core.identify --fs {cfg.fs:g} --out "
+                    f"(`ambctl identify`, or `python -m hil_sim.identify --fs {cfg.fs:g} --out "
                     f"FILE` and lms.secondary_path_file: FILE)")
                 log.error("secondary_path_fs_mismatch", reason=self._path_mismatch)
         return out

@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a plant event at START s, repeatable: mass_shed (factor, me, phase_deg) or "
                         "speed_step (rpm), as amb-hil serve --inject")
     _params_arg(s)
-    from lms_core.closed_loop import add_arguments as _add_lms_arguments
+    from hil_sim.closed_loop import add_arguments as _add_lms_arguments
     _add_lms_arguments(s)   # --lms, --axes, --mu, --taps, --reference, --harmonics, --error, --lms-on-at
     s.set_defaults(func=_cmd_simulate)
 
@@ -135,7 +135,7 @@ _batch = number(int, lambda v: 1 <= v <= 100000, _NOT_INT, "{text!r}: expected a
 
 
 def _add_sweep(sub) -> None:
-    from lms_core import closed_loop as C
+    from hil_sim import closed_loop as C
     from .sweep_case import ALGORITHMS, IMBALANCES
 
     w = sub.add_parser("sweep", help="design maps: a grid of closed-loop LMS runs on Dask -> one table",
@@ -264,7 +264,7 @@ def _cmd_simulate(args) -> int:
             if p.exists():        # before the run, not after it
                 return _fail(args, f"argument --record: {p} already exists (a record is never "
                                    "overwritten unless asked: --overwrite)")
-    from lms_core import closed_loop
+    from hil_sim import closed_loop
     lms, err = closed_loop.configure(args)
     if err:
         return _fail(args, err)

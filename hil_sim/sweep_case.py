@@ -18,7 +18,7 @@ are those of ``amb-hil simulate --json`` (sensor volts through eq. 7, 1x by proj
 rotor angle, the 0.2 s before the LMS is switched on and the last 0.2 s), the attenuation in dB
 (``20·log10(before/after)``); ``att_min_db`` the worst over the LMS axes.  ``t20_s``/``t40_s``:
 seconds after switch-on from which the true 1x displacement of every LMS axis stays 20/40 dB
-below its value before switch-on to the end of the run (``lms_core.closed_loop.times_to``; inf if
+below its value before switch-on to the end of the run (``hil_sim.closed_loop.times_to``; inf if
 never).  ``state_<axis>``/``fault_<axis>``: the bank's state and fault at the end (fault ""
 for none); ``state`` the worst over the LMS axes (faulted > saturated > converging > locked),
 ``fault`` the first LMS axis's fault.  ``stable``: no LMS axis faulted and ``att_min_db`` > 0.
@@ -178,7 +178,7 @@ def _db(ratio: float) -> float:
 
 def run_case(case: Case) -> dict:
     """Simulate ``case``; its row (every column of :data:`COLUMNS`)."""
-    from lms_core import closed_loop as C
+    from hil_sim import closed_loop as C
     from lms_core.measure import sync_amplitude
     from . import simulate
 

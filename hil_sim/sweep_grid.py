@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from lms_core.closed_loop import DEFAULT_MU
+from hil_sim.closed_loop import DEFAULT_MU
 
 #: axis name on the command line -> (column name in the results table, unit, check, what it must be)
 AXES = {

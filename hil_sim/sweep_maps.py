@@ -11,7 +11,7 @@ Over seeds a cell shows the worst case (lowest dB, longest time); it is *stable*
 case in it is (no LMS axis faulted and the attenuation > 0 dB, ``sweep_case``).  The black line
 is the stable/unstable boundary, × marks an unstable cell, grey "never" a time to 20 dB that was
 not reached in the run.  The dashed line is the default μ (``amb-hil simulate --mu``,
-``lms_core.closed_loop.DEFAULT_MU``); the star is the shipped configuration
+``hil_sim.closed_loop.DEFAULT_MU``); the star is the shipped configuration
 (:data:`SHIPPED`: the daemon's default axis, ``sync`` at that μ, with the identified path at the
 shipped sim config's 12,000 rpm), on the rows of its algorithm.
 
@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from lms_core import bank as B
-from lms_core.closed_loop import DEFAULT_MU
+from hil_sim.closed_loop import DEFAULT_MU
 
 #: the configuration ambd ships (daemon.config.AxisConfig's defaults = lms_core.bank's
 #: DEFAULT_SETTINGS: sync, μ 0.01) at the operating point of systemd/ambd-sim.yaml

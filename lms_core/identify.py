@@ -13,8 +13,11 @@ grid point on a running harmonic cannot be separated from the runout and is inte
 its neighbours, listed in ``interpolated``),
 and returns a :class:`~lms_core.path.SecondaryPath` with the full 4×4 matrix per frequency.
 
-``identify_plant(plant)`` runs it on a ``hil_sim`` plant; ``python -m lms_core.identify``
-writes the shipped default ``lms_core/secondary_path.json``.
+``merge(base, extra)`` adds a refined grid to a table.  Running the probe on the simulated plant
+(``identify_plant``, and ``python -m hil_sim.identify``, which writes the shipped default
+``lms_core/secondary_path.json``) is the plant's side and lives in ``hil_sim.identify``: this
+module is the DSP only (estimating the path from recorded data) and imports ``lms_core`` and
+``drivers.sample``.
 
 Real-time: ``tick`` is one jitted call writing one row of the preallocated record (no
 allocation after construction; the record may be a caller's buffer, e.g. shared memory, see
@@ -256,24 +259,6 @@ def fit_fir(freq_hz, gain, fs: float, taps: int = 64, ridge: float = 1e-4) -> np
     return out
 
 
-def identify_plant(plant, amplitude: float = DEFAULT_AMPLITUDE_V, freq_hz=None, axes=(0, 1, 2, 3),
-                   provenance: str = "", settle_s: float = 0.08) -> SecondaryPath:
-    """Run the probe on a ``hil_sim.plant.Plant`` (as it is: speed, imbalance, noise)."""
-    from hil_sim import simulate
-
-    ident = Identifier(plant.fs, freq_hz=freq_hz, amplitude=amplitude, axes=axes, settle_s=settle_s)
-    simulate.run(plant, ident.seconds, ident)
-    return ident.result(provenance)
-
-
-#: where the shipped table is refined (``--refine``): the first bending mode (1150 Hz) aliased
-#: to fs − 1150 = 850 Hz at 2 kHz is a sharp peak (ζ 0.005: ±6 Hz half-power) that the log grid
-#: (782.9, 875.9 Hz) stepped over; interpolated there the table was off by up to 170° (2× at
-#: 25,000-26,000 rpm and 3× at 16,500-17,500 rpm diverged), see docs/lms.md "Harmonics"
-REFINE_HZ = (760.0, 940.0, 2.5)
-REFINE_SETTLE_S = 0.25   # ≥ 7 time constants of that mode (1/(ζ ω) = 28 ms)
-
-
 def merge(base: SecondaryPath, extra: SecondaryPath, provenance: str = "") -> SecondaryPath:
     """``base`` with the frequencies of ``extra`` added (``extra`` wins where both have one);
     the FIR of ``base`` is kept (it was fitted to ``base``'s grid).  Not RT."""
@@ -285,60 +270,3 @@ def merge(base: SecondaryPath, extra: SecondaryPath, provenance: str = "") -> Se
     keep = np.concatenate([[True], np.diff(f) > 0])
     return SecondaryPath(f[keep], g[:, keep], fir=base.fir, fs_hz=base.fs_hz,
                          provenance=provenance or base.provenance)
-
-
-def main(argv=None) -> int:
-    """``python -m lms_core.identify [--out FILE] [--rpm RPM] [--imbalance K]``: identify on
-    the HIL plant and write the JSON table (default: the shipped lms_core/secondary_path.json)."""
-    import argparse
-
-    from hil_sim.plant import Plant
-    from lms_core.path import DEFAULT_FILE
-
-    ap = argparse.ArgumentParser(prog="python -m lms_core.identify", description=main.__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(DEFAULT_FILE))
-    ap.add_argument("--rpm", type=float, default=0.0)
-    ap.add_argument("--imbalance", default="none", choices=("paper", "natural", "none"))
-    ap.add_argument("--fs", type=float, default=2000.0)
-    ap.add_argument("--amplitude", type=float, default=DEFAULT_AMPLITUDE_V)
-    ap.add_argument("--points", type=int, default=48)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--refine", metavar="LO:HI:STEP", default=None,
-                    help="identify only LO..HI Hz every STEP Hz (settling %g s per point) and merge "
-                         "them into --base (the shipped table by default); e.g. %g:%g:%g, the aliased "
-                         "bending mode" % ((REFINE_SETTLE_S,) + REFINE_HZ))
-    ap.add_argument("--base", default=str(DEFAULT_FILE), help="table --refine adds to")
-    args = ap.parse_args(argv)
-    if args.points < 2:
-        ap.error("argument --points: expected at least 2")
-    plant = Plant(fs=args.fs, rpm=args.rpm, imbalance=args.imbalance, seed=args.seed)
-    where = (f"lms_core.identify on the hil_sim plant (hil_sim/params.yaml), {args.rpm:g} rpm, imbalance "
-             f"{args.imbalance}, sensor noise on, seed {args.seed}: stepped sine {args.amplitude:g} V on each "
-             f"axis (rising as (f/100 Hz)^2 above 100 Hz, at most 1 V)")
-    if args.refine is not None:
-        try:
-            lo, hi, step = (float(v) for v in args.refine.split(":"))
-            if not (0 < lo < hi < args.fs / 2 and step > 0):
-                raise ValueError
-        except ValueError:
-            ap.error(f"argument --refine: expected LO:HI:STEP with 0 < LO < HI < fs/2 and STEP > 0, got {args.refine!r}")
-        base = SecondaryPath.load(args.base)
-        grid = np.arange(lo, hi + 0.5 * step, step)
-        extra = identify_plant(plant, args.amplitude, grid, settle_s=REFINE_SETTLE_S)
-        prov = (f"{base.provenance}; refined: {grid.size} frequencies {lo:g}-{hi:g} Hz every {step:g} Hz "
-                f"({where}, settling {REFINE_SETTLE_S:g} s per point; python -m lms_core.identify --refine "
-                f"{args.refine}), merged by lms_core.identify.merge; FIR unchanged (fitted to the grid before)")
-        sp = merge(base, extra, prov)
-    else:
-        grid = default_grid(args.fs, args.points)
-        prov = (f"{where}, {args.points} log-spaced frequencies {grid[0]:.3g}-{grid[-1]:.4g} Hz at fs {args.fs:g} Hz")
-        sp = identify_plant(plant, args.amplitude, grid, provenance=prov)
-    sp.save(args.out)
-    g = sp.at(200.0)
-    print(f"wrote {args.out}: {grid.size} frequencies; 1x->1x at 200 Hz: |G| {abs(g[0, 0]):.3f} V/V, "
-          f"phase {math.degrees(np.angle(g[0, 0])):.1f} deg")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

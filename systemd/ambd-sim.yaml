@@ -45,7 +45,7 @@ safety:
   # error: auto bounds force mode's 1x orbit here (bank orbit_limit_v by eq. 7: 0.41 V).
   # Provenance (chosen): 0.4 of the 200 um touchdown clearance (hil_sim/params.yaml touchdown);
   # the paper imbalance's force-mode orbit was 46 um at bearing 1 from 14,000 to 40,000 rpm
-  # (lms_core/force_runup.py), so 80 um leaves it 1.7x and stays 65 um inside the 145 um guard.
+  # (hil_sim/force_runup.py), so 80 um leaves it 1.7x and stays 65 um inside the 145 um guard.
   # ISO 14839-2's zone B/C boundary for AMB machines is, as recalled (not checked here), also
   # 0.4 of the minimum clearance.
   orbit_limit_m: 0.00008

@@ -16,10 +16,11 @@ import numpy as np
 import pytest
 
 from drivers.sample import AXES, SENSOR
+from hil_sim import closed_loop as CL
+from hil_sim.identify import identify_plant
 from hil_sim.plant import Plant
 from lms_core import bank as B
-from lms_core import closed_loop as CL
-from lms_core.identify import Identifier, identify_plant
+from lms_core.identify import Identifier
 from lms_core.measure import sync_amplitude
 from lms_core.path import SecondaryPath
 

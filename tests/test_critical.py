@@ -95,7 +95,7 @@ def test_run_up_across_both_criticals_keeps_30_db():
     critical; through the second) where the uncontrolled 1× amplitude is >= 1 µm is >= 30 dB
     below the PIDs-only run (true displacement), no fault.  On main: 20.5 dB at 3,200 rpm
     (raw μ 0.01: 20.6 dB)."""
-    from lms_core.critical_runup import crossing
+    from hil_sim.critical_runup import crossing
 
     c = crossing(rpm0=1000.0, rpm1=5500.0, ramp=1000.0, converge_s=0.2)
     assert c.faults == [None] * 4, c.faults
@@ -111,7 +111,7 @@ def test_coast_down_across_both_criticals_without_noise_keeps_30_db():
     window >= 30 dB (measured: 35.8 dB at 2,800 rpm; 47-52 dB over the whole 30,000 -> 1,000 rpm
     coast-down at the schedule's full step, before the locked axis's quieter one; on main ~20 dB).  With the noise the windows of 1.2-1.3 µm uncontrolled are the
     weights' noise floor (the sensor's 0.4 µm rms): the test below."""
-    from lms_core.critical_runup import crossing
+    from hil_sim.critical_runup import crossing
 
     c = crossing(rpm0=7000.0, rpm1=2000.0, ramp=1000.0, converge_s=0.2, noise=False)
     assert c.faults == [None] * 4, c.faults
@@ -126,7 +126,7 @@ def test_coast_down_across_both_criticals_keeps_30_db():
     """With the sensor noise: the windows of 1.2-1.3 µm uncontrolled are the weights' noise
     floor (28.1 dB at 2,400 rpm at the schedule's full step); the locked axis's quieter step
     (``bank.LOCKED_MU``) brings them over 30 dB."""
-    from lms_core.critical_runup import crossing
+    from hil_sim.critical_runup import crossing
 
     c = crossing(rpm0=7000.0, rpm1=2000.0, ramp=1000.0, converge_s=0.2)
     assert c.faults == [None] * 4, c.faults

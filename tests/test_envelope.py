@@ -21,9 +21,9 @@ import math
 import numpy as np
 import pytest
 
+from hil_sim import closed_loop as CL
 from hil_sim.plant import Plant
 from lms_core import bank as B
-from lms_core import closed_loop as CL
 from lms_core.measure import sync_amplitude
 from lms_core.path import SecondaryPath
 

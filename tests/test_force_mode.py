@@ -17,8 +17,8 @@ import sys
 import numpy as np
 import pytest
 
+from hil_sim import closed_loop as CL
 from lms_core import bank as B
-from lms_core import closed_loop as CL
 from lms_core.measure import sync_amplitude
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

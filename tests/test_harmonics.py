@@ -148,7 +148,7 @@ def test_shipped_table_follows_the_aliased_bending_mode():
     sharp peak the 48-point log grid stepped over (interpolated, 825 Hz read 0.0035 V/V ∠−70°
     against 0.0197 ∠174° measured).  The shipped table (refined 760–940 Hz every 2.5 Hz) must
     agree with a fresh identification on the plant there."""
-    from lms_core.identify import REFINE_SETTLE_S, identify_plant
+    from hil_sim.identify import REFINE_SETTLE_S, identify_plant
     from lms_core.path import SecondaryPath
 
     f = np.array([790.0, 812.0, 826.0, 846.0, 861.0, 884.0])     # off the refinement grid

@@ -105,8 +105,9 @@ def reference():
     """The plant's actual path at the daemon's speed: lms_core's offline identification of the
     same plant (hil_sim, 12000 rpm, paper imbalance, noise on) on the same grid (computed before
     the lockstep daemon takes a core)."""
+    from hil_sim.identify import identify_plant
     from hil_sim.plant import Plant
-    from lms_core.identify import default_grid, identify_plant
+    from lms_core.identify import default_grid
     grid = default_grid(2000.0, POINTS, FMIN)
     return identify_plant(Plant(fs=2000.0, rpm=12000.0, imbalance="paper", seed=1), freq_hz=grid)
 

@@ -7,6 +7,9 @@ of the synchronous amplitude of the TRUE displacement against the PIDs-only run 
 windows of the same samples).  The target: >= 30 dB in every such window, natural imbalance,
 run-up 1,000 -> 30,000 rpm and coast-down 30,000 -> 1,000 rpm at 1,000 rpm/s.  ``format_rows``
 prints the worst windows.  Not real-time code.
+
+Part of the closed-loop harness in ``hil_sim`` (it runs the plant); imports ``hil_sim``,
+``lms_core`` and ``drivers.sample``.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.sample import AXES
-from lms_core.closed_loop import LmsConfig, run
+from hil_sim.closed_loop import LmsConfig, run
 from lms_core.measure import sync_amplitude
 
 

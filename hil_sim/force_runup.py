@@ -13,6 +13,9 @@ LMS is switched on and after each mode change; the kick of a change is the large
 amplitude of the true displacement in 0.05 s windows over ``kick_s`` after it, less the larger
 of the 1× amplitudes in the 0.2 s before the change and the 0.2 s after ``kick_s`` (the slow
 trend), and it is compared with the runout before the change.  Not real-time code.
+
+Part of the closed-loop harness in ``hil_sim`` (it runs the plant); imports ``hil_sim``,
+``lms_core`` and ``drivers.sample``.
 """
 
 from __future__ import annotations
@@ -23,8 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.sample import AXES
+from hil_sim.closed_loop import LmsConfig, make_bank, orbit_limit_v, run
 from lms_core import bank as B
-from lms_core.closed_loop import LmsConfig, make_bank, orbit_limit_v, run
 from lms_core.measure import sync_amplitude
 
 BEARINGS = ((0, 1), (2, 3))

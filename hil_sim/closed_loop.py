@@ -9,6 +9,10 @@ benchmark's convergence times (``convergence_times``) use the same path.
 Runout figures come from ``hil_sim.simulate.runout`` (sensor volts through the exact inverse
 of eq. 7, projected on the rotor angle over 0.2 s), as in the rest of ``amb-hil simulate``.
 Not real-time code.
+
+The harness lives with the plant it drives: it imports ``hil_sim`` (simulate, plant),
+``lms_core`` (the bank it tests), ``drivers.sample`` and ``cliutil``; ``lms_core`` never
+imports it (docs/architecture.md, "Layering").
 """
 
 from __future__ import annotations
