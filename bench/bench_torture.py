@@ -8,7 +8,7 @@ against ``amb-hil serve --transport serial``) and CAN FD (python-can udp_multica
   50, 100 ms, once a second; each length for a window of a few seconds, in that order, in one
   run (a fault latched in one window carries into the next: the table shows it);
 * **(b) busy cores**: one busy process per core at normal priority beside the whole run
-  (``tests/_procs.busy_cores``, the tests' ``cpu_noise``);
+  (``bench/_procs.busy_cores``, the tests' ``cpu_noise``);
 * **(c) bench stalled**: the ``amb-hil serve`` process stopped the same way as (a) (not for the
   sim: its plant lives in the loop process).
 
@@ -18,7 +18,7 @@ per window, from the daemon's ``status`` polled every 20 ms: the attenuation at 
 end (the loop's 1× demodulator against each axis's uncontrolled baseline, the minimum over the
 four axes), the worst runout in the window, samples lost and unbridged periods in it, the axis
 faults raised in it; per run, the end-of-run figures of ``--summary-json`` and the targets that
-the end-to-end tests assert (``tests/_figures.py``).  For reference, in the same run:
+the end-to-end tests assert (``bench/_figures.py``).  For reference, in the same run:
 ``cyclictest`` (rt-tests; installed with apt when missing and permitted, else said so) and
 ``ambd --probe-host`` (daemon/hostprobe.py) for the same duration.
 
@@ -40,9 +40,9 @@ from pathlib import Path
 
 from bench.bench_realtime import PRIORITY as REF_PRIO
 from bench.bench_realtime import _cyclictest, _ensure_cyclictest
-from tests._figures import (AXES, PROCESSED_MIN, RISE_MAX, SETTLE_S, TARGET_ATTENUATION, failures,
+from bench._figures import (AXES, PROCESSED_MIN, RISE_MAX, SETTLE_S, TARGET_ATTENUATION, failures,
                             figures, status_counts)
-from tests._procs import AmbdProc, ServeProc, busy_cores, mcast_group, warm_numba_cache
+from bench._procs import AmbdProc, ServeProc, busy_cores, mcast_group, warm_numba_cache
 
 ROOT_USER = os.geteuid() == 0
 LOOP_PRIO = "85" if ROOT_USER else "0"       # as the end-to-end tests (tests/test_e2e_transports)
@@ -318,7 +318,7 @@ def run(quick: bool = False) -> str:
         f"{RECOVERED_X:g}× (the target for a 100 ms stall: within 1 s, no fault). Bold rows: the run's end "
         "(`--summary-json`: attenuation from the recorded volts, min over the axes; worst "
         f"runout from {SETTLE_S:g} s after the enable, × its settled value; the targets of "
-        "tests/_figures.py). Stall column: asked ms (longest real ms) × stalls. "
+        "bench/_figures.py). Stall column: asked ms (longest real ms) × stalls. "
         "Reproduce: `python -m bench.run --only bench_torture [--quick]`.",
         "",
         "| case | transport | stall ms | attenuation at end | lowest | back to ≥ 100× "

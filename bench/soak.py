@@ -29,8 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from tests._procs import child_env as _env
-from tests._procs import terminate, wait_control, wait_ready_line
+from bench._procs import child_env as _env
+from bench._procs import terminate, wait_control, wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable

@@ -7,7 +7,7 @@ seconds of plant time in lockstep); skipped, with that reason, under ``NUMBA_DIS
 ``cpu_noise`` (per test) and ``cpu_noise_module`` (per module, for module-scoped fixtures that
 run the daemon once for several tests): one busy process per core at normal priority for as long
 as the test (module) runs, so that a quiet CI machine tests the loaded case as well
-(``_procs.busy_cores``: killed and reaped afterwards, bounded in time, gone with this process).
+(``bench._procs.busy_cores``: killed and reaped afterwards, bounded in time, gone with this process).
 Set ``AMB_TEST_NOISE=0`` to run without them (e.g. to compare).  Before the first busy process
 starts, ``numba_warm`` (once per session) runs ``ambd --sim --lockstep`` for a second so that
 the numba cache holds the plant, bank and loop kernels: a cold compile beside the busy
@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 
 import pytest
-from _procs import busy_cores, warm_numba_cache
+from bench._procs import busy_cores, warm_numba_cache
 
 JIT_OFF = os.environ.get("NUMBA_DISABLE_JIT") == "1"
 NEEDS_JIT_REASON = ("needs the numba JIT: with NUMBA_DISABLE_JIT=1 the interpreted plant and "

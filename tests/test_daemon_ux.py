@@ -171,7 +171,7 @@ def test_the_demo_exits_non_zero_when_it_did_not_balance(tmp_path):
 def _can_lockstep_run(tmp_path, seconds: float, loop_opts: str = "", check=None):
     """``amb-hil serve --transport can --lockstep`` and ambd over CAN for ``seconds``;
     ``check(d)`` runs while the daemon is up.  Returns (summary, AmbdProc)."""
-    from _procs import AmbdProc, ServeProc, mcast_group
+    from bench._procs import AmbdProc, ServeProc, mcast_group
     group = mcast_group()
     bench = ServeProc(tmp_path, "bench", "can", group=group, args=("--lockstep",))
     d = None

@@ -11,7 +11,7 @@ board around the plant), talking only through the real bytes:
 Each convergence run (one per transport, 8 s, the LMS on all four axes after 0.5 s) goes with
 one busy process per core at normal priority (conftest ``cpu_noise_module``): a quiet machine
 tests the loaded case too, and no figure is excused by load.  Asserted (issue 10's targets,
-tests/_figures.py): at the end every axis attenuated >= 500x (the summary: runout before / after
+bench/_figures.py): at the end every axis attenuated >= 500x (the summary: runout before / after
 from the recorded volts); the loop processed >= 99.99 % of the samples the board sent; from 2 s
 after the enable to the stop the runout never above twice its settled value; no latched fault
 in the daemon's full-rate record; every axis >= 20 dB within 4 s of the enable; every frame
@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _figures import AXES, TARGET_ATTENUATION, failures, figures
-from _procs import AmbdProc, ServeProc, mcast_group
+from bench._figures import AXES, TARGET_ATTENUATION, failures, figures
+from bench._procs import AmbdProc, ServeProc, mcast_group
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOT_USER = os.geteuid() == 0
@@ -166,7 +166,7 @@ def _first_fault(rec_path, axes=AXES, window_s=0.05, kinds=None) -> dict | None:
 # the loaded 2-core development machine the two C-board runs per test (serial and CAN) cost
 # 211 s (converged) and 127 s (daemon killed) more, measured; CI is to stay near 10 min.
 RUNS = [("serial", "py"), ("can", "py")]
-# ("can", "c") runs and passed (tests/_procs, --board c), but beside busy cores on this
+# ("can", "c") runs and passed (bench/_procs, --board c), but beside busy cores on this
 # machine it missed the 4 s to 20 dB (5.6 s) in 1 of 3 runs and costs ~70 s of CI: until its
 # timing is understood it is run by hand: ``AMB_E2E_C_BOARD=1 pytest tests/test_e2e_transports.py``
 if os.environ.get("AMB_E2E_C_BOARD") == "1":

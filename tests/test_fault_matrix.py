@@ -42,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _procs import Poller as _Poller
-from _procs import child_env as _env
-from _procs import wait_control, wait_ready_line
+from bench._procs import Poller as _Poller
+from bench._procs import child_env as _env
+from bench._procs import wait_control, wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable

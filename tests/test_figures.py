@@ -1,10 +1,10 @@
-"""tests/_figures.py: issue 10's targets computed from a run's summary and status polls, on
+"""bench/_figures.py: issue 10's targets computed from a run's summary and status polls, on
 synthetic runs (each target passed and missed)."""
 
 from __future__ import annotations
 
 import pytest
-from _figures import (AXES, SETTLE_S, TARGET_ATTENUATION, failures, figures, runout_after_settling,
+from bench._figures import (AXES, SETTLE_S, TARGET_ATTENUATION, failures, figures, runout_after_settling,
                       status_counts)
 
 

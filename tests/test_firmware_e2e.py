@@ -17,7 +17,7 @@ import time
 
 import pytest
 import test_e2e_transports as E
-from _procs import ServeProc
+from bench._procs import ServeProc
 
 pytestmark = E.pytestmark
 

@@ -20,7 +20,7 @@ import time
 
 import pytest
 import test_e2e_transports as E
-from _procs import AmbdProc
+from bench._procs import AmbdProc
 
 from hil_sim import cboard as C
 

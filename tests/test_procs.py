@@ -1,4 +1,4 @@
-"""tests/_procs.busy_cores, the self-made noise of the real-time runs (conftest's cpu_noise):
+"""bench/_procs.busy_cores, the self-made noise of the real-time runs (conftest's cpu_noise):
 busy at normal priority while it runs, and never a process left behind."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from _procs import busy_cores
+from bench._procs import busy_cores
 
 HERE = Path(__file__).resolve().parent
 
@@ -58,9 +58,9 @@ def test_busy_processes_end_by_themselves():
 def test_busy_processes_die_with_their_parent():
     """A run SIGKILLed in the middle leaks nothing: each busy process notices its parent is
     gone and exits."""
-    code = ("import sys, time; sys.path.insert(0, %r); from _procs import busy_cores\n"
+    code = ("import sys, time; sys.path.insert(0, %r); from bench._procs import busy_cores\n"
             "with busy_cores(2) as pids:\n    print(*pids, flush=True)\n    time.sleep(60)\n"
-            % str(HERE))
+            % str(HERE.parent))
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         pids = [int(x) for x in parent.stdout.readline().split()]

@@ -19,7 +19,7 @@ import time
 import numpy as np
 import pytest
 
-from _procs import ROOT, child_env, terminate
+from bench._procs import ROOT, child_env, terminate
 from daemon import recorder as R
 from daemon import shm
 from recfile import RecordError, RecordWriter, read_record, sidecar_path

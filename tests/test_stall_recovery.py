@@ -18,8 +18,8 @@ import signal
 import time
 
 import pytest
-from _figures import AXES
-from _procs import AmbdProc
+from bench._figures import AXES
+from bench._procs import AmbdProc
 
 STALLS_MS = (100, 100, 50, 50)
 SETTLE_S = 2.5              # after the enable, before the first stall

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _procs import child_env, terminate
+from bench._procs import child_env, terminate
 from hil_sim import sweep, sweep_case, sweep_maps, sweep_store
 from hil_sim.cli import main
 from hil_sim.sweep_case import TIMING_COLUMNS, Case

@@ -1,8 +1,8 @@
 """Helpers for the runs that start ``ambd`` and ``amb-hil serve`` as real processes.
 
-Shared by the end-to-end tests (``from _procs import ...``: pytest puts ``tests/`` on the path)
-and the soak and torture benches (``from tests._procs import ...``: ``python -m bench.soak``
-runs from the checkout).  Nothing here imports pytest or our packages at import time (the
+Shared by the soak and torture benches and the end-to-end tests (``from bench._procs import
+...``: both run from the checkout; it lives in ``bench`` because a bench must not import
+``tests``, tests/test_layering.py).  Nothing here imports pytest or our packages at import time (the
 benches need neither pytest nor the daemon in their own process until they run); not
 real-time code.
 

@@ -1,7 +1,8 @@
 """The balance figures of a real-time run and issue 10's targets for them.
 
-Shared by the end-to-end tests (``from _figures import ...``) and ``bench/bench_torture.py``
-(``from tests._figures import ...``), so that the bench reports exactly what the tests assert.
+Shared by ``bench/bench_torture.py`` and the end-to-end tests (``from bench._figures import
+...``; here because a bench must not import ``tests``), so that the bench reports exactly what
+the tests assert.
 Pure Python on the daemon's ``--summary-json`` object, the ``status`` observations of a
 ``_procs.Poller`` and (optionally) ``amb-hil serve``'s summary; nothing here imports pytest or
 our packages.  Not real-time code.
