@@ -51,7 +51,7 @@ def opt(default: Any = dataclasses.MISSING, doc: str = "", *, lo: float | None =
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The embedded simulated rig (``drivers.sim``): the hil_sim plant runs in the loop process."""
+    """The embedded simulated rig (``hil_sim.simdriver``): the hil_sim plant runs in the loop process."""
     rpm: float = opt(12000.0, "Spindle speed, rpm.", lo=0.0, hi=60000.0)
     rpm_ramp: float = opt(0.0, "Speed ramp, rpm/s (0 = constant speed).", lo=-1e5, hi=1e5)
     rpm_end: float | None = opt(None, "Speed at which the ramp stops, rpm (null = never).",
@@ -359,7 +359,7 @@ class Config:
             s = d.sim
             return {"fs": self.fs, "rpm": s.rpm, "rpm_ramp": s.rpm_ramp, "rpm_end": s.rpm_end,
                     "imbalance": s.imbalance, "seed": s.seed, "noise": s.noise,
-                    "realtime": s.mode == "realtime"}
+                    "mode": s.mode}
         if d.kind == "serial":
             return {"url": d.serial.url, "baudrate": d.serial.baudrate,
                     "exclusive": d.serial.exclusive}

@@ -18,13 +18,26 @@ command sanitising; a backend (``sim``, ``serial``, ``can``) fills only the priv
                                     of ``ahead`` is for the period starting at seq + lead + j)
     _close()                        release the transport
 
-A driver never imports ``lms_core`` or ``daemon``.
+Configuration: a driver's keyword-only constructor parameters *with a type annotation* are its
+configuration keys (:meth:`Driver.config_keys`), and its signature is their one source: the
+daemon's ``driver.<kind>`` section takes exactly these (types from the annotations, defaults
+from the signature, the meaning from :attr:`Driver.config_doc`), and construction checks the
+values.  An unannotated keyword (``plant=``, ``port=``, ``bus=``) is an object passed in code
+(tests), not configuration.  A ``**kwargs`` parameter takes any further key (``can`` passes
+them to python-can).  Construction only checks, stores and allocates: it acquires nothing and
+compiles nothing (:meth:`open` does), so the daemon constructs a driver to validate its
+configuration.
+
+A driver never imports ``lms_core``, ``daemon`` or ``hil_sim`` (only this package).
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
+import typing
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -54,6 +67,50 @@ class Driver:
     """
 
     kind = "base"
+    #: configuration key -> one line saying what it means (the generated docs/config.md); a
+    #: driver documents each of its :meth:`config_keys` here (tests/test_drivers.py checks)
+    config_doc: dict[str, str] = {}
+
+    # --- configuration (class-level: no instance, nothing opened) --------------------------
+    @classmethod
+    def config_keys(cls) -> dict[str, tuple[Any, Any]]:
+        """``{key: (type, default)}``: the keyword-only constructor parameters with a type
+        annotation, in signature order (``inspect.Parameter.empty`` for no default)."""
+        hints = typing.get_type_hints(cls.__init__)
+        out = {}
+        for name, p in inspect.signature(cls.__init__).parameters.items():
+            if p.kind is p.KEYWORD_ONLY and name in hints:
+                out[name] = (hints[name], p.default)
+        return out
+
+    @classmethod
+    def takes_other_keys(cls) -> bool:
+        """Whether the constructor takes further keys (a ``**kwargs`` parameter)."""
+        return any(p.kind is p.VAR_KEYWORD
+                   for p in inspect.signature(cls.__init__).parameters.values())
+
+    @classmethod
+    def check_keys(cls, config: Mapping, code: bool = False) -> None:
+        """Refuse a key the driver does not take, naming the key, the driver and the keys it
+        accepts (:class:`DriverConfigError`).  ``code=True``: the unannotated keywords (objects
+        passed in code) are accepted too.  Not RT."""
+        keys = list(cls.config_keys())
+        params = inspect.signature(cls.__init__).parameters
+        objects = [n for n, p in params.items() if p.kind is p.KEYWORD_ONLY and n not in keys]
+        other = cls.takes_other_keys()
+        for k in config:
+            if k in keys or (code and k in objects):
+                continue
+            if k in objects:
+                raise DriverConfigError(
+                    f"{k}: the {cls.kind} driver takes {k}= only in code (an object, e.g. for "
+                    f"tests), not from a configuration; expected one of its keys: "
+                    f"{', '.join(keys)}" + (", or any other keyword" if other else ""))
+            if other and isinstance(k, str) and k.isidentifier():
+                continue
+            raise DriverConfigError(
+                f"{k!r}: unknown key of the {cls.kind} driver; expected one of its keys: "
+                f"{', '.join(keys + (objects if code else []))}")
 
     def __init__(self, *, watchdog_ms: float = 50.0):
         try:
@@ -73,7 +130,6 @@ class Driver:
         self._ahead_raw = np.full(P.N_AHEAD, P.AHEAD_NONE, dtype=np.int16)   # wire values (backends)
         self._ahead_counts = np.zeros(2, dtype=np.int64)   # look-ahead: [non-finite, clamped]
         self._rot_bad = 0                    # write(rot): finite but outside [-1, 1], sent as NaN
-        P.warmup()                           # the look-ahead kernels, before the first write
         self._is_open = False
         self._last_seq = -1
         self._lost = True          # accept the next frame's sequence as it is
@@ -96,6 +152,7 @@ class Driver:
     def open(self) -> "Driver":
         """Acquire the transport (idempotent).  Not RT-safe (set-up)."""
         if not self._is_open:
+            P.warmup()                       # the look-ahead kernels, before the first write
             self._open()
             self._is_open = True
             self._lost = True

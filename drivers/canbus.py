@@ -74,6 +74,12 @@ class CanDriver(Driver):
     """CAN driver.  Construction and :meth:`open` are not RT-safe; read/write are (see above)."""
 
     kind = "can"
+    config_doc = {
+        "bus_config": "python-can `Bus` keyword arguments as one mapping (the flat keys are "
+                      "laid over it).",
+        "can_id_base": "Command id = base + 0, sample id = base + 1 (11-bit).",
+        "watchdog_ms": "Board watchdog timeout sent with arm, ms (docs/safety.md).",
+    }
 
     def __init__(self, *, bus_config: dict | None = None, can_id_base: int = P.CAN_ID_BASE_DEFAULT,
                  watchdog_ms: float = 50.0, bus=None, **bus_kwargs):

@@ -34,6 +34,15 @@ class SerialDriver(Driver):
     """Serial driver.  Construction and :meth:`open` are not RT-safe; read/write are."""
 
     kind = "serial"
+    config_doc = {
+        "url": "Any pyserial URL: a device, a pty, `socket://host:port`, `loop://` (required).",
+        "baudrate": "Line rate, baud (ignored by ptys and sockets).",
+        "exclusive": "Open the port exclusively (POSIX lock), as pyserial's `exclusive=`.",
+        "low_latency": "Ask the kernel driver for low-latency mode (`TIOCSSERIAL`).",
+        "rx_buffer": "The frame parser's buffer, bytes.",
+        "reconnect_s": "After a hang-up, re-open the URL every this many seconds (0 = never).",
+        "watchdog_ms": "Board watchdog timeout sent with arm, ms (docs/safety.md).",
+    }
 
     def __init__(self, *, url: str | None = None, baudrate: int = 3_000_000,
                  exclusive: bool = True, low_latency: bool = True, rx_buffer: int = 8192,

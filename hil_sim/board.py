@@ -1,6 +1,6 @@
 """The one model of the DSP/DAQ board around the plant: its clock, its outputs, its sample FIFO.
 
-Both the embedded ``sim`` driver (``drivers/sim.py``) and the HIL bench (``amb-hil serve``,
+Both the embedded ``sim`` driver (``hil_sim/simdriver.py``) and the HIL bench (``amb-hil serve``,
 ``hil_sim/serve.py``) run this model; they differ only in how samples leave the FIFO (handed to
 the reader in-process, or framed onto a pty / CAN bus) and how commands come in.
 

@@ -33,7 +33,7 @@ def kick_driver(**kw):
     ``KICK_TICKS`` writes starting at each write index in ``KICK_AT`` (comma list)."""
     import numpy as np
 
-    from drivers.sim import SimDriver
+    from hil_sim.simdriver import SimDriver
 
     class Kick(SimDriver):
         def __init__(self, **k):

@@ -3,7 +3,7 @@
 The supervisor and the spawn'd hard loop, the real plant, the real bank; we talk to it through
 its command line, its signals and its control socket, and read its --summary-json.  The
 real-time runs go with one busy process per core at normal priority (conftest ``cpu_noise``),
-and are judged on issue 10's targets (tests/_figures.py) whatever the machine's load.
+and are judged on issue 10's targets (bench/_figures.py) whatever the machine's load.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 
 import pytest
-from _figures import AXES, failures, figures
-from _procs import AmbdProc
-from _procs import child_env as _env
+from bench._figures import AXES, failures, figures
+from bench._procs import AmbdProc
+from bench._procs import child_env as _env
 
 ROOT = Path(__file__).resolve().parents[1]
 AMBD = [sys.executable, "-m", "daemon.cli"]
@@ -239,7 +239,7 @@ def gappy_driver(**kw):
     the time and value of every command written (built in the loop process)."""
     import numpy as np
 
-    from drivers.sim import SimDriver
+    from hil_sim.simdriver import SimDriver
 
     class Gappy(SimDriver):
         def __init__(self, **k):

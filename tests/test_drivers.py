@@ -48,9 +48,14 @@ def test_registry_and_config_errors_name_the_value():
     for bad in (-1.0, math.nan, "slow"):
         with pytest.raises(DriverConfigError, match="trip_fade_ms="):
             drivers.make_driver("sim", trip_fade_ms=bad, plant=FakePlant())
-    with pytest.raises(TypeError):
+    with pytest.raises(DriverConfigError, match=r"'bogus': unknown key of the sim driver; "
+                       r"expected one of its keys: fs, rpm, .*watchdog_ms"):
         drivers.make_driver("sim", bogus=1)
-    d = drivers.make_driver("sim", plant=FakePlant(), lockstep=True)
+    with pytest.raises(DriverConfigError, match="mode='fast'"):
+        drivers.make_driver("sim", mode="fast", plant=FakePlant())
+    with pytest.raises(DriverConfigError, match=r"rpm=70000: expected 0 \.\. 60000 rpm"):
+        drivers.make_driver("sim", rpm=70000, plant=FakePlant())
+    d = drivers.make_driver("sim", plant=FakePlant(), mode="lockstep")
     with pytest.raises(DriverError, match="closed"):
         d.read(S.new_sample(), 0.01)
 
@@ -59,7 +64,7 @@ def test_registry_and_config_errors_name_the_value():
 def test_sim_lockstep_arm_write_and_watchdog():
     plant = FakePlant()
     sample, cmd = S.new_sample(), S.new_command()
-    with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0) as drv:
+    with drivers.open_driver("sim", plant=plant, mode="lockstep", fs=2000.0) as drv:
         assert drv.read(sample, 0.0) and sample[S.SEQ] == 1
         cmd[:] = (0.2, -0.2, 0.1, -0.1)
         drv.write(cmd)                              # not armed: the board outputs zero
@@ -110,7 +115,7 @@ def test_sim_lockstep_withheld_command_gets_the_prediction():
     period: BRIDGED where every axis had a prediction, UNBRIDGED where one was missing."""
     plant = FakePlant()
     sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
-    with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0, watchdog_ms=50) as drv:
+    with drivers.open_driver("sim", plant=plant, mode="lockstep", fs=2000.0, watchdog_ms=50) as drv:
         assert drv.read(sample, 0.0)
         drv.arm()
         cmd[:] = (0.1, 0.2, 0.3, 0.4)
@@ -148,7 +153,7 @@ def test_sim_realtime_late_reader_steps_on_the_predictions():
     plant = FakePlant()
     sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
     block = S.new_block(256)
-    drv = drivers.open_driver("sim", plant=plant, fs=2000.0, realtime=True, watchdog_ms=60)
+    drv = drivers.open_driver("sim", plant=plant, fs=2000.0, mode="realtime", watchdog_ms=60)
     try:
         assert drv.read_block(block, 0.05) >= 1     # what the board queued since it opened
         drv.arm()
@@ -190,7 +195,7 @@ def test_sim_real_plant_one_withheld_command_predicted_vs_held():
     def run(withhold, predict):
         sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
         x = []
-        with drivers.open_driver("sim", lockstep=True, fs=2000.0, rpm=12000.0, seed=3,
+        with drivers.open_driver("sim", mode="lockstep", fs=2000.0, rpm=12000.0, seed=3,
                                  imbalance="none", noise=False, watchdog_ms=50) as drv:
             drv.read(sample, 0.0)
             drv.arm()
@@ -241,7 +246,7 @@ def test_sim_real_plant_pc_silent_for_good_fade_vs_cut():
     def run(silent_from, fade_ms, with_rot):
         sample, cmd, ahead = S.new_sample(), S.new_command(), S.new_ahead()
         x = []
-        with drivers.open_driver("sim", lockstep=True, fs=fs, rpm=12000.0, seed=3,
+        with drivers.open_driver("sim", mode="lockstep", fs=fs, rpm=12000.0, seed=3,
                                  imbalance="none", noise=False, watchdog_ms=5.0,
                                  trip_fade_ms=fade_ms) as drv:
             drv.read(sample, 0.0)
@@ -283,7 +288,7 @@ def test_sim_realtime_paces_and_keeps_every_sample_for_a_late_reader():
     sample = S.new_sample()
     block = S.new_block(256)
     period = 1 / 2000.0
-    drv = drivers.open_driver("sim", plant=FakePlant(), fs=2000.0, realtime=True)
+    drv = drivers.open_driver("sim", plant=FakePlant(), fs=2000.0, mode="realtime")
     try:
         def paced(n):
             t0 = time.monotonic()
@@ -317,7 +322,7 @@ def test_sim_realtime_fifo_overflow_is_loss_of_the_oldest():
     """A reader away for longer than the FIFO holds loses the oldest samples: the newest
     ``fifo_s`` of them are kept, contiguous up to now, and the sequence shows the gap."""
     block = S.new_block(256)
-    drv = drivers.open_driver("sim", plant=FakePlant(), fs=2000.0, realtime=True, fifo_s=0.01)
+    drv = drivers.open_driver("sim", plant=FakePlant(), fs=2000.0, mode="realtime", fifo_s=0.01)
     try:
         sample = S.new_sample()
         assert drv.read(sample, 0.05)
@@ -534,7 +539,7 @@ def test_write_lead_int_or_array_and_bad_values():
         drv.close()
     plant = FakePlant()
     sample, cmd = S.new_sample(), S.new_command()
-    with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0) as sim:
+    with drivers.open_driver("sim", plant=plant, mode="lockstep", fs=2000.0) as sim:
         assert sim.read(sample, 0.0)
         sim.arm()
         s0 = int(sample[S.SEQ])
@@ -635,7 +640,7 @@ def test_sim_with_the_real_plant_lockstep_correction_reaches_it():
     runs = []
     for corr in (0.0, 0.5):
         sample, cmd = S.new_sample(), S.new_command()
-        with drivers.open_driver("sim", lockstep=True, fs=2000.0, rpm=12000.0, seed=3) as drv:
+        with drivers.open_driver("sim", mode="lockstep", fs=2000.0, rpm=12000.0, seed=3) as drv:
             drv.read(sample, 0.0)
             drv.arm()
             x = []

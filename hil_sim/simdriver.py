@@ -1,11 +1,17 @@
 """``sim``: the hil_sim plant embedded in the loop process (no hardware, no wire).
 
+A driver like ``serial`` and ``can`` (``drivers.base.Driver``), but it lives with the plant it
+embeds: ``drivers`` imports nothing of ``hil_sim``.  It registers itself under the name ``sim``
+through the ``ambalance.drivers`` entry-point group (pyproject.toml), which ``drivers.open_driver``
+looks up the way python-can finds its interfaces.  Imports ``drivers`` and (when opened)
+``hil_sim.board`` and ``hil_sim.plant``.
+
 The board is the one board model, ``hil_sim.board.Board`` (the same as ``amb-hil serve``'s):
 its clock, its outputs (``drivers.protocol.BoardWatchdog``: the fresh command, else the
 prediction an earlier command carried for the period, else the continuation, else past the
 watchdog the fade) and its sample FIFO.  Two clocks:
 
-* **real time** (``realtime=True``, the default): sample *k* is due at ``t0 + k/fs`` on the
+* **real time** (``mode="realtime"``, the default): sample *k* is due at ``t0 + k/fs`` on the
   monotonic clock (absolute deadlines, no drift).  The board owns time: every period is stepped
   at its own instant whether or not the reader is there (lazily, when the reader next reads or
   writes: the plant depends only on the outputs, which change only with a command, so this is
@@ -14,7 +20,7 @@ watchdog the fade) and its sample FIFO.  Two clocks:
   asked); a late reader finds every sample it missed, in order (nothing is dropped unless the
   FIFO, ``fifo_s`` seconds deep, overflows: then the oldest go, and the sequence shows the gap).
   A command is applied at the instant it is written, after the periods that ended before it.
-* **lockstep** (``realtime=False``): each :meth:`write` advances the plant one period with the
+* **lockstep** (``mode="lockstep"``): each :meth:`write` advances the plant one period with the
   new correction and the next :meth:`read` returns that sample at once; a read with no write
   since the last one advances with the board's output for a late period (its prediction, or the
   continuation).  Deterministic, as fast as the loop runs.  ARM/DISARM frames act at once and do
@@ -25,19 +31,20 @@ predictions to 0.5 mV and corrections to float32).  ``health()`` adds the board'
 (``samples_made``, ``samples_read``, ``fifo_overflow``, ``fifo_high_water``) and the watchdog's
 (``watchdog_trips``, ``trip_fades``, ``late_periods`` and the look-ahead counts).
 
-Config: ``fs``, ``rpm``, ``rpm_ramp``, ``rpm_end``, ``imbalance``, ``seed``, ``noise``,
-``pid_enabled`` (as ``hil_sim.plant.Plant``), ``params`` (a loaded parameter set or None for
-``hil_sim/params.yaml``), ``realtime`` (bool) or ``lockstep`` (bool, its opposite),
-``spin_us`` (real time: busy-wait this long before each due instant, default 0),
-``watchdog_ms``, ``trip_fade_ms`` (the board's fade-out at a watchdog trip, default 20 ms, 0 =
-cut at once), ``fifo_s`` (the sample FIFO's depth in seconds, default 1.0), and ``plant`` (an
-already built object with ``step(u, sample)``; for tests).
+Config (the constructor's keywords; :attr:`SimDriver.config_doc` says what each means, and the
+daemon's ``driver.sim`` section takes exactly these): ``fs``, ``rpm``, ``rpm_ramp``,
+``rpm_end``, ``imbalance``, ``seed``, ``noise``, ``pid_enabled`` (as ``hil_sim.plant.Plant``),
+``mode`` (``realtime`` or ``lockstep``), ``spin_us``, ``watchdog_ms``, ``trip_fade_ms``,
+``fifo_s``; and, in code only (not annotated, so not configuration), ``params`` (a loaded
+parameter set or None for ``hil_sim/params.yaml``) and ``plant`` (an already built object with
+``step(u, sample)``; for tests).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from typing import Literal
 
 import numpy as np
 
@@ -45,18 +52,51 @@ from drivers import protocol as P
 from drivers.base import DRAIN, Driver, DriverConfigError
 
 
+def _check_speed(rpm, ramp, end) -> None:
+    """The speed keywords: rpm and end in 0 .. 60000 rpm (end may be None), ramp within
+    ±100000 rpm/s."""
+    for name, v, lo, hi, unit in (("rpm", rpm, 0.0, 60000.0, "rpm"),
+                                  ("rpm_ramp", ramp, -1e5, 1e5, "rpm/s"),
+                                  ("rpm_end", end, 0.0, 60000.0, "rpm")):
+        if v is None and name == "rpm_end":
+            continue
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) \
+            and lo <= v <= hi
+        if not ok:
+            raise DriverConfigError(f"{name}={v!r}: expected {lo:g} .. {hi:g} {unit}"
+                                    + (" or None (never stops)" if name == "rpm_end" else ""))
+
+
 class SimDriver(Driver):
     """The embedded rig.  Construction builds the plant (allocates, may compile): not RT-safe."""
 
     kind = "sim"
+    config_doc = {
+        "fs": "Sample rate, Hz (the daemon passes its top-level `fs`).",
+        "rpm": "Spindle speed, rpm.",
+        "rpm_ramp": "Speed ramp, rpm/s (0 = constant speed).",
+        "rpm_end": "Speed at which the ramp stops, rpm (null = never).",
+        "imbalance": "Imbalance preset of hil_sim: `paper` (75 µm runout at 12,000 rpm), "
+                     "`natural` (5 µm) or `none`.",
+        "seed": "Seed of the plant's sensor-noise and tach-jitter generator.",
+        "noise": "Sensor noise and tach jitter on.",
+        "pid_enabled": "The four analog PIDs on (1x, 1y, 2x, 2y).",
+        "mode": "`realtime`: each sample is delivered at its wall-clock instant; `lockstep`: the "
+                "plant advances one period per read (as fast as the loop runs).",
+        "spin_us": "Real time: busy-wait the last this many µs before each sample is due.",
+        "watchdog_ms": "Board watchdog timeout sent with arm, ms (docs/safety.md).",
+        "trip_fade_ms": "The board's fade-out at a watchdog trip, ms (0 = cut at once).",
+        "fifo_s": "Depth of the board's sample FIFO, s (a late reader finds what it missed).",
+    }
 
     def __init__(self, *, fs: float = 2000.0, rpm: float = 12000.0, rpm_ramp: float = 0.0,
-                 rpm_end: float | None = None, imbalance="paper", seed: int = 0,
-                 noise: bool = True, pid_enabled=(True, True, True, True), params=None,
-                 realtime: bool | None = None, lockstep: bool | None = None,
-                 spin_us: float = 0.0, watchdog_ms: float = P.WATCHDOG_DEFAULT_S * 1e3,
+                 rpm_end: float | None = None,
+                 imbalance: Literal["paper", "natural", "none"] = "paper", seed: int = 0,
+                 noise: bool = True, pid_enabled: tuple[bool, ...] = (True, True, True, True),
+                 mode: Literal["realtime", "lockstep"] = "realtime", spin_us: float = 0.0,
+                 watchdog_ms: float = P.WATCHDOG_DEFAULT_S * 1e3,
                  trip_fade_ms: float = P.TRIP_FADE_DEFAULT_S * 1e3, fifo_s: float = 1.0,
-                 plant=None):
+                 params=None, plant=None):
         super().__init__(watchdog_ms=watchdog_ms)
         try:
             fs = float(fs)
@@ -64,11 +104,18 @@ class SimDriver(Driver):
             raise DriverConfigError(f"fs={fs!r}: expected a sample rate in Hz") from None
         if not (math.isfinite(fs) and 1.0 <= fs <= 1e6):
             raise DriverConfigError(f"fs={fs!r}: expected 1 .. 1e6 Hz")
-        if realtime is not None and lockstep is not None and bool(realtime) == bool(lockstep):
-            raise DriverConfigError(f"realtime={realtime!r} and lockstep={lockstep!r} contradict "
-                                    "each other: give one of them")
-        if realtime is None:
-            realtime = not lockstep if lockstep is not None else True
+        if mode not in ("realtime", "lockstep"):
+            raise DriverConfigError(f"mode={mode!r}: expected 'realtime' or 'lockstep'")
+        _check_speed(rpm, rpm_ramp, rpm_end)
+        if imbalance not in ("paper", "natural", "none"):
+            raise DriverConfigError(f"imbalance={imbalance!r}: expected 'paper', 'natural' or "
+                                    "'none' (hil_sim.plant.IMBALANCE_PRESETS)")
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+            raise DriverConfigError(f"seed={seed!r}: expected an integer 0 .. 4294967295")
+        if len(tuple(pid_enabled)) != 4:
+            raise DriverConfigError(f"pid_enabled={pid_enabled!r}: expected 4 flags (1x, 1y, "
+                                    "2x, 2y)")
+        realtime = mode == "realtime"
         try:
             fade = float(trip_fade_ms)
         except (TypeError, ValueError):
@@ -83,10 +130,11 @@ class SimDriver(Driver):
         if not (0.001 <= fifo_s <= 10.0):
             raise DriverConfigError(f"fifo_s={fifo_s!r}: expected 0.001 .. 10 s of samples")
         self.trip_fade_ms = fade
-        if not (0.0 <= float(spin_us) <= 1e4):
+        if isinstance(spin_us, bool) or not isinstance(spin_us, (int, float)) \
+                or not (0.0 <= float(spin_us) <= 1e4):
             raise DriverConfigError(f"spin_us={spin_us!r}: expected 0 .. 10000 µs")
         self.fs = fs
-        self.realtime = bool(realtime)
+        self.realtime = realtime
         self.fifo_s = fifo_s
         self._spin_s = float(spin_us) * 1e-6
         self._plant_kwargs = dict(fs=fs, rpm=rpm, rpm_ramp=rpm_ramp, rpm_end=rpm_end,
