@@ -263,8 +263,8 @@ class AmbdProc:
             text += "driver: {kind: sim}\n"
         elif driver == "serial":
             text += f"driver: {{kind: serial, serial: {{url: '{link}'}}}}\n"
-        else:       # the CLI has no port flag: the bus mapping goes to can.Bus(**bus) unchanged
-            text += (f"driver:\n  kind: can\n  can:\n    bus: {{interface: udp_multicast, "
+        else:       # the CLI has no port flag: the can driver passes these to can.Bus() unchanged
+            text += (f"driver:\n  kind: can\n  can: {{interface: udp_multicast, "
                      f"channel: '{group[0]}', port: {group[1]}, fd: true}}\n")
         cfg.write_text(text + config)
         cmd = [PY, "-m", "daemon.cli", "--config", str(cfg), "--socket", self.sock,

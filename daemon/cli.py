@@ -70,8 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(driver.kind=sim; real time, 12000 rpm, paper imbalance unless overridden)")
     ap.add_argument("--driver", choices=("sim", "serial", "can"), help="driver.kind")
     ap.add_argument("--url", help="driver.serial.url (any pyserial URL)")
-    ap.add_argument("--can-interface", metavar="I", help="driver.can.bus.interface")
-    ap.add_argument("--can-channel", metavar="C", help="driver.can.bus.channel")
+    ap.add_argument("--can-interface", metavar="I", help="driver.can.interface")
+    ap.add_argument("--can-channel", metavar="C", help="driver.can.channel")
     ap.add_argument("--rpm", type=_nonneg, help="driver.sim.rpm (sim only)")
     ap.add_argument("--lockstep", action="store_true", help="driver.sim.mode=lockstep")
     ap.add_argument("--socket", metavar="PATH", help="control.socket")
@@ -107,10 +107,10 @@ def overrides_from_args(args) -> list:
     if args.url:
         ov.append(override("driver.serial.url", args.url, "command line --url"))
     if args.can_interface:
-        ov.append(override("driver.can.bus.interface", args.can_interface,
+        ov.append(override("driver.can.interface", args.can_interface,
                            "command line --can-interface"))
     if args.can_channel:
-        ov.append(override("driver.can.bus.channel", args.can_channel, "command line --can-channel"))
+        ov.append(override("driver.can.channel", args.can_channel, "command line --can-channel"))
     if args.rpm is not None:
         ov.append(override("driver.sim.rpm", args.rpm, "command line --rpm"))
     if args.lockstep:

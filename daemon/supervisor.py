@@ -29,7 +29,7 @@ import queue
 import signal
 import threading
 import time
-from typing import Any
+from typing import Any, get_type_hints
 
 import numpy as np
 import structlog
@@ -37,7 +37,7 @@ import structlog
 from daemon import recorder as R
 from daemon import shm
 from daemon.config import AXES, AxisConfig, Config, ConfigError, _convert, _Errors, \
-    default_socket_path, get_type_hints, load_config
+    default_socket_path, load_config
 from daemon.errors import ControlError
 from daemon.logsetup import RateLimiter
 from daemon.loop import N_AXES, loop_main, param_layout

@@ -77,8 +77,8 @@ class CanDriver(Driver):
     config_doc = {
         "bus_config": "python-can `Bus` keyword arguments as one mapping (the flat keys are "
                       "laid over it).",
-        "can_id_base": "Command id = base + 0, sample id = base + 1 (11-bit).",
-        "watchdog_ms": "Board watchdog timeout sent with arm, ms (docs/safety.md).",
+        "can_id_base": "Command id = base + 0, sample id = base + 1 (0 .. 0x7FE).",
+        "watchdog_ms": "Board watchdog timeout sent with arm, ms (0.001 .. 65.535; docs/safety.md).",
     }
 
     def __init__(self, *, bus_config: dict | None = None, can_id_base: int = P.CAN_ID_BASE_DEFAULT,

@@ -36,12 +36,12 @@ class SerialDriver(Driver):
     kind = "serial"
     config_doc = {
         "url": "Any pyserial URL: a device, a pty, `socket://host:port`, `loop://` (required).",
-        "baudrate": "Line rate, baud (ignored by ptys and sockets).",
+        "baudrate": "Line rate, baud (1200 .. 20000000; ignored by ptys and sockets).",
         "exclusive": "Open the port exclusively (POSIX lock), as pyserial's `exclusive=`.",
         "low_latency": "Ask the kernel driver for low-latency mode (`TIOCSSERIAL`).",
-        "rx_buffer": "The frame parser's buffer, bytes.",
-        "reconnect_s": "After a hang-up, re-open the URL every this many seconds (0 = never).",
-        "watchdog_ms": "Board watchdog timeout sent with arm, ms (docs/safety.md).",
+        "rx_buffer": "The frame parser's buffer, bytes (at least 4 sample frames).",
+        "reconnect_s": "After a hang-up, re-open the URL every this many seconds (0 .. 60; 0 = never).",
+        "watchdog_ms": "Board watchdog timeout sent with arm, ms (0.001 .. 65.535; docs/safety.md).",
     }
 
     def __init__(self, *, url: str | None = None, baudrate: int = 3_000_000,

@@ -72,21 +72,21 @@ class SimDriver(Driver):
 
     kind = "sim"
     config_doc = {
-        "fs": "Sample rate, Hz (the daemon passes its top-level `fs`).",
-        "rpm": "Spindle speed, rpm.",
-        "rpm_ramp": "Speed ramp, rpm/s (0 = constant speed).",
-        "rpm_end": "Speed at which the ramp stops, rpm (null = never).",
+        "fs": "Sample rate, Hz (1 .. 1e6; the daemon passes its top-level `fs`).",
+        "rpm": "Spindle speed, rpm (0 .. 60000).",
+        "rpm_ramp": "Speed ramp, rpm/s (0 = constant speed; within ±100000).",
+        "rpm_end": "Speed at which the ramp stops, rpm (0 .. 60000; null = never).",
         "imbalance": "Imbalance preset of hil_sim: `paper` (75 µm runout at 12,000 rpm), "
                      "`natural` (5 µm) or `none`.",
-        "seed": "Seed of the plant's sensor-noise and tach-jitter generator.",
+        "seed": "Seed of the plant's sensor-noise and tach-jitter generator (0 .. 2^32 - 1).",
         "noise": "Sensor noise and tach jitter on.",
         "pid_enabled": "The four analog PIDs on (1x, 1y, 2x, 2y).",
         "mode": "`realtime`: each sample is delivered at its wall-clock instant; `lockstep`: the "
                 "plant advances one period per read (as fast as the loop runs).",
-        "spin_us": "Real time: busy-wait the last this many µs before each sample is due.",
-        "watchdog_ms": "Board watchdog timeout sent with arm, ms (docs/safety.md).",
-        "trip_fade_ms": "The board's fade-out at a watchdog trip, ms (0 = cut at once).",
-        "fifo_s": "Depth of the board's sample FIFO, s (a late reader finds what it missed).",
+        "spin_us": "Real time: busy-wait the last this many µs before each sample is due (0 .. 10000).",
+        "watchdog_ms": "Board watchdog timeout sent with arm, ms (0.001 .. 65.535; docs/safety.md).",
+        "trip_fade_ms": "The board's fade-out at a watchdog trip, ms (0 .. 1000; 0 = cut at once).",
+        "fifo_s": "Depth of the board's sample FIFO, s (0.001 .. 10; a late reader finds what it missed).",
     }
 
     def __init__(self, *, fs: float = 2000.0, rpm: float = 12000.0, rpm_ramp: float = 0.0,

@@ -1,5 +1,6 @@
 # ambd against a CAN DAQ on the MBC500's BNC I/O (drivers.can over python-can; IDs and packing
-# in drivers/ambalance.dbc and docs/protocol.md).  `driver.can.bus` goes to can.Bus(**bus)
+# in drivers/ambalance.dbc and docs/protocol.md).  The keys under `driver.can` are the can
+# driver's: besides its own (can_id_base, watchdog_ms, bus_config) every key goes to can.Bus()
 # unchanged, in python-can's own terms.  For the HIL bench without hardware:
 #   amb-hil serve --transport can --can-interface udp_multicast --can-channel 239.74.163.2
 # with interface: udp_multicast, channel: 239.74.163.2 below.  Reference: docs/config.md.
@@ -7,10 +8,9 @@ fs: 2000.0
 driver:
   kind: can
   can:
-    bus:
-      interface: socketcan
-      channel: can0
-      # bitrate: 1000000      # where the interface takes one (pcan, kvaser, vector, ...)
+    interface: socketcan
+    channel: can0
+    # bitrate: 1000000        # where the interface takes one (pcan, kvaser, vector, ...)
 loop:
   clocking: driver
   priority: 80

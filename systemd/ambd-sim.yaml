@@ -1,4 +1,4 @@
-# ambd on the embedded simulated MBC500 (drivers.sim: the hil_sim plant runs inside the loop
+# ambd on the embedded simulated MBC500 (hil_sim.simdriver: the hil_sim plant runs inside the loop
 # process).  No hardware needed.  Reference: docs/config.md.
 #   ambd --config systemd/ambd-sim.yaml
 fs: 2000.0                    # Hz, the paper's sample rate

@@ -57,17 +57,30 @@ BAD = [
     ({"fs": "fast"}, "fs", "'fast'", "a finite number"),
     ({"fs": float("nan")}, "fs", "nan", "finite"),
     ({"fs": True}, "fs", "True", "a finite number"),
-    ({"driver": {"kind": "usb"}}, "driver.kind", "'usb'", "'sim', 'serial', 'can'"),
+    ({"driver": {"kind": "usb"}}, "driver.kind", "'usb'", "'can', 'serial', 'sim'"),
     ({"driver": {"sim": {"mode": "fast"}}}, "driver.sim.mode", "'fast'", "'realtime', 'lockstep'"),
     ({"driver": {"sim": {"seed": 1.5}}}, "driver.sim.seed", "1.5", "an integer"),
     ({"driver": {"serial": {"url": ""}}}, "driver.serial.url", "''", "non-empty string"),
     ({"driver": {"serial": {"exclusive": "yes"}}}, "driver.serial.exclusive", "'yes'",
      "true or false"),
-    ({"driver": {"can": {"bus": ["socketcan"]}}}, "driver.can.bus", "['socketcan']", "mapping"),
-    ({"driver": {"can": {"bus": {"interface": "virtual", "x": [1]}}}}, "driver.can.bus.x",
-     "[1]", "scalar"),
-    ({"driver": {"kind": "can", "can": {"bus": {"channel": "vcan0"}}}},
-     "driver.can.bus.interface", "None", "python-can interface"),
+    # the driver sections are the drivers' own keywords, refused or checked in their words
+    ({"driver": {"can": {"bus": ["socketcan"]}}}, "driver.can.bus", "['socketcan']",
+     "the can driver takes bus= only in code"),
+    ({"driver": {"can": {"bus_config": ["socketcan"]}}}, "driver.can.bus_config",
+     "['socketcan']", "mapping"),
+    ({"driver": {"can": {"interface": "virtual", "x": [1]}}}, "driver.can.x", "[1]", "scalar"),
+    ({"driver": {"kind": "can", "can": {"channel": "vcan0"}}},
+     "driver.can.interface", "None", "python-can interface"),
+    ({"driver": {"sim": {"bogus": 1}}}, "driver.sim.bogus", "1",
+     "unknown key of the sim driver; expected one of its keys: fs, rpm, rpm_ramp"),
+    ({"driver": {"sim": {"rpm": 70000}}}, "driver.sim.rpm", "70000", "0 .. 60000 rpm"),
+    ({"driver": {"sim": {"fs": 1000}}}, "driver.sim.fs", "1000", "the top-level fs"),
+    ({"driver": {"sim": {"watchdog_ms": 0}}}, "driver.sim.watchdog_ms", "0", "0.001 .. 65.535"),
+    ({"driver": {"kind": "serial", "serial": {"url": "loop://", "baudrate": 5}}},
+     "driver.serial.baudrate", "5", "1200 .. 20000000"),
+    ({"driver": {"serial": {"plant": 1}}}, "driver.serial.plant", "1",
+     "unknown key of the serial driver; expected one of its keys: url, baudrate"),
+    ({"driver": {"serial": 3}}, "driver.serial", "3", "a mapping of the serial driver's keys"),
     ({"loop": {"priority": 120}}, "loop.priority", "120", "[0, 99]"),
     ({"loop": {"affinity": [0, "a"]}}, "loop.affinity[1]", "'a'", "an integer"),
     ({"loop": {"affinity": [999]}}, "loop.affinity", "[999]", "CPU numbers below"),
@@ -174,7 +187,7 @@ def test_env_values_are_parsed_and_errors_name_the_variable():
     cfg = build_config({}, env_overrides({"AMBD_LOOP_AFFINITY": "0,1", "AMBD_LOOP_PRIORITY": "50",
                                           "AMBD_DRIVER": "sim", "AMBD_CAN_CHANNEL": "vcan0"}))
     assert cfg.loop.affinity == (0, 1) and cfg.loop.priority == 50
-    assert cfg.driver.can.bus["channel"] == "vcan0"
+    assert cfg.driver.can.channel == "vcan0"
     msg = errors_of({}, environ={"AMBD_LOOP_PRIORITY": "high"})
     assert "loop.priority: got 'high' (from environment AMBD_LOOP_PRIORITY)" in msg
     msg = errors_of({}, [override("axes.all.mu", 2.0, "command line --mu")])
@@ -188,11 +201,43 @@ def test_axes_all_override_sets_every_axis():
 
 def test_env_var_table_paths_are_real_keys():
     for var, path in ENV_VARS.items():
-        if path.startswith("driver.can.bus."):
-            continue
         # a bad value at each path must be refused naming that path and the variable
         msg = errors_of({}, environ={var: "\0bad"})
         assert path in msg and var in msg, (var, msg)
+
+
+def test_driver_keys_are_the_drivers_keywords():
+    """driver.<kind> takes what the driver's constructor takes: watchdog_ms for every driver
+    (it was missing for sim and serial while the config repeated the drivers' arguments)."""
+    import drivers
+    for kind, extra in (("sim", {}), ("serial", {"url": "loop://"}),
+                        ("can", {"interface": "virtual", "channel": "x"})):
+        cfg = build_config({"driver": {"kind": kind, kind: {"watchdog_ms": 30, **extra}}})
+        kw = cfg.driver_kwargs()
+        assert kw["watchdog_ms"] == 30.0 and getattr(cfg.driver, kind).watchdog_ms == 30.0
+        assert all(kw[k] == v for k, v in extra.items())
+        cls = drivers.driver_class(kind)
+        # every key the config lets through is one the driver takes, with the driver's default
+        keys = set(cls.config_keys()) - {"fs"}
+        assert set(kw) - {"fs"} == keys | set(extra)
+    assert "fs" in build_config({"fs": 4000}).driver_kwargs() and \
+        build_config({"fs": 4000}).driver_kwargs()["fs"] == 4000.0
+    cfg = build_config({}, env_overrides_for({"AMBD_SIM_MODE": "lockstep", "AMBD_SIM_RPM": "900"}))
+    assert cfg.driver.sim.mode == "lockstep" and cfg.driver.sim.rpm == 900.0
+
+
+def env_overrides_for(environ):
+    from daemon.config import env_overrides
+    return list(env_overrides(environ))
+
+
+def test_every_driver_key_is_documented():
+    """docs/config.md's meaning column comes from each driver's config_doc: it covers exactly
+    the driver's configuration keys."""
+    import drivers
+    for kind in drivers.kinds():
+        cls = drivers.driver_class(kind)
+        assert set(cls.config_doc) == set(cls.config_keys()), kind
 
 
 def test_default_socket_path():
