@@ -13,9 +13,10 @@ value and what was expected.  Unknown keys are errors.  The configuration is val
 before the daemon starts and before a reload (SIGHUP) is accepted.
 
 Precedence (highest first): command line > environment (``AMBD_*``, see :data:`ENV_VARS`) >
-the YAML file > the defaults written in the dataclasses below.  ``docs/config.md`` is the
-reference page; it is generated from this module (``python -m daemon.config --markdown``) and a
-test checks the two agree.
+the YAML file > the defaults written in the schema (``daemon.config_schema``; the drivers'
+signatures for ``driver.<kind>``).  ``docs/config.md`` is the reference page; its key table is
+generated (``python -m daemon.config --markdown``, ``daemon.config_doc``) and a test checks the
+two agree.
 
 Drivers: ``driver.kind`` names the driver and ``driver.<kind>`` holds its keys, which are the
 driver's own keywords (``drivers.base.Driver.config_keys``); a key the driver does not take is
