@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from _procs import AmbdProc
+from bench._procs import AmbdProc
 
 from daemon.ambctl import Client
 from lms_core.measure import sync_amplitude
