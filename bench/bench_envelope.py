@@ -8,9 +8,9 @@ change and the ticks in touchdown contact.  The same runs as
 ``amb-hil simulate --lms sync --converge-s 0.2 --imbalance I --seconds 2.3
 --inject mass_shed@1.5:factor=F,phase_deg=P``.
 
-The real-time shed part (``_shed_rt_section``; branch ``shedrt``): the same sheds through
+The real-time shed part (``_shed_rt_section``): the same sheds through
 ``ambd --driver serial`` and ``amb-hil serve --inject mass_shed@45:...`` in real time, measured
-from the daemon's record by ``tests/_shed_rt.py`` (what ``tests/test_shed_realtime.py`` asserts
+from the daemon's record by ``bench/_shed_rt.py`` (what ``tests/test_shed_realtime.py`` asserts
 on), one busy process per core beside each run.
 
 The force-mode part (``_force_section``; issue 12 item 1, branch ``force``): paper imbalance,
@@ -19,13 +19,13 @@ axes (on at 0.5 s, 1 s held at 40,000 rpm after the ramp), measured against the 
 the PIDs only (``--lms off``, same seed): per bearing the mode changes, the displacement
 attenuation below the switch-over, the synchronous control-voltage attenuation and the 1× orbit
 above it, the kick at each change; the saturation / orbit-limit ticks and the touchdown contacts
-(``lms_core/force_runup.py`` defines each figure).  ``--quick``: 6,000 → 20,000 rpm (both
+(``hil_sim/force_runup.py`` defines each figure).  ``--quick``: 6,000 → 20,000 rpm (both
 bearings still switch).
 
 The critical-speed part (``_critical_section``; issue 12 item 4, branch ``crit``): natural
 imbalance, run-up 1,000 → 30,000 rpm and coast-down 30,000 → 1,000 rpm at ±1,000 rpm/s, sync on
 all four axes from 0.5 s, against the same run with the PIDs only: every 0.2 s window from 2 s
-on where the uncontrolled 1× amplitude is >= 1 µm (``lms_core/critical_runup.py``), raw μ 0.01
+on where the uncontrolled 1× amplitude is >= 1 µm (``hil_sim/critical_runup.py``), raw μ 0.01
 and ``converge_s`` 0.2 s.  ``--quick``: 1,000 → 8,000 rpm.
 
 The uniform-convergence part (``_uniform_section``; item 2): time to 20 dB of the true 1×
@@ -53,7 +53,7 @@ SHED_BEFORE = {("natural", 0.3, 0.0): "0.49 s", ("natural", 1.0, 90.0): "0.24 s"
 
 def _shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
     from hil_sim.plant import AUX_CONTACT, Plant
-    from lms_core import closed_loop as CL
+    from hil_sim import closed_loop as CL
     from lms_core.measure import sync_amplitude
 
     cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
@@ -92,13 +92,13 @@ def _shed_section(quick: bool) -> list[str]:
 
 
 def _shed_rt_section(quick: bool) -> list[str]:
-    """The same sheds through the daemon in real time (``tests/_shed_rt.py``, which the e2e test
+    """The same sheds through the daemon in real time (``bench/_shed_rt.py``, which the e2e test
     ``tests/test_shed_realtime.py`` asserts on), with one busy process per core beside each run
     (the tests' ``cpu_noise``).  ``--quick``: the natural × 0.3 and the paper 90° cases only."""
     import tempfile
 
-    from tests._procs import busy_cores, warm_numba_cache
-    from tests._shed_rt import CASES, WINDOW_S, change_label, run_shed, shed_figures
+    from bench._procs import busy_cores, warm_numba_cache
+    from bench._shed_rt import CASES, WINDOW_S, change_label, run_shed, shed_figures
 
     warm_numba_cache()
     cases = (CASES[0], CASES[4]) if quick else CASES
@@ -138,7 +138,7 @@ def _shed_rt_section(quick: bool) -> list[str]:
 
 
 def _force_section(quick: bool) -> list[str]:
-    from lms_core.force_runup import format_table, runup_targets
+    from hil_sim.force_runup import format_table, runup_targets
 
     rpm1 = 20000.0 if quick else 40000.0
     t0 = time.perf_counter()
@@ -151,7 +151,7 @@ def _force_section(quick: bool) -> list[str]:
 
 
 def _critical_section(quick: bool) -> list[str]:
-    from lms_core.critical_runup import crossing, format_rows
+    from hil_sim.critical_runup import crossing, format_rows
 
     top = 8000.0 if quick else 30000.0
     lines = ["### Crossing the critical speeds (issue 12 item 4)", "",
@@ -174,7 +174,7 @@ UNIFORM_RPM = (1000.0, 2700.0, 4200.0, 6000.0, 12000.0, 24000.0, 40000.0)
 
 def _uniform_section(quick: bool) -> list[str]:
     from hil_sim.plant import Plant
-    from lms_core import closed_loop as CL
+    from hil_sim import closed_loop as CL
     from lms_core.measure import sync_amplitude
 
     speeds = (2700.0, 12000.0) if quick else UNIFORM_RPM

@@ -29,7 +29,7 @@ import queue
 import signal
 import threading
 import time
-from typing import Any
+from typing import Any, get_type_hints
 
 import numpy as np
 import structlog
@@ -37,11 +37,11 @@ import structlog
 from daemon import recorder as R
 from daemon import shm
 from daemon.config import AXES, AxisConfig, Config, ConfigError, _convert, _Errors, \
-    default_socket_path, get_type_hints, load_config
+    default_socket_path, load_config
 from daemon.errors import ControlError
 from daemon.logsetup import RateLimiter
 from daemon.loop import N_AXES, loop_main, param_layout
-from lms_core.cli_args import package_version
+from cliutil.args import package_version
 from recfile import RecordExists
 
 try:  # written by the service engineer; the daemon runs without it
@@ -1034,7 +1034,7 @@ class Supervisor:
                 self._path_mismatch = (
                     f"the shipped secondary-path table was identified at fs {shipped.fs_hz:g} Hz "
                     f"and the loop runs at {cfg.fs:g} Hz; identify the path at this rate first "
-                    f"(`ambctl identify`, or `python -m lms_core.identify --fs {cfg.fs:g} --out "
+                    f"(`ambctl identify`, or `python -m hil_sim.identify --fs {cfg.fs:g} --out "
                     f"FILE` and lms.secondary_path_file: FILE)")
                 log.error("secondary_path_fs_mismatch", reason=self._path_mismatch)
         return out

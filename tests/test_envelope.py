@@ -21,9 +21,9 @@ import math
 import numpy as np
 import pytest
 
+from hil_sim import closed_loop as CL
 from hil_sim.plant import Plant
 from lms_core import bank as B
-from lms_core import closed_loop as CL
 from lms_core.measure import sync_amplitude
 from lms_core.path import SecondaryPath
 
@@ -315,7 +315,7 @@ def test_sim_driver_rehearses_a_mass_shed_without_a_bench():
 
     plant = Plant()
     smp = new_sample()
-    with drivers.open_driver("sim", plant=plant, lockstep=True, fs=2000.0,
+    with drivers.open_driver("sim", plant=plant, mode="lockstep", fs=2000.0,
                              inject=("mass_shed@0.05:factor=0.3,phase_deg=90",)) as drv:
         for _ in range(200):
             assert drv.read(smp, 0.0)
@@ -325,7 +325,8 @@ def test_sim_driver_rehearses_a_mass_shed_without_a_bench():
                       ("mass_shed@1:phase_deg=400", "expected -360 .. 360")):
         with pytest.raises(DriverConfigError, match=f"inject\\[0\\]={bad!r}: .*{want}"):
             drivers.make_driver("sim", plant=Plant(), inject=(bad,))
-        with pytest.raises(ConfigError, match=rf"driver\.sim\.inject\[0\]: got '{bad}'; expected a plant event spec \(.*{want}"):
+        with pytest.raises(ConfigError, match=rf"driver\.sim\.inject: got \('{bad}',\); the sim driver says: "
+                                              rf"inject\[0\]={bad!r}: .*{want}"):
             build_config({"driver": {"sim": {"inject": [bad]}}})
     cfg = build_config({"driver": {"sim": {"inject": ["mass_shed@3:factor=0.3"]}}})
     assert cfg.driver_kwargs()["inject"] == ("mass_shed@3:factor=0.3",)

@@ -1,6 +1,6 @@
 """Issue 12 item 3 through the daemon in real time: a mass shed at 12,000 rpm, ``ambd --driver
 serial`` against ``amb-hil serve --inject mass_shed@...`` over a pty, measured from the daemon's
-own full-rate record (``tests/_shed_rt.py`` runs it and computes the figures; the bench table
+own full-rate record (``bench/_shed_rt.py`` runs it and computes the figures; the bench table
 ``bench/bench_envelope.py`` ``_shed_rt_section`` prints the same).
 
 Target (issue 12): back to 20 dB of the new uncontrolled runout within 0.3 s, no fault, no guard
@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from _shed_rt import AXES, TARGET_S, run_shed, shed_figures
+from bench._shed_rt import AXES, TARGET_S, run_shed, shed_figures
 
 pytestmark = [pytest.mark.realtime, pytest.mark.needs_jit, pytest.mark.slow, pytest.mark.timeout(900)]
 

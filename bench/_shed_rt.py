@@ -31,12 +31,9 @@ import os
 import time
 from pathlib import Path
 
-try:                    # the tests (tests/ on the path) ...
-    from _procs import AmbdProc, ServeProc, _failed
-except ImportError:     # ... and the bench (python -m bench.run from the checkout)
-    from tests._procs import AmbdProc, ServeProc, _failed
+from bench._procs import AmbdProc, ServeProc, _failed
+from drivers.sample import AXES
 
-AXES = ("1x", "1y", "2x", "2y")
 RPM = 12000.0
 CONVERGE_S = 0.2
 #: board time of the shed: ambd must be up, the tach locked, BASELINE_S recorded and the LMS on
