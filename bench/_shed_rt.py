@@ -1,6 +1,6 @@
 """A mass shed through the real daemon in real time (issue 12 item 3), measured from the telemetry.
 
-Shared by ``tests/test_shed_realtime.py`` (``from _shed_rt import ...``) and
+Shared by ``tests/test_shed_realtime.py`` (``from bench._shed_rt import ...``) and
 ``bench/bench_envelope.py`` (``from tests._shed_rt import ...``), so that the bench reports
 exactly what the test asserts.  Not real-time code; nothing here imports pytest.
 
@@ -63,8 +63,17 @@ def change_label(factor: float, phase_deg: float) -> str:
                                     (f"{phase_deg:g}°" if phase_deg else "")) if x)
 
 
+class LateStart(Exception):
+    """ambd came up too late for the shed the bench had scheduled (``up_s``: seconds from the
+    bench's ready line to a locked tach); the caller may run again with a later shed."""
+
+    def __init__(self, msg: str, up_s: float):
+        super().__init__(msg)
+        self.up_s = up_s
+
+
 def run_shed(tmp, imbalance: str, factor: float, phase_deg: float, *, priority: str | None = None,
-             error=_failed) -> dict:
+             error=_failed, t_shed: float = T_SHED) -> dict:
     """One real-time run (module docstring); returns the record's columns, the daemon's final
     status and summary, its log events and the bench's summary (``shed_figures`` reads them).
     ``priority``: the bench's SCHED_FIFO priority (default 70 as root, as the fault matrix runs
@@ -73,8 +82,9 @@ def run_shed(tmp, imbalance: str, factor: float, phase_deg: float, *, priority: 
     if priority is None:
         priority = "70" if os.geteuid() == 0 else "0"
     tmp = Path(tmp)
+    tmp.mkdir(parents=True, exist_ok=True)
     link = str(tmp / "board")
-    spec = f"mass_shed@{T_SHED:g}:factor={factor:g},phase_deg={phase_deg:g}"
+    spec = f"mass_shed@{t_shed:g}:factor={factor:g},phase_deg={phase_deg:g}"
     bench = ServeProc(tmp, "bench", "serial", link=link, priority=priority, error=error,
                       args=["--rpm", f"{RPM:g}", "--imbalance", imbalance, "--inject", spec])
     d = None
@@ -98,12 +108,12 @@ def run_shed(tmp, imbalance: str, factor: float, phase_deg: float, *, priority: 
                 time.sleep(0.02)
             enable_reply = ctl.call("enable")
             t_enable = ctl.call("status")["t"]
-            if t_enable > T_SHED - ARMED_BEFORE_S:
-                raise error(f"the LMS came on at board time {t_enable:.2f} s, less than "
-                            f"{ARMED_BEFORE_S:g} s before the shed at {T_SHED:g} s (ambd took "
-                            f"{up_s:.1f} s from the bench's ready line to a locked tach)")
-            d.poller.wait_for(lambda s: s.get("t", 0) >= T_SHED + AFTER_S, T_SHED + AFTER_S + 60,
-                              f"board time {T_SHED + AFTER_S:g} s", proc=d.proc)
+            if t_enable > t_shed - ARMED_BEFORE_S:
+                raise LateStart(f"the LMS came on at board time {t_enable:.2f} s, less than "
+                                f"{ARMED_BEFORE_S:g} s before the shed at {t_shed:g} s (ambd took "
+                                f"{up_s:.1f} s from the bench's ready line to a locked tach)", up_s)
+            d.poller.wait_for(lambda s: s.get("t", 0) >= t_shed + AFTER_S, t_shed + AFTER_S + 60,
+                              f"board time {t_shed + AFTER_S:g} s", proc=d.proc)
             ctl.call("record", action="stop")
             final = ctl.call("status")
         finally:
@@ -118,6 +128,7 @@ def run_shed(tmp, imbalance: str, factor: float, phase_deg: float, *, priority: 
     from recfile import read_record
     r = read_record(rec)
     return {"imbalance": imbalance, "factor": factor, "phase_deg": phase_deg, "up_s": up_s,
+            "t_shed": t_shed,
             "cols": r.columns, "side": r.sidecar, "final": final, "summary": summary,
             "enable_reply": enable_reply, "t_enable": t_enable, "events": d.events(),
             "bench": bench_summary, "obs": d.poller.obs}
@@ -129,9 +140,9 @@ def _runout_um(cols, rows):
             for a in AXES]
 
 
-def _track(c, t0: float, t1: float):
+def _track(c, t0: float, t1: float, t_shed: float):
     """1× runout (µm) per axis on WINDOW_S windows every STEP_S from ``t0`` to ``t1``:
-    (window ends − T_SHED, (m, 4)); a window with less than 80 % of its rows is left out."""
+    (window ends − t_shed, (m, 4)); a window with less than 80 % of its rows is left out."""
     import numpy as np
     t = c["t"]
     ends, vals = [], []
@@ -140,7 +151,7 @@ def _track(c, t0: float, t1: float):
         ts = t0 + k * STEP_S
         rows = np.flatnonzero((t >= ts) & (t < ts + WINDOW_S))
         if rows.size >= 0.8 * WINDOW_S * 2000.0:
-            ends.append(ts + WINDOW_S - T_SHED)
+            ends.append(ts + WINDOW_S - t_shed)
             vals.append(_runout_um(c, rows))
         k += 1
     return ends, np.array(vals).reshape(-1, 4)
@@ -153,6 +164,7 @@ def shed_figures(run: dict) -> dict:
     import numpy as np
     from lms_core import bank as B
 
+    t_shed = run["t_shed"]
     c = run["cols"]
     t = c["t"]
     st = np.stack([c[f"state_{a}"] for a in AXES], axis=1)
@@ -164,15 +176,15 @@ def shed_figures(run: dict) -> dict:
     t_on = float(t[on[0]]) if on.size else math.nan
     new = before * run["factor"]
     lim = new * 10.0 ** (-TARGET_DB / 20.0)
-    ends, vals = _track(c, T_SHED, float(t[-1]))
-    _, floor = _track(c, T_SHED - 1.0, T_SHED)          # converged, before the shed
+    ends, vals = _track(c, t_shed, float(t[-1]), t_shed)
+    _, floor = _track(c, t_shed - 1.0, t_shed, t_shed)          # converged, before the shed
     ok = np.all(vals <= lim, axis=1)
     if ok.size == 0 or not ok[-1]:
         t20 = math.inf
     else:
         bad = np.flatnonzero(~ok)
         t20 = float(ends[bad[-1] + 1]) if bad.size else float(ends[0])
-    after = t >= T_SHED
+    after = t >= t_shed
     from lms_core.measure import sensor_volts_to_metres
     dc = {a: float(np.mean(sensor_volts_to_metres(c[f"sensor_{a}"][base]))) if base.size else 0.0
           for a in AXES}
@@ -183,13 +195,13 @@ def shed_figures(run: dict) -> dict:
     # F_*): the loaded machine's chain did not get the correction to the board in time
     flags = c["flags"].astype(np.int64)
     unbr = int(np.sum((flags[after] & 32) != 0))
-    ev_t = sorted({round(e["t"] - T_SHED, 4) for e in run["events"]
+    ev_t = sorted({round(e["t"] - t_shed, 4) for e in run["events"]
                    if e.get("event") == "axis_reconverge" and e.get("t") is not None})
     fin = run["final"]
     meta = run["side"].get("metadata", {})
     return {
         "before_um": before.round(3).tolist(), "new_um": new.round(3).tolist(),
-        "t_on": t_on, "on_before_shed_s": T_SHED - t_on, "t20": t20,
+        "t_on": t_on, "on_before_shed_s": t_shed - t_on, "t20": t20,
         "lim_um": lim.round(3).tolist(),
         "floor_um": floor.max(axis=0).round(3).tolist() if floor.size else None,
         # the window that ends at the shed: converged when it came
@@ -205,15 +217,15 @@ def shed_figures(run: dict) -> dict:
         "peak_um": peak,
         "axis_faults": [e for e in run["events"] if e.get("event") == "axis_fault"],
         # board times (relative to the shed) of the faults and re-convergence events, from the log
-        "fault_t": sorted({round(e["t"] - T_SHED, 3) for e in run["events"]
+        "fault_t": sorted({round(e["t"] - t_shed, 3) for e in run["events"]
                            if e.get("event") == "axis_fault" and e.get("t") is not None}),
         "event_t": ev_t,
         # every axis detected the shed: an event within 10 ms of it
         "events_at_shed": sum(1 for e in run["events"] if e.get("event") == "axis_reconverge"
-                              and 0.0 <= e.get("t", -1.0) - T_SHED <= 0.01),
+                              and 0.0 <= e.get("t", -1.0) - t_shed <= 0.01),
         # the other events, each with the rows of the 0.2 s before it whose period was
         # unbridged or held safe (flags 32, 1): a late chain's kick, not an imbalance change
-        "other_events": [(x, int(np.sum((flags[(t >= T_SHED + x - 0.2) & (t < T_SHED + x)] & 33) != 0)))
+        "other_events": [(x, int(np.sum((flags[(t >= t_shed + x - 0.2) & (t < t_shed + x)] & 33) != 0)))
                          for x in ev_t if not 0.0 <= x <= 0.01],
         "unbridged_after_s": unbr / 2000.0, "up_s": run["up_s"],
         "missing_ticks": meta.get("missing_ticks"), "missed_samples": meta.get("missed_samples"),
