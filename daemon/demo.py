@@ -107,10 +107,10 @@ def main(argv=None) -> int:
             print(f"loop ready after {time.monotonic() - t0:.1f} s; running {args.seconds:g} s",
                   flush=True)
         # the demo's own output file, replaced by every run (as demo.png is)
-        sup.record("start", str(csv), None, {"via": "demo"}, overwrite=True)
+        sup.api.record("start", str(csv), None, {"via": "demo"}, overwrite=True)
         code = sup.run(seconds=args.seconds, enable_at=args.enable_at, enable_axes=None)
         summary = sup.summary()
-        safety = sup.status()["safety"]       # the loop's counters (before the memory goes)
+        safety = sup.api.status()["safety"]       # the loop's counters (before the memory goes)
     finally:
         sup.close()
     if code != 0:

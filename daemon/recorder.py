@@ -19,19 +19,30 @@ ring (``daemon/shm.py``) and hands every block to :meth:`TelemetryRecorder.add`,
 * **complete** (sidecar and status) is true only if the recording reached its span's end and
   every tick of the span has its row.
 
-Also :func:`resolve_path`, the rule for where a recording may be written.
+Also :func:`resolve_path`, the rule for where a recording may be written, and
+:class:`Recording`, the control API's ``record`` command: it owns the recording now (or last)
+written and its lock, starts and stops it, and is the monitor's sink that feeds it.
+
+May import: daemon.shm, daemon.config (``AXES``), daemon.errors, recfile.  It reads the running
+configuration from the ``Settings`` it is given (``daemon/params.py``) and imports nothing else
+of the supervisor.
 """
 
 from __future__ import annotations
 
+import math
 import os
+import threading
 
 import numpy as np
+import structlog
 
 from daemon import shm
-from recfile import Column, RecordError, RecordWriter
+from daemon.config import AXES
+from daemon.errors import ControlError
+from recfile import Column, RecordError, RecordExists, RecordWriter
 
-AXES = ("1x", "1y", "2x", "2y")
+log = structlog.get_logger("ambd")
 SEQ_MOD = 1 << 32            # the board sequence number is a uint32
 MAX_LOST_RUNS = 10000        # runs of missing ticks listed in the sidecar (all are counted)
 
@@ -239,3 +250,98 @@ class TelemetryRecorder:
         if self.error:
             out["error"] = self.error
         return out
+
+
+#: ``record status`` before the first recording
+NO_RECORDING = {"active": False, "path": None, "seconds": None, "rows": 0, "gaps": 0,
+                "missing_ticks": 0, "missed_samples": 0, "span_ticks": None,
+                "complete": None, "ended": None}
+
+
+class Recording:
+    """The daemon's recording: at most one :class:`TelemetryRecorder` writing at a time.
+
+    :meth:`command` is the control API's ``record``; :meth:`feed` is a monitor sink (every
+    drained block); :meth:`finish` ends it at shutdown.  One lock serialises the three."""
+
+    def __init__(self, settings):
+        self._settings = settings
+        self._lock = threading.Lock()
+        self._rec: TelemetryRecorder | None = None
+
+    def command(self, action: str, path: str | None, seconds, who: dict, mkdir: bool = False,
+                overwrite: bool = False) -> dict:
+        """``start`` (refused while a recording is active, and for an existing file unless
+        ``overwrite``), ``stop``, ``status``: each returns the current or last recording
+        (:meth:`TelemetryRecorder.status`).  ``who``: the log fields naming the peer."""
+        with self._lock:
+            if action == "status":
+                return self._status()
+            if action == "stop":
+                r = self._rec
+                if r is None:
+                    raise ControlError("record stop: no record is being written")
+                if not r.done:
+                    r.finish(ENDED_STOP)
+                    log.info("record_stopped", path=str(r.path), rows=r.rows,
+                             missing_ticks=r.missing_ticks, **who)
+                return self._status()
+            if action != "start":
+                raise ControlError(f"record action {action!r}: expected start, stop or status")
+            self._start(path, seconds, who, mkdir, overwrite)
+            return self._status()
+
+    def _start(self, path, seconds, who: dict, mkdir: bool, overwrite: bool) -> None:
+        cfg = self._settings.cfg
+        if self._rec is not None and not self._rec.done:
+            raise ControlError(f"record start: already writing {self._rec.path} "
+                               "(ambctl record --stop ends it)")
+        decim = cfg.telemetry.decimation
+        if decim != 1:
+            raise ControlError(f"record start: telemetry.decimation is {decim}; a record "
+                               "needs every tick (1)")
+        try:
+            full = resolve_path(path, cfg.telemetry.record_dir, mkdir=bool(mkdir))
+        except PathError as exc:
+            raise ControlError(str(exc)) from None
+        if seconds is not None:
+            try:
+                seconds = float(seconds)
+            except (TypeError, ValueError):
+                raise ControlError(f"seconds {seconds!r}: expected a number > 0") from None
+            if not (math.isfinite(seconds) and seconds > 0):
+                raise ControlError(f"seconds {seconds!r}: expected a finite number > 0")
+        try:
+            self._rec = TelemetryRecorder(full, seconds, cfg.fs, {"driver": cfg.driver.kind},
+                                          overwrite=bool(overwrite))
+        except RecordExists as exc:
+            raise ControlError(f"record start: {exc.path} already exists; a record is never "
+                               "overwritten unless asked (ambctl record --overwrite, or "
+                               "\"overwrite\": true); nothing was written") from None
+        except Exception as exc:  # noqa: BLE001 - RecordError, OSError
+            raise ControlError(f"record start: {exc}") from None
+        log.info("record_started", path=full, seconds=seconds, overwrite=bool(overwrite), **who)
+
+    def _status(self) -> dict:
+        return dict(NO_RECORDING) if self._rec is None else self._rec.status()
+
+    def feed(self, blk: np.ndarray) -> None:
+        """A drained block (a monitor sink): into the recording, if one is being written."""
+        with self._lock:
+            r = self._rec
+            if r is None or r.done:
+                return
+            try:
+                r.add(blk)
+            except Exception as exc:  # noqa: BLE001 - RecordError, OSError
+                log.error("record_failed", path=str(r.path), reason=str(exc))
+                r.finish(ENDED_ERROR, error=str(exc))
+            if r.done:
+                log.info("record_done", path=str(r.path), rows=r.rows, gaps=r.gaps,
+                         missing_ticks=r.missing_ticks, complete=r.complete, ended=r.ended)
+
+    def finish(self, why: str = ENDED_SHUTDOWN) -> None:
+        """End the recording being written, if any (the daemon stops)."""
+        with self._lock:
+            if self._rec is not None:
+                self._rec.finish(why)

@@ -94,11 +94,13 @@ class _Log:
 
 
 def _supervisor(monkeypatch, safety=None, axes=None, **env):
+    from daemon import monitor, params
     from daemon import supervisor as S
     for k, v in env.items():
         monkeypatch.setenv(k, str(v))
     rec = _Log()
-    monkeypatch.setattr(S, "log", rec)
+    for part in (S, monitor, params):     # faults and auto-resets; the resets they make
+        monkeypatch.setattr(part, "log", rec)
     cfg = build_config({"loop": {"mlockall": False, "priority": 0},
                         "driver": {"sim": {"mode": "lockstep"}},
                         "safety": safety or {},
@@ -112,7 +114,7 @@ def _run_until(sup, t_end, wall_s=90.0, every=None):
     out = []
     end = time.monotonic() + wall_s
     while time.monotonic() < end:
-        st = sup.status()
+        st = sup.api.status()
         if st["t"] is not None:
             out.append((st["t"], st, time.monotonic()))
             if every:
@@ -136,7 +138,7 @@ def test_displacement_fault_is_reset_automatically_then_the_budget_runs_out(monk
     try:
         sup.start()
         trace = _run_until(sup, 19.5)
-        final = sup.status()
+        final = sup.api.status()
     finally:
         sup.request_stop()
         sup.shutdown()
@@ -194,7 +196,7 @@ def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
 
     def watch(st):
         if st["axes"]["1x"]["fault"] == "displacement_limit" and not seen["disabled"]:
-            sup.disable(["1x"], {"uid": 0, "pid": os.getpid()})
+            sup.api.disable(["1x"], {"uid": 0, "pid": os.getpid()})
             seen["disabled"] = True
         if st["state"] == "safe":
             seen["safe_wall"].append(time.monotonic())
@@ -202,7 +204,7 @@ def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
     try:
         sup.start()
         trace = _run_until(sup, 10.0, every=watch)
-        final = sup.status()
+        final = sup.api.status()
     finally:
         sup.request_stop()
         sup.shutdown()
@@ -240,11 +242,11 @@ def test_attenuation_reference_when_enabled_before_the_demodulator_settled(monke
     try:
         sup.start()
         _run_until(sup, 6.0)
-        conv = sup.status()
-        sup.disable(None, {"uid": 0, "pid": os.getpid()})
-        t_off = sup.status()["t"]
+        conv = sup.api.status()
+        sup.api.disable(None, {"uid": 0, "pid": os.getpid()})
+        t_off = sup.api.status()["t"]
         _run_until(sup, t_off + 1.5)
-        off = sup.status()
+        off = sup.api.status()
     finally:
         sup.request_stop()
         sup.shutdown()

@@ -302,15 +302,15 @@ def test_loss_of_samples_safe_state_and_recovery(tmp_path, monkeypatch, cpu_nois
         seen_safe = False
         end = time.monotonic() + 6.0
         while time.monotonic() < end:
-            if sup.status()["state"] == "safe":
+            if sup.api.status()["state"] == "safe":
                 seen_safe = True
             time.sleep(0.002)
-        st = sup.status()
+        st = sup.api.status()
         axes_end = {a: (v["state"], v["fault"]) for a, v in st["axes"].items()}
         assert seen_safe, "the safe state was never reported"
         assert st["state"] == "running", st["state"]            # recovered
-        assert sup.status_blk.get(shm.S_SAMPLE_LOSS) == 1
-        assert sup.status_blk.get(shm.S_TIMEOUT_TICKS) == 20
+        assert sup.life.status_blk.get(shm.S_SAMPLE_LOSS) == 1
+        assert sup.life.status_blk.get(shm.S_TIMEOUT_TICKS) == 20
         sup.request_stop()
         sup.shutdown()
     finally:
@@ -397,25 +397,25 @@ def test_supervisor_notices_a_stopped_loop_within_50ms(cpu_noise):
     try:
         sup.start()
         time.sleep(0.3)
-        assert sup.status()["state"] == "running"
-        pid = sup._proc.pid
+        assert sup.api.status()["state"] == "running"
+        pid = sup.life.pid
         os.kill(pid, signal.SIGSTOP)
         try:
             t0 = time.monotonic()
-            while not sup._stalled and time.monotonic() - t0 < 2.0:
+            while not sup.monitor.stalled and time.monotonic() - t0 < 2.0:
                 time.sleep(0.001)
             took = time.monotonic() - t0
             print(f"stalled loop noticed after {took * 1000:.1f} ms")
-            assert sup._stalled and sup.status()["state"] == "stalled"
+            assert sup.monitor.stalled and sup.api.status()["state"] == "stalled"
             # loop.stall_ms (50), widened by what the supervisor's own (not real-time) thread
             # may wait for a core beside a busy process on each (65.9 ms seen once)
             assert took < 0.050 + 0.050
         finally:
             os.kill(pid, signal.SIGCONT)     # a failed assert must not leave the loop stopped
         t1 = time.monotonic()
-        while sup._stalled and time.monotonic() - t1 < 2.0:
+        while sup.monitor.stalled and time.monotonic() - t1 < 2.0:
             time.sleep(0.001)
-        assert not sup._stalled and sup.status()["state"] in ("running", "safe")
+        assert not sup.monitor.stalled and sup.api.status()["state"] in ("running", "safe")
         sup.request_stop()
         sup.shutdown()
         assert sup.exit_code == 0
@@ -430,9 +430,9 @@ def test_the_uncontrolled_window_waits_for_the_records_up_to_the_enable_tick():
     attenuation was null)."""
     import numpy as np
 
-    from daemon.supervisor import H_LEN, H_TICK, _History
+    from daemon.monitor import H_LEN, H_TICK, History
 
-    h = _History(64)
+    h = History(64)
     rows = np.zeros((30, H_LEN))
     rows[:, H_TICK] = np.arange(30)
     h.add(rows)

@@ -110,9 +110,10 @@ def test_raw_mu_mode_reports_set_mu_and_schedule_reports_its_step():
 
 
 def test_config_and_settable_accept_converge_s():
+    from daemon.api import SETTABLE
     from daemon.config import build_config
     from daemon.errors import ConfigError
-    from daemon.supervisor import SETTABLE, settings_block
+    from daemon.params import settings_block
 
     cfg = build_config({"axes": {"1x": {"converge_s": 0.2}}})
     assert cfg.axes["1x"].converge_s == 0.2 and cfg.axes["1y"].converge_s == 0.0

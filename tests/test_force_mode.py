@@ -63,7 +63,7 @@ def test_config_error_auto_needs_sync_and_the_orbit_limit_is_inside_the_guard():
 
 def test_settings_block_carries_auto_and_the_orbit_limit_in_volts():
     from daemon.config import build_config
-    from daemon.supervisor import settings_block
+    from daemon.params import settings_block
 
     cfg = build_config({"axes": {"default": {"error": "auto"}}, "safety": {"orbit_limit_m": 60e-6}}, [])
     s = settings_block(cfg, {a: cfg.axes[a] for a in ("1x", "1y", "2x", "2y")},
@@ -225,17 +225,16 @@ def test_live_set_refuses_auto_without_sync_naming_the_value():
     """`ambctl set error auto` on a paper axis, and `set algorithm paper` on an auto axis, are
     refused before anything reaches the loop (the refusal is checked first, on the axes alone)."""
     import dataclasses
-    import types
 
+    from daemon.api import check_set
     from daemon.config import AxisConfig
     from daemon.errors import ControlError
-    from daemon.supervisor import Supervisor
 
-    fake = types.SimpleNamespace(_axes={"1x": dataclasses.replace(AxisConfig(), algorithm="paper"),
-                                        "1y": dataclasses.replace(AxisConfig(), error="auto")})
+    axes = {"1x": dataclasses.replace(AxisConfig(), algorithm="paper"),
+            "1y": dataclasses.replace(AxisConfig(), error="auto")}
     with pytest.raises(ControlError, match=r"error 'auto' for 1x: needs algorithm sync \(it has 'paper'\)"):
-        Supervisor.set(fake, "error", "auto", axes=["1x"])
+        check_set("error", "auto", ["1x"], axes, fs=10000.0, rpm=0.0)
     with pytest.raises(ControlError, match=r"algorithm 'fxlms' for 1y: its error is 'auto'"):
-        Supervisor.set(fake, "algorithm", "fxlms", axes=["1y"])
+        check_set("algorithm", "fxlms", ["1y"], axes, fs=10000.0, rpm=0.0)
     with pytest.raises(ControlError, match=r"error: .*'sideways'"):
-        Supervisor.set(fake, "error", "sideways", axes=["1x"])
+        check_set("error", "sideways", ["1x"], axes, fs=10000.0, rpm=0.0)

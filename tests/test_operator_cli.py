@@ -47,7 +47,7 @@ def test_the_daemon_reports_the_package_version_not_a_copy_of_it():
     saying 9.9.9 (patched before the import), so does the supervisor."""
     probe = ("import importlib.metadata as m; real = m.version; "
              "m.version = lambda d: '9.9.9' if d == 'ambalance' else real(d); "
-             "from daemon import supervisor; print(supervisor.VERSION)")
+             "from daemon import api; print(api.VERSION)")
     r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                        timeout=120, env=ENV, cwd=ROOT)
     assert r.returncode == 0, r.stderr
