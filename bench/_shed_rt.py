@@ -18,7 +18,7 @@ The figures, from the daemon's full-rate record (:func:`shed_figures`): the unco
 runout per axis (sensor volts → metres, the exact inverse of eq. 7, projected on the loop's
 rotor angle) over the last ``BASELINE_S`` before the enable; after the shed the same on
 ``WINDOW_S`` (0.2 s) windows every 10 ms, the time stamped at each window's end (as
-``lms_core.closed_loop.time_to`` does on the true displacement, whose windows are 0.05 s); the
+``hil_sim.closed_loop.time_to`` does on the true displacement, whose windows are 0.05 s); the
 time back to 20 dB of the *new* uncontrolled runout (the old one × the factor: the plant is
 linear in the imbalance); the fault codes, the state codes, the largest sensor excursion after
 the shed; the daemon's ``reconverge_events`` and loop counters.

@@ -194,3 +194,20 @@ def _convert(tp, value, md, path, errs: _Errors, source, text: bool):
                 ok = False
         return ok, dict(value)
     raise TypeError(f"config schema: unsupported type {tp!r} at {path}")  # programming error
+
+
+def check_field(cls, field: str, value, name: str | None = None):
+    """``value`` converted and checked as the config checks ``cls.field`` (a dataclass of the
+    schema, e.g. ``AxisConfig``): returns the value, or raises ``ValueError("<name>: got
+    <value>; expected <rule>")`` (``name`` defaults to the field).  The public door to one
+    value's checks, for the control API's ``set``."""
+    import dataclasses
+    from typing import get_type_hints
+    f = next((x for x in dataclasses.fields(cls) if x.name == field), None)
+    if f is None:
+        raise KeyError(f"{cls.__name__} has no field {field!r}")
+    errs = _Errors()
+    ok, v = _convert(get_type_hints(cls)[field], value, f.metadata, field, errs, None, False)
+    if not ok:
+        raise ValueError(f"{name or field}: " + errs.items[0].split(": ", 1)[1])
+    return v
