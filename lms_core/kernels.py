@@ -227,7 +227,7 @@ def fade_gain(gain, on, step):
 
 
 @njit(cache=True)
-def wrap_pi(a):
-    """Angle wrapped to ``[-π, π)``."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+def _hyp(x, y):
+    """``sqrt(x² + y²)`` (the magnitude of ``x + j·y``; no overflow guard, as the bank needs)."""
+    return math.sqrt(x * x + y * y)
 

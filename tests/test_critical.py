@@ -5,7 +5,7 @@ critical (pitch, 45.7 Hz = 2,742 rpm; bounce 74.3 Hz = 4,458 rpm).  The cause wa
 not the canceller: on the ramp its innovation gate took the loop's own lag for a speed step and
 restarted it with acc = 0, 13 times from 1,000 to 5,000 rpm, each restart an angle error of up
 to 9° (|1 − e^{j9°}| is −16 dB) and a revolution of fade in the bank.  Then, with
-``converge_s`` > 0, the 1× weight is carried along the ramp as ω² (``bank._ramp_feedforward``):
+``converge_s`` > 0, the 1× weight is carried along the ramp as ω² (``bank_sync._ramp_feedforward``):
 the displacement-mode optimum is the bearing force that balances me·ω², whatever the rotor
 dynamics (docs/lms.md, "Crossing the critical speeds").
 
@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from lms_core import bank as B
+from lms_core.bank_sync import _ramp_feedforward
 from lms_core import tach
 
 FS = 2000.0
@@ -77,14 +78,14 @@ def test_ramp_feedforward_scales_the_weight_as_omega_squared():
     dt = 1.0 / FS
     w = w0
     for _ in range(2000):                       # 1 s: 3,000 -> 4,000 rpm
-        B._ramp_feedforward(m, 0, w, a, dt)
+        _ramp_feedforward(m, 0, w, a, dt)
         w += a * dt
     g = (w / w0) ** 2
     assert m[0] == pytest.approx(0.3 * g, rel=2e-3) and m[1] == pytest.approx(-0.4 * g, rel=2e-3)
     m[:] = (1.0, 1.0)
-    assert B._ramp_feedforward(m, 0, 10.0, 1e5, dt) == 1.0 and m[0] == 1.0     # refused
-    assert B._ramp_feedforward(m, 0, 0.0, 10.0, dt) == 1.0                     # no speed
-    assert B._ramp_feedforward(m, 0, 100.0, math.nan, dt) == 1.0
+    assert _ramp_feedforward(m, 0, 10.0, 1e5, dt) == 1.0 and m[0] == 1.0     # refused
+    assert _ramp_feedforward(m, 0, 0.0, 10.0, dt) == 1.0                     # no speed
+    assert _ramp_feedforward(m, 0, 100.0, math.nan, dt) == 1.0
 
 
 @pytest.mark.needs_jit

@@ -24,6 +24,7 @@ import pytest
 from hil_sim import closed_loop as CL
 from hil_sim.plant import Plant
 from lms_core import bank as B
+from lms_core import bank_layout as L
 from lms_core.measure import sync_amplitude
 from lms_core.path import SecondaryPath
 
@@ -207,7 +208,7 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0):
     s = np.tile(B.DEFAULT_SETTINGS, (4, 1))
     s[:, B.SET_CONVERGE_S] = CONVERGE_S
     bank.apply(s)
-    so = B._W0 + 5 * bank.taps + 2 * B.RH_N
+    so = L._w_sync(bank.taps)
     rng = np.random.default_rng(3)
     smp, out = new_sample(), new_command()
     states = np.zeros((ticks, 4))

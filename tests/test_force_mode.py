@@ -19,6 +19,7 @@ import pytest
 
 from hil_sim import closed_loop as CL
 from lms_core import bank as B
+from lms_core import bank_layout as L
 from lms_core.measure import sync_amplitude
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -209,7 +210,7 @@ def test_physics_the_estimates_match_what_each_mode_reaches_on_the_plant():
         def grab(k, p):
             if k == k_on:
                 seen["need"] = (1.0 - bank.status[:, B.ST_HEADROOM]) * bank.settings[:, B.SET_CLAMP_V]
-                seen["orbf"] = bank._ax[:, B._AM_ORBF].copy()
+                seen["orbf"] = bank._ax[:, L._AM_ORBF].copy()
         res, bank, st = CL.run(_plant(rpm=rpm), 1.5, cfg, bank=bank, on_tick=grab, record_status=True)
         if error == "displacement":
             got = _amp(res, res.correction_v, 1.3, 1.5)[:2]

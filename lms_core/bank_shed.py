@@ -1,0 +1,190 @@
+"""Re-convergence after a sudden imbalance change (mass shed, tool change; docs/lms.md, "After
+a mass shed"): detect the step in the error, measure the new 1× error phasor over whole
+revolutions, take one full plane-inverse step of the 1× weights.
+
+Owns: :func:`_shed_tick` (once per tick, between the first pass that forms the errors and the
+second that updates), the per-axis columns ``_SH_*`` and ``_EAC``'s use as the innovation,
+the state RECONVERGING's timer.  RT-safe jitted kernels on the bank's flat block.
+
+May import: numba, :mod:`lms_core.bank_layout`, :mod:`lms_core.bank_tuning`,
+:mod:`lms_core.bank_auto` (``_force_error``), :mod:`lms_core.kernels`, :mod:`lms_core.path`.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from lms_core.bank_auto import _force_error
+from lms_core.bank_layout import (_EAC, _LATCH, _PSLOW, _SET_OK, _SH_COUNT, _SH_EI, _SH_ER, _SH_K,
+                                  _SH_MODE, _SH_N, _SH_OVER, _SH_T, _w_sync, ALGO_SYNC, G_HOLD,
+                                  MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V,
+                                  SET_CONVERGE_S, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
+from lms_core.bank_tuning import (SHED_ARM_S, SHED_BLOCK_S, SHED_EVENT_S, SHED_FLOOR_V, SHED_K,
+                                  SHED_TICKS)
+from lms_core.kernels import _hyp
+from lms_core.path import gain_at
+
+
+@njit(cache=True)
+def _shed_armed(m, S, A, G, tach_ok):
+    """The re-convergence detector runs on this axis: sync with the convergence schedule
+    (converge_s > 0), 1× in the mask, enabled, valid, not faulted, faded in, on ≥ SHED_ARM_S,
+    tach locked, no link hold."""
+    return (tach_ok and m[S + SET_ENABLE] > 0.5 and int(m[S + SET_ALGORITHM]) == ALGO_SYNC
+            and m[A + _SET_OK] != 0.0 and m[A + _LATCH] == 0.0 and m[S + SET_CONVERGE_S] > 0.0
+            and (int(m[S + SET_HARMONICS]) & 1) == 1 and m[A + ST_FADE] >= 1.0
+            and m[A + ST_ON_S] >= SHED_ARM_S and m[G + G_HOLD] == 0.0)
+
+
+@njit(cache=True)
+def _shed_step(m, A, taps, clamp_v, dr, di):
+    """Add ``dr + j·di`` to the 1× sync weight of the axis at ``A``, then project the weights
+    into the clamp (Σ|W_k| ≤ clamp_v) as the saturation rule does (RT-safe)."""
+    if not (math.isfinite(dr) and math.isfinite(di)):
+        return
+    so = A + _w_sync(taps)
+    m[so] += dr
+    m[so + 1] += di
+    amp = 0.0
+    for k in range(MAX_HARMONICS):
+        amp += _hyp(m[so + 2 * k], m[so + 2 * k + 1])
+    if amp > clamp_v:
+        sc = clamp_v / amp
+        for i in range(2 * MAX_HARMONICS):
+            m[so + i] *= sc
+
+
+@njit(cache=True, inline="always")
+def _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt):
+    """Count down the events in progress and run the innovation test on every armed axis;
+    True when one of them saw SHED_TICKS ticks over the threshold in a row."""
+    trigger = False
+    for a in range(n):
+        S = O_S + a * N_SETTINGS
+        A = O_A + a * axl
+        if m[A + _SH_T] > 0.0:
+            m[A + _SH_T] = max(0.0, m[A + _SH_T] - dt)
+        if not _shed_armed(m, S, A, G, tach_ok):
+            m[A + _SH_OVER] = 0.0
+            m[A + _SH_K] = 0.0
+            continue
+        if m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
+            x = abs(m[A + _EAC])
+            if x > SHED_K * math.sqrt(m[A + _PSLOW]) and x > SHED_FLOOR_V:
+                m[A + _SH_OVER] += 1.0
+            else:
+                m[A + _SH_OVER] = 0.0
+            if m[A + _SH_OVER] >= SHED_TICKS:
+                trigger = True
+    return trigger
+
+
+@njit(cache=True, inline="always")
+def _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
+    """An event on every armed axis at once: open a measurement block of whole revolutions
+    spanning SHED_BLOCK_S (adaptation frozen), start the RECONVERGING timer, count it."""
+    spr = 2.0 * math.pi / (omega * dt)           # samples per revolution
+    revs = math.ceil(SHED_BLOCK_S / (spr * dt))
+    nb = float(max(4, int(round(revs * spr))))
+    for a in range(n):
+        S = O_S + a * N_SETTINGS
+        A = O_A + a * axl
+        if _shed_armed(m, S, A, G, tach_ok) and m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
+            m[A + _SH_K] = nb
+            m[A + _SH_N] = nb
+            m[A + _SH_ER] = 0.0
+            m[A + _SH_EI] = 0.0
+            m[A + _SH_T] = SHED_EVENT_S
+            m[A + _SH_COUNT] += 1.0
+            m[A + _SH_OVER] = 0.0
+            m[A + _SH_MODE] = 1.0 if _force_error(m, S, A) else 0.0
+
+
+@njit(cache=True, inline="always")
+def _shed_measure(m, n, O_S, O_A, axl, c, sn):
+    """One tick of each open block: the Hann-windowed sum of 2e·e^{−jθ}; a block whose error
+    signal changed (error = auto) is dropped; a block that ends is marked −1 (step due)."""
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] > 0.0 and (1.0 if _force_error(m, O_S + a * N_SETTINGS, A) else 0.0) \
+                != m[A + _SH_MODE]:
+            m[A + _SH_K] = 0.0       # error = auto changed the error signal mid-block: no step
+        if m[A + _SH_K] > 0.0:
+            # Hann window over the block: the ring of the rigid modes (tens of Hz from 1×)
+            # that the force step starts leaks ~40 dB less into the 1× phasor than a flat block
+            nb = m[A + _SH_N]
+            w = 1.0 - math.cos(2.0 * math.pi * (nb - m[A + _SH_K] + 0.5) / nb)
+            e = m[A + _EAC] * w
+            m[A + _SH_ER] += 2.0 * e * c
+            m[A + _SH_EI] -= 2.0 * e * sn
+            m[A + _SH_K] -= 1.0
+            if m[A + _SH_K] == 0.0:
+                m[A + _SH_K] = -1.0                  # measured this tick: step below
+
+
+@njit(cache=True, inline="always")
+def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
+    """The step of each axis whose block ended this tick: ΔW = −Ĝ⁻¹E with the plane's 2×2
+    inverse where the partner measured the same error signal too, else −E/Ĝ_aa (marked −2:
+    the partner still reads E this tick)."""
+    f1 = omega / (2.0 * math.pi)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] != -1.0:
+            continue
+        S = O_S + a * N_SETTINGS
+        mode = int(m[A + _SH_MODE])              # the error the block measured (auto: its mode)
+        ea = complex(m[A + _SH_ER], m[A + _SH_EI]) / m[A + _SH_N]
+        p = a + 2 if a < 2 else a - 2
+        AP = O_A + p * axl
+        r, i = gain_at(m, P, mode, a, a, f1)
+        gaa = complex(r, i)
+        dw = 0j
+        done = False
+        if p < n and (m[AP + _SH_K] == -1.0 or m[AP + _SH_K] == -2.0) \
+                and m[AP + _SH_MODE] == m[A + _SH_MODE]:
+            ep = complex(m[AP + _SH_ER], m[AP + _SH_EI]) / m[AP + _SH_N]
+            r, i = gain_at(m, P, mode, a, p, f1)
+            gap = complex(r, i)
+            r, i = gain_at(m, P, mode, p, a, f1)
+            gpa = complex(r, i)
+            r, i = gain_at(m, P, mode, p, p, f1)
+            gpp = complex(r, i)
+            det = gaa * gpp - gap * gpa
+            if abs(det) > 1e-15:
+                dw = -(gpp * ea - gap * ep) / det
+                done = True
+        if not done and abs(gaa) > 1e-15:
+            dw = -ea / gaa
+        m[A + _SH_K] = -2.0                          # stepped (the partner reads E until the end)
+        clamp_v = m[S + SET_CLAMP_V]
+        _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
+
+
+@njit(cache=True)
+def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
+    """Re-convergence after a sudden imbalance change (mass shed, tool change; RT-safe).
+
+    Between the first pass (errors) and the second (updates): a per-sample innovation test on
+    every armed axis (:func:`_shed_armed`): the error's AC part beyond SHED_K × its running rms
+    and SHED_FLOOR_V on SHED_TICKS ticks in a row is an *event* (not a fault) on every armed
+    axis at once: the state shows RECONVERGING for SHED_EVENT_S, the count goes up, the
+    displacement guard widens (``bank_axis._over_limit``), adaptation freezes while the new 1× error
+    phasor E = mean(2·e·e^{−jθ}) is measured over whole revolutions spanning SHED_BLOCK_S, and
+    then the 1× weights take one full Newton step ΔW = −Ĝ⁻¹E: the plane's 2×2 inverse from the
+    table where both axes of the plane measured, else −E/Ĝ_aa.  The LMS then goes on as before.
+    With error = auto the block measures the error in use (its mode's table gives Ĝ); a block
+    during which the mode changes (only the urgent force → limit change can: the others wait for
+    the block, :func:`lms_core.bank_auto._auto_modes`) is dropped without a step.
+    """
+    trigger = _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt)
+    if trigger and omega > 0.0:
+        _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
+    _shed_measure(m, n, O_S, O_A, axl, c, sn)
+    _shed_newton(m, n, O_S, O_A, axl, P, taps, omega)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] == -2.0:
+            m[A + _SH_K] = 0.0
