@@ -244,22 +244,22 @@ def _stage_rows(m, base, y0, y1, y2, y3, lead, on, gain, fade_step, clamp_v, sle
     """The output stage over the four rows: the fade L steps on (a ramp in progress; at 0 or 1
     it stays), the first row's slew over L periods from this tick's output ``o``, each next row
     one period's slew from the row before."""
-    g = K.fade_gain(gain, on, fade_step)
+    g = K._fade_gain(gain, on, fade_step)
     if lead > 1:
         for _ in range(lead - 1):
             if (on and g >= 1.0) or (not on and g <= 0.0):
                 break
-            g = K.fade_gain(g, on, fade_step)
-    p = K.output_stage(y0, o, g, clamp_v, lead * slew_step) if math.isfinite(y0) else math.nan
+            g = K._fade_gain(g, on, fade_step)
+    p = K._output_stage(y0, o, g, clamp_v, lead * slew_step) if math.isfinite(y0) else math.nan
     m[base] = p
-    g = K.fade_gain(g, on, fade_step)
-    p = K.output_stage(y1, p, g, clamp_v, slew_step) if math.isfinite(y1) else math.nan
+    g = K._fade_gain(g, on, fade_step)
+    p = K._output_stage(y1, p, g, clamp_v, slew_step) if math.isfinite(y1) else math.nan
     m[base + N_AXES] = p
-    g = K.fade_gain(g, on, fade_step)
-    p = K.output_stage(y2, p, g, clamp_v, slew_step) if math.isfinite(y2) else math.nan
+    g = K._fade_gain(g, on, fade_step)
+    p = K._output_stage(y2, p, g, clamp_v, slew_step) if math.isfinite(y2) else math.nan
     m[base + 2 * N_AXES] = p
-    g = K.fade_gain(g, on, fade_step)
-    p = K.output_stage(y3, p, g, clamp_v, slew_step) if math.isfinite(y3) else math.nan
+    g = K._fade_gain(g, on, fade_step)
+    p = K._output_stage(y3, p, g, clamp_v, slew_step) if math.isfinite(y3) else math.nan
     m[base + 3 * N_AXES] = p
 
 

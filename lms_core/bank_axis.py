@@ -66,7 +66,7 @@ def _push_pow(m, A, base, pos, n, x):
         p = n - 1
     old = m[base + p]
     m[A + _UPOW] += x * x - old * old
-    return K.push(m, base, pos, n, x)
+    return K._push(m, base, pos, n, x)
 
 
 @njit(cache=True)
@@ -248,7 +248,7 @@ def _filtered_x(m, a, S, A, P, mode, taps, x, omega, k1, g_re, g_im, dt):
     identified FIR, or the two-tap filter that has the model gain at the running speed,
     re-derived only when the speed or the gain moved)."""
     ro = A + _w_rawhist(taps)
-    rpos = K.push(m, ro, int(m[A + _RPOS]), RH_N, x)
+    rpos = K._push(m, ro, int(m[A + _RPOS]), RH_N, x)
     m[A + _RPOS] = rpos
     if m[S + SET_PATH_MODEL] == PATH_FIR:
         xf = 0.0
@@ -261,8 +261,8 @@ def _filtered_x(m, a, S, A, P, mode, taps, x, omega, k1, g_re, g_im, dt):
         wt = omega * k1 * dt
         if abs(wt - m[A + _FX_WT]) > GAIN_REUSE_REL * wt or m[A + _FX_GR] != g_re or m[A + _FX_GI] != g_im:
             # speed or model gain moved: re-derive the two-tap filter (else reuse it)
-            q = K.quarter_period_delay(wt, RH_N - 1)
-            ca, cb = K.two_tap_from_gain(g_re, g_im, wt, q)
+            q = K._quarter_period_delay(wt, RH_N - 1)
+            ca, cb = K._two_tap_from_gain(g_re, g_im, wt, q)
             m[A + _FX_WT] = wt
             m[A + _FX_GR] = g_re
             m[A + _FX_GI] = g_im
@@ -287,7 +287,7 @@ def _fir_update(m, S, A, algo, taps, xo, pos, ub, y, e, mu, keep, normalise, sat
         k = m[A + _UPOW_K] + 1.0
         px = m[A + _UPOW]
         if k >= UPOW_EXACT_TICKS or px < 0.0 or m[A + _UPOW_ALGO] != algo + 1.0:
-            px = K.window_power(m, ub, taps)
+            px = K._window_power(m, ub, taps)
             m[A + _UPOW] = px
             m[A + _UPOW_ALGO] = algo + 1.0
             k = 0.0
@@ -303,7 +303,7 @@ def _fir_update(m, S, A, algo, taps, xo, pos, ub, y, e, mu, keep, normalise, sat
         for i in range(taps):
             wn2 += m[wo + i] * m[wo + i]
     else:
-        wn2 = K.lms_update(m, wo, m, ub, taps, step * e, keep)
+        wn2 = K._lms_update(m, wo, m, ub, taps, step * e, keep)
     return wn2
 
 
@@ -318,9 +318,9 @@ def _fir_pass(m, a, S, A, P, G, algo, mode, hmask, taps, pulse, omega, dt, k1, g
     if algo == ALGO_PAPER:
         pos = _push_pow(m, A, xo, int(m[A + _POS]), taps, x)
     else:
-        pos = K.push(m, xo, int(m[A + _POS]), taps, x)
+        pos = K._push(m, xo, int(m[A + _POS]), taps, x)
     m[A + _POS] = pos
-    y = K.fir_output(m, wo, m, xo + pos, taps)
+    y = K._fir_output(m, wo, m, xo + pos, taps)
     ub = xo + pos        # where the update's reference vector starts
     if algo == ALGO_FXLMS:
         xf = _filtered_x(m, a, S, A, P, mode, taps, x, omega, k1, g_re, g_im, dt)
@@ -434,7 +434,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     m[A + ST_MU] = mu
 
     running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok and m[G + G_HOLD] == 0.0
-    gain = K.fade_gain(m[A + ST_FADE], running, fade_step)
+    gain = K._fade_gain(m[A + ST_FADE], running, fade_step)
     m[A + ST_FADE] = gain
     adapting = running and gain >= 1.0 and math.isfinite(e) and m[A + _SH_K] == 0.0
 
@@ -456,9 +456,9 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
         y = m[A + _YHOLD]
     if m[A + _LATCH] != 0.0 and running:
         # tripped this tick: start fading now
-        gain = K.fade_gain(gain, False, fade_step)
+        gain = K._fade_gain(gain, False, fade_step)
         m[A + ST_FADE] = gain
-    o = K.output_stage(y, m[A + _OUT], gain, clamp_v, slew_step)
+    o = K._output_stage(y, m[A + _OUT], gain, clamp_v, slew_step)
     m[A + _OUT] = o
     m[A + ST_CORRECTION_V] = o
     if m[G + G_LOOKAHEAD] != 0.0:

@@ -138,8 +138,8 @@ def _harmonic_mu(mu, gr, gi, g_re, g_im, normalise):
     out-of-band loop gain grows with μ|H|; a 1/Ĝ step at 2× (|Ĝ| 6.6× below 1×'s at 12,000 rpm)
     drove the bearings' in-phase mode near 110 Hz unstable (docs/lms.md, "Harmonics")."""
     muk = mu
-    hkr, hki = K.phase_correction(gr, gi, normalise)
-    h1r_, h1i_ = K.phase_correction(g_re, g_im, normalise)
+    hkr, hki = K._phase_correction(gr, gi, normalise)
+    h1r_, h1i_ = K._phase_correction(g_re, g_im, normalise)
     nk = _hyp(hkr, hki)
     n1 = _hyp(h1r_, h1i_)
     if nk > n1:
@@ -165,7 +165,7 @@ def _plane_row(m, P, mode, a, pa, fk, gr, gi, normalise):
             h2r = (-g12r * dr - g12i * di) / d2
             h2i = (-g12i * dr + g12r * di) / d2
         else:
-            h1r, h1i = K.phase_correction(gr, gi, True)
+            h1r, h1i = K._phase_correction(gr, gi, True)
             h2r, h2i = 0.0, 0.0
     else:
         # row a of Ĝᴴ: conj(G_aa), conj(G_pa)
@@ -202,7 +202,7 @@ def _sync_pass(m, a, pa, S, A, SP, AP, P, G, mode, force, hmask, taps, omega, dt
         sn = m[G + G_SIN + k - 1]
         wr = m[so + 2 * (k - 1)]
         wi = m[so + 2 * (k - 1) + 1]
-        y += K.sync_output(wr, wi, c, sn)
+        y += K._sync_output(wr, wi, c, sn)
         if adapting:
             fk = k * f1
             if k == k1:
@@ -216,11 +216,11 @@ def _sync_pass(m, a, pa, S, A, SP, AP, P, G, mode, force, hmask, taps, omega, dt
             if mimo:
                 # ΔW = -μ [H E]_a with H = Ĝ⁻¹ (normalise) or Ĝᴴ over the plane's 2×2 matrix
                 h1r, h1i, h2r, h2i = _plane_row(m, P, mode, a, pa, fk, gr, gi, normalise)
-                wr, wi = K.sync_update(wr, wi, e, c, sn, h1r, h1i, muk, keep)
-                wr, wi = K.sync_update(wr, wi, ep, c, sn, h2r, h2i, muk, 1.0)
+                wr, wi = K._sync_update(wr, wi, e, c, sn, h1r, h1i, muk, keep)
+                wr, wi = K._sync_update(wr, wi, ep, c, sn, h2r, h2i, muk, 1.0)
             else:
-                hr, hi = K.phase_correction(gr, gi, normalise)
-                wr, wi = K.sync_update(wr, wi, e, c, sn, hr, hi, muk, keep)
+                hr, hi = K._phase_correction(gr, gi, normalise)
+                wr, wi = K._sync_update(wr, wi, e, c, sn, hr, hi, muk, keep)
             if above:
                 # above HARMONIC_MAX_FRAC·fs: not adapted, the weight decays (no aliased output)
                 wr = m[so + 2 * (k - 1)] * (1.0 - mu)

@@ -84,7 +84,7 @@ def _run_paper(x, p, w, buf, mu, leak, normalise, eps, clamp, y, e, wh):
     for k in range(x.shape[0]):
         for i in range(n):
             wh[k, i] = w[i]
-        pos, yk, ek = K.lms_step(w, buf, pos, n, x[k], p[k], mu, leak, normalise, eps, clamp)
+        pos, yk, ek = K._lms_step(w, buf, pos, n, x[k], p[k], mu, leak, normalise, eps, clamp)
         y[k] = yk
         e[k] = ek
 
@@ -102,19 +102,19 @@ def _run_fx(x, p, w, buf, fbuf, hmodel, mbuf, htrue, tbuf, mu, leak, normalise, 
     for k in range(x.shape[0]):
         for i in range(n):
             wh[k, i] = w[i]
-        pos = K.push(buf, 0, pos, n, x[k])
-        yk = K.fir_output(w, 0, buf, pos, n)
+        pos = K._push(buf, 0, pos, n, x[k])
+        yk = K._fir_output(w, 0, buf, pos, n)
         y[k] = yk
-        tpos = K.push(tbuf, 0, tpos, nt, yk)
-        ek = p[k] + K.fir_output(htrue, 0, tbuf, tpos, nt)
+        tpos = K._push(tbuf, 0, tpos, nt, yk)
+        ek = p[k] + K._fir_output(htrue, 0, tbuf, tpos, nt)
         e[k] = ek
-        mpos = K.push(mbuf, 0, mpos, nm, x[k])
-        xf = K.fir_output(hmodel, 0, mbuf, mpos, nm)
-        fpos = K.push(fbuf, 0, fpos, n, xf)
+        mpos = K._push(mbuf, 0, mpos, nm, x[k])
+        xf = K._fir_output(hmodel, 0, mbuf, mpos, nm)
+        fpos = K._push(fbuf, 0, fpos, n, xf)
         step = mu
         if normalise:
-            step = mu / (eps + K.window_power(fbuf, fpos, n))
-        K.lms_update(w, 0, fbuf, fpos, n, step * ek, 1.0 - leak)
+            step = mu / (eps + K._window_power(fbuf, fpos, n))
+        K._lms_update(w, 0, fbuf, fpos, n, step * ek, 1.0 - leak)
 
 
 @njit(cache=True)
@@ -129,15 +129,15 @@ def _run_sync(angle, p, harm, hre, him, w, htrue, tbuf, mu, leak, y, e, wh):
             wh[k, 2 * j + 1] = w[2 * j + 1]
             c = np.cos(harm[j] * angle[k])
             s = np.sin(harm[j] * angle[k])
-            yk += K.sync_output(w[2 * j], w[2 * j + 1], c, s)
+            yk += K._sync_output(w[2 * j], w[2 * j + 1], c, s)
         y[k] = yk
-        tpos = K.push(tbuf, 0, tpos, nt, yk)
-        ek = p[k] + K.fir_output(htrue, 0, tbuf, tpos, nt)
+        tpos = K._push(tbuf, 0, tpos, nt, yk)
+        ek = p[k] + K._fir_output(htrue, 0, tbuf, tpos, nt)
         e[k] = ek
         for j in range(nh):
             c = np.cos(harm[j] * angle[k])
             s = np.sin(harm[j] * angle[k])
-            wr, wi = K.sync_update(w[2 * j], w[2 * j + 1], ek, c, s, hre[j], him[j], mu, 1.0 - leak)
+            wr, wi = K._sync_update(w[2 * j], w[2 * j + 1], ek, c, s, hre[j], him[j], mu, 1.0 - leak)
             w[2 * j] = wr
             w[2 * j + 1] = wi
 

@@ -216,3 +216,127 @@ def test_stability_bound_open_loop_identification(factor, converges):
         np.testing.assert_allclose(res.w_final, h, atol=1e-3)
     else:
         assert not (e_end < e_start)          # grows (or overflows to inf/nan)
+
+
+# --- the validating public wrappers (kernels.py: private jitted kernel + checked wrapper) ---------
+
+PUBLIC = ("push", "fir_output", "window_power", "lms_update", "lms_step", "two_tap_from_gain",
+          "quarter_period_delay", "sync_output", "sync_update", "phase_correction", "clamp",
+          "output_stage", "fade_gain")
+
+
+@pytest.mark.parametrize("name", PUBLIC)
+def test_each_public_kernel_is_a_checked_wrapper_of_a_private_jitted_one(name):
+    import os
+    pub = getattr(K, name)
+    priv = getattr(K, "_" + name)
+    assert not hasattr(pub, "py_func"), f"kernels.{name} is jitted: the public name must check first"
+    if os.environ.get("NUMBA_DISABLE_JIT") != "1":
+        assert hasattr(priv, "py_func"), f"kernels._{name} is not jitted"
+    assert f"_{name}" in (pub.__doc__ or ""), f"kernels.{name} does not say which kernel it checks"
+
+
+@settings(max_examples=60, deadline=None)
+@given(taps=st.integers(1, 16), n=st.integers(1, 60), mu=st.floats(0.0, 0.2),
+       leak=st.sampled_from([0.0, 1e-3]), normalise=st.booleans(), clamp=st.sampled_from([0.0, 0.4]),
+       seed=st.integers(0, 2**31 - 1))
+def test_lms_step_wrapper_equals_eq_11_12(taps, n, mu, leak, normalise, clamp, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=n)
+    p = rng.normal(size=n)
+    y0, e0, _, w0 = numpy_paper_lms(x, p, taps, mu, leak, normalise, 1e-6, clamp)
+    w = np.zeros(taps)
+    buf = np.zeros(2 * taps)
+    pos = 0
+    for k in range(n):
+        pos, y, e = K.lms_step(w, buf, pos, taps, x[k], p[k], mu, leak, normalise, 1e-6, clamp)
+        assert y == pytest.approx(y0[k], rel=1e-9, abs=1e-9)
+        assert e == pytest.approx(e0[k], rel=1e-9, abs=1e-9)
+    np.testing.assert_allclose(w, w0, rtol=1e-9, atol=1e-9)
+
+
+@settings(max_examples=100, deadline=None)
+@given(v=st.one_of(finite, st.just(math.nan), st.just(math.inf), st.just(-math.inf)),
+       lim=st.floats(0, 10), gain=st.floats(0, 1), step=st.floats(0, 2), on=st.booleans())
+def test_clamp_and_fade_gain_match_numpy(v, lim, gain, step, on):
+    want = 0.0 if math.isnan(v) else float(np.clip(v, -lim, lim))
+    assert K.clamp(v, lim) == want
+    g = K.fade_gain(gain, on, step)
+    assert g == float(np.clip(gain + (step if on else -step), 0.0, 1.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(vals=st.lists(finite, min_size=1, max_size=40), data=st.data())
+def test_window_wrappers_match_numpy_at_any_offset(vals, data):
+    a = np.asarray(vals)
+    n = data.draw(st.integers(1, a.size))
+    off = data.draw(st.integers(0, a.size - n))
+    win = a[off:off + n]
+    assert K.window_power(a, off, n) == pytest.approx(float(win @ win), rel=1e-12, abs=1e-12)
+    w = np.arange(1.0, n + 1.0)
+    assert K.fir_output(w, 0, a, off, n) == pytest.approx(float(w @ win), rel=1e-12, abs=1e-12)
+
+
+def _good_calls():
+    buf = np.zeros(8)
+    w = np.ones(4)
+    return {
+        "push": (buf, 0, 0, 4, 1.0),
+        "fir_output": (w, 0, buf, 0, 4),
+        "window_power": (buf, 0, 4),
+        "lms_update": (w.copy(), 0, buf, 0, 4, 0.1, 1.0),
+        "lms_step": (np.zeros(4), np.zeros(8), 0, 4, 1.0, 0.5, 0.01, 0.0, False, 1e-6, 0.0),
+        "two_tap_from_gain": (0.3, -0.2, 0.5, 3),
+        "quarter_period_delay": (0.5, 63),
+        "sync_output": (0.1, 0.2, 1.0, 0.0),
+        "sync_update": (0.1, 0.2, 0.3, 1.0, 0.0, 1.0, 0.0, 0.01, 1.0),
+        "phase_correction": (0.3, 0.1, True),
+        "clamp": (0.3, 1.0),
+        "output_stage": (0.3, 0.0, 1.0, 1.5, 0.1),
+        "fade_gain": (0.5, True, 0.1),
+    }
+
+
+BAD = [  # (kernel, argument index, bad value, the argument's name in the message)
+    ("push", 0, np.zeros(8, dtype=np.float32), "buf"),
+    ("push", 1, 1, "base"),               # base + 2n past the end
+    ("push", 2, 4, "pos"),
+    ("push", 4, math.nan, "x"),
+    ("fir_output", 1, 1, "wo"),
+    ("fir_output", 2, np.zeros((2, 4)), "buf"),
+    ("window_power", 2, 9, "n"),
+    ("lms_update", 5, math.inf, "step_e"),
+    ("lms_update", 6, 1.5, "keep"),
+    ("lms_step", 0, np.zeros(3), "w must have n = 4"),
+    ("lms_step", 7, 1.0, "leak"),
+    ("lms_step", 9, 0.0, "eps"),
+    ("lms_step", 6, -0.1, "mu"),
+    ("two_tap_from_gain", 2, 0.0, "omega_t"),
+    ("two_tap_from_gain", 3, 0, "q"),
+    ("quarter_period_delay", 1, 0, "qmax"),
+    ("sync_output", 2, 1.5, "c"),
+    ("sync_update", 7, -1.0, "mu"),
+    ("phase_correction", 0, math.nan, "g_re"),
+    ("clamp", 1, -1.0, "lim"),
+    ("output_stage", 3, 0.0, "clamp_v"),
+    ("output_stage", 1, math.nan, "prev"),
+    ("fade_gain", 0, 1.5, "gain"),
+]
+
+
+@pytest.mark.parametrize("name, i, bad, what", BAD, ids=[f"{b[0]}-{b[3].split()[0]}" for b in BAD])
+def test_wrappers_refuse_a_bad_argument_and_name_it(name, i, bad, what):
+    args = list(_good_calls()[name])
+    getattr(K, name)(*args)                     # the good call runs
+    args[i] = bad
+    with pytest.raises(ValueError, match=rf"kernels\.{name}: {what}") as err:
+        getattr(K, name)(*args)
+    if not isinstance(bad, np.ndarray) and "must have" not in what:
+        assert repr(bad) in str(err.value), f"the message does not give the value: {err.value}"
+
+
+def test_fir_output_names_the_first_non_finite_value():
+    buf = np.zeros(8)
+    buf[5] = math.nan
+    with pytest.raises(ValueError, match=r"kernels\.fir_output: buf\[5\] = nan is not finite"):
+        K.fir_output(np.ones(4), 0, buf, 3, 4)
