@@ -64,6 +64,7 @@ from daemon.shm import (LS_FAILED, LS_SAFE, LS_STOPPED, LS_STOPPING, LS_TICKING,
                         R_WSEQ, R_WSEQ_END, REC_LEN)
 from drivers import protocol as P
 from lms_core.bank import ST_HEADROOM, ST_MODE, ST_ORBIT_MARGIN
+from lms_core.numba_cache import guard_frozen
 from drivers import sample as S
 
 # parameter block layout (float64): bank settings [4, N_SETTINGS], then per-axis reset counters
@@ -112,6 +113,12 @@ def _post_tick(data, w, sample, out, status, tach, hc, hs, tick, wake, comp, io,
     timing.hist_add(hc[0], hs[0], wake)
     timing.hist_add(hc[1], hs[1], comp)
     timing.hist_add(hc[2], hs[2], io)
+
+
+# the cache entry of _post_tick holds the record columns (daemon.shm), the sample layout
+# (drivers.sample), the bank's status columns and timing.hist_add as they were when it was
+# compiled; numba checks only this file's time stamp: recompile when any of them changed
+guard_frozen(_post_tick)
 
 
 def _warm_post_tick(bank, ring, status, status_cols, tach_cols):
