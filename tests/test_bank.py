@@ -425,6 +425,27 @@ def test_path_file_roundtrip_and_errors(tmp_path):
     bank.load_path(q)
 
 
+def test_load_path_flat_is_load_path_without_the_conversion():
+    """Bank.load_path_flat (RT-safe: the loop swaps an identified table in at a tick boundary)
+    leaves the block exactly as load_path of the same table does, and refuses what it cannot
+    copy, naming the value."""
+    p = path_table(0.32)
+    q = path_table(0.3 - 0.1j, 1.2 + 0.2j, cross=0.4)
+    a = B.Bank(path=p)
+    b = B.Bank(path=p)
+    a.load_path(q)
+    flat = np.concatenate([q.to_flat(), np.full(7, 99.0)])   # a longer buffer, n in use
+    b.load_path_flat(flat, q.to_flat().size)
+    np.testing.assert_array_equal(a._mem, b._mem)
+    with pytest.raises(ValueError, match=r"n must be an integer in 1\.\.\d+, got 0"):
+        b.load_path_flat(flat, 0)
+    with pytest.raises(ValueError, match="n must be an integer"):
+        b.load_path_flat(flat, flat.size + 1)
+    with pytest.raises(ValueError, match="1-D float64 array, got float32"):
+        b.load_path_flat(flat.astype(np.float32), 4)
+    np.testing.assert_array_equal(a._mem, b._mem)             # a refused call changed nothing
+
+
 def test_path_interpolation_between_grid_points():
     g = np.zeros((2, 3, 4), dtype=complex)
     g[:, :, :] = np.array([1.0, 2.0 + 2.0j, 0.0])[None, :, None]
