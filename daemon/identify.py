@@ -102,13 +102,9 @@ def build_identifier(cfg, block: IdentBlock | None = None) -> Identifier:
 
 
 def swap_path(bank, flat, n: int) -> None:
-    """Copy a flat path table (``SecondaryPath.to_flat``) into the bank's fixed path region and
-    invalidate its gain caches — what ``Bank.load_path`` does after its (allocating)
-    conversion.  RT-safe (no allocation); call at a tick boundary."""
-    from lms_core.bank import _M_PLEN, G_PATHVER
-    np.copyto(bank._path_region[:n], flat[:n])
-    bank._mem[_M_PLEN] = n
-    bank._g[G_PATHVER] += 1.0
+    """Swap a flat path table (``SecondaryPath.to_flat``, its first ``n`` values) into the bank:
+    ``Bank.load_path_flat``.  RT-safe (no allocation); call at a tick boundary."""
+    bank.load_path_flat(flat, n)
 
 
 def warm_identifier(ident: Identifier) -> None:
