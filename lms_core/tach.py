@@ -144,19 +144,11 @@ def tach_reset(g, base):
     g[base + _OFF_P1] = 0.0
 
 
-@njit(cache=True)
-def tach_tick(g, base, level, edge_age, edge_count):
-    """Advance the tracker by one sample (RT-safe).  Returns 1 if an edge was seen, else 0."""
-    dt = g[base + C_DT]
-    t = g[base + _T] + dt
-    g[base + _T] = t
-    omega = g[base + TS_OMEGA]
-    acc = g[base + _ACCEL]
-    theta = g[base + TS_ANGLE] + omega * dt + 0.5 * acc * dt * dt
-    omega += acc * dt
-    two_pi = 2.0 * math.pi
-
-    # 1. edge detection -> age (time from the edge to this sample) or -1
+@njit(cache=True, inline="always")
+def _edge_age(g, base, level, edge_age, edge_count, dt):
+    """1. Edge detection: the time from the edge to this sample, s, or −1 (no edge).  A board
+    time stamp (``edge_count`` changed) is exact; else a rising threshold crossing, interpolated
+    between the two sampled levels."""
     age = -1.0
     if edge_age == edge_age and edge_count == edge_count:   # board time-stamps edges
         pc = g[base + _PREV_COUNT]
@@ -173,145 +165,188 @@ def tach_tick(g, base, level, edge_age, edge_count):
                 frac = (level - thr) / (level - pl)        # part of the last interval since the edge
                 age = frac * dt
             g[base + _PREV_LEVEL] = level
-    edge = age >= 0.0
-    g[base + TS_PULSE] = 1.0 if edge else 0.0
+    return age
 
-    state = g[base + TS_STATE]
-    if edge:
-        te = t - age
-        g[base + _LAST_ANY_T] = te
-        if g[base + _HAVE_EDGE] == 0.0:
-            g[base + _HAVE_EDGE] = 1.0
+
+@njit(cache=True, inline="always")
+def _innovation_gate(g, base, te, period, phi, omega, acc, dt, ngood):
+    """Count the accepted edges the settled loop did not predict (``_OFF_RUN``, with the run's
+    first edge time and last two periods).
+
+    Once the loop has settled, an edge more than a sample (at most 0.4 period) from where the
+    loop predicted it, or a period more than 1.5 samples off, cannot come from the sampled edge
+    of the tracked speed.  A step the jump test lets through (a 25 % step is inside it) would
+    otherwise alias: the wrapped phase error of 3 edges at 9,000 rpm averages out against 4
+    revolutions at 12,000 and the loop stays at the old speed."""
+    if ngood >= MIN_EDGES:
+        e_lim = dt if dt < 0.4 * period else 0.4 * period
+        # (the period is the mean over the last revolution: compared with the
+        # speed at its midpoint, ω − acc·period/2; with ω itself a 1,000 rpm/s
+        # ramp failed the test on every edge below about 1,400 rpm)
+        w_mid = omega - 0.5 * acc * period
+        two_pi = 2.0 * math.pi
+        off = (abs(phi) > e_lim * omega
+               or abs(period * w_mid / two_pi - 1.0) * two_pi > 1.5 * dt * omega)
+        if off:
+            if g[base + _OFF_RUN] == 0.0:
+                g[base + _OFF_T0] = te
+            g[base + _OFF_P1] = g[base + _OFF_P0]
+            g[base + _OFF_P0] = period
+            g[base + _OFF_RUN] += 1.0
+        else:
+            g[base + _OFF_RUN] = 0.0
+    else:
+        g[base + _OFF_RUN] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _loop_correct(g, base, theta, omega, acc, phi, period, age, w_meas, ngood):
+    """3. Phase lock: the α-β-γ correction by the edge's phase error ``phi`` (memory τ, at least
+    MIN_EDGES revolutions, expanding right after (re-)acquisition); a speed driven out of range
+    restarts from this period.  Returns ``(theta, omega, acc, ngood)``."""
+    two_pi = 2.0 * math.pi
+    tau = g[base + C_TAU]
+    if tau < MIN_EDGES * period:
+        tau = MIN_EDGES * period       # at low speed: average at least 8 edges
+    vt = math.exp(-period / tau)
+    oa = 1.0 - vt
+    # expanding memory for phase and speed right after (re-)acquisition
+    ve = ngood / (ngood + 3.0)
+    if ve < vt:
+        vt = ve
+    om = 1.0 - vt
+    theta += (1.0 - vt * vt * vt) * phi
+    omega += 1.5 * om * om * (1.0 + vt) * phi / period
+    acc += oa * oa * oa * phi / (period * period)
+    w_lo = two_pi * g[base + C_RPM_MIN] / 60.0
+    if not (omega >= 0.5 * w_lo and omega <= 2.0 * two_pi * g[base + C_RPM_MAX] / 60.0):
+        # a half-period phase error right after acquisition can drive the
+        # speed out of range (or negative): start again from this period
+        omega = w_meas
+        theta = omega * age
+        acc = 0.0
+        ngood = 0.0
+    return theta, omega, acc, ngood
+
+
+@njit(cache=True, inline="always")
+def _restart_after_run(g, base, te, period, age, dt):
+    """OFF_EDGES unpredicted edges in a row: re-acquire at this edge.  Returns
+    ``(theta, omega, acc)``.
+
+    The speed stepped: flag it and re-acquire at this edge, the speed from the mean period of
+    the run (all its edges come after the step), the loop memory expanding again from there
+    (on a speed ramp the run is the loop lagging, not a step: the acceleration is then the
+    run's from its last two periods, both after a step if there was one, so a step reads 0
+    (and the first period, across the step, would not: 12,000 -> 9,000 rpm then locked at a
+    wrong speed); the mean period's speed, the speed at the run's midpoint, is carried to this
+    edge with it.  Restarted with acc = 0, a 1,000 rpm/s ramp lagged past the gate again within
+    8-20 edges, 13 times from 1,000 to 5,000 rpm, each time an angle error of up to 9° and a
+    fade of the correction; docs/lms.md "Crossing the critical speeds")."""
+    two_pi = 2.0 * math.pi
+    n_off = g[base + _OFF_RUN]
+    span = te - g[base + _OFF_T0]
+    p0 = g[base + _OFF_P1]       # (_OFF_P0 is this edge's own period)
+    w_run = two_pi * (n_off - 1.0) / span
+    a_run = 0.0
+    if p0 > 0.0 and span > 1.5 * period:
+        a_run = (two_pi / period - two_pi / p0) / (0.5 * (p0 + period))
+    if abs(a_run) <= RAMP_ACC_MAX and abs(p0 - period) >= RAMP_DP_MIN * dt:
+        acc = a_run      # a lag on a ramp: the speed is still the loop's
+        omega = w_run + 0.5 * a_run * span
+    else:
+        acc = 0.0        # a step
+        omega = w_run
+    theta = omega * age
+    g[base + _OFF_RUN] = 0.0
+    g[base + _NGOOD] = 1.0
+    g[base + TS_IMPLAUSIBLE] += 1.0
+    return theta, omega, acc
+
+
+@njit(cache=True, inline="always")
+def _accept_edge(g, base, te, period, age, theta, omega, acc, ngood, dt):
+    """An edge that passed the plausibility tests: acquisition (first period), else the gate and
+    the loop's correction; the run restart.  Returns ``(theta, omega, acc, state)``."""
+    two_pi = 2.0 * math.pi
+    w_meas = two_pi / period
+    if ngood < 1.0:
+        omega = w_meas
+        theta = omega * age
+        acc = 0.0
+    else:
+        phi = -((theta - omega * age + math.pi) % two_pi - math.pi)
+        _innovation_gate(g, base, te, period, phi, omega, acc, dt, ngood)
+        theta, omega, acc, ngood = _loop_correct(g, base, theta, omega, acc, phi, period, age,
+                                                 w_meas, ngood)
+    ngood += 1.0
+    g[base + _NGOOD] = ngood
+    g[base + _LAST_ACC_T] = te
+    g[base + _REJECT_RUN] = 0.0
+    g[base + TS_EDGES] += 1.0
+    g[base + TS_PERIOD_S] = period
+    state = TACH_LOCKED if ngood >= 2.0 else TACH_ACQUIRING
+    if g[base + _OFF_RUN] >= OFF_EDGES:
+        theta, omega, acc = _restart_after_run(g, base, te, period, age, dt)
+        state = TACH_IMPLAUSIBLE
+    return theta, omega, acc, state
+
+
+@njit(cache=True, inline="always")
+def _on_edge(g, base, t, age, theta, omega, acc, state, dt):
+    """2. Plausibility of the edge ``age`` s before this sample, then :func:`_accept_edge` or a
+    rejection (three jump rejections in a row: a real new speed, re-acquire).  Returns
+    ``(theta, omega, acc, state)``."""
+    two_pi = 2.0 * math.pi
+    te = t - age
+    g[base + _LAST_ANY_T] = te
+    if g[base + _HAVE_EDGE] == 0.0:
+        g[base + _HAVE_EDGE] = 1.0
+        g[base + _LAST_ACC_T] = te
+        g[base + _NGOOD] = 0.0
+        return theta, omega, acc, TACH_ACQUIRING
+    period = te - g[base + _LAST_ACC_T]
+    # the range test allows for the sampled edge (one sample, at most 25% of the period)
+    slack = dt if dt < 0.25 * period else 0.25 * period
+    ok_range = (period > 0.0 and period >= 60.0 / g[base + C_RPM_MAX] - slack
+                and period <= 60.0 / g[base + C_RPM_MIN] + slack)
+    ngood = g[base + _NGOOD]
+    ok_jump = True
+    if ngood >= 1.0 and omega > 0.0:
+        # allowance for the sampled edge: 1.5 samples of the expected period, at most 25%
+        q = 1.5 * dt * omega / two_pi
+        tol = g[base + C_JUMP] + (q if q < 0.25 else 0.25)
+        ok_jump = abs(period * omega / two_pi - 1.0) <= tol
+    if ok_range and not ok_jump and g[base + _REJECT_RUN] >= 2.0:
+        # a persistent new speed: re-acquire from this edge
+        acc = 0.0
+        g[base + _LAST_ACC_T] = te
+        g[base + _NGOOD] = 0.0
+        g[base + _REJECT_RUN] = 0.0
+        g[base + _OFF_RUN] = 0.0
+        state = TACH_ACQUIRING
+    elif ok_range and ok_jump:
+        theta, omega, acc, state = _accept_edge(g, base, te, period, age, theta, omega, acc, ngood, dt)
+    else:
+        if ok_range:
+            g[base + _REJECT_RUN] += 1.0
+        else:
+            # out of range: re-anchor so the next period is measured from this edge
+            # (a speed beyond rpm_max must not be taken for its sub-harmonic)
+            g[base + _REJECT_RUN] = 0.0
             g[base + _LAST_ACC_T] = te
             g[base + _NGOOD] = 0.0
-            state = TACH_ACQUIRING
-        else:
-            period = te - g[base + _LAST_ACC_T]
-            # the range test allows for the sampled edge (one sample, at most 25% of the period)
-            slack = dt if dt < 0.25 * period else 0.25 * period
-            ok_range = (period > 0.0 and period >= 60.0 / g[base + C_RPM_MAX] - slack
-                        and period <= 60.0 / g[base + C_RPM_MIN] + slack)
-            ngood = g[base + _NGOOD]
-            ok_jump = True
-            if ngood >= 1.0 and omega > 0.0:
-                # allowance for the sampled edge: 1.5 samples of the expected period, at most 25%
-                q = 1.5 * dt * omega / two_pi
-                tol = g[base + C_JUMP] + (q if q < 0.25 else 0.25)
-                ok_jump = abs(period * omega / two_pi - 1.0) <= tol
-            if ok_range and not ok_jump and g[base + _REJECT_RUN] >= 2.0:
-                # a persistent new speed: re-acquire from this edge
-                acc = 0.0
-                g[base + _LAST_ACC_T] = te
-                g[base + _NGOOD] = 0.0
-                g[base + _REJECT_RUN] = 0.0
-                g[base + _OFF_RUN] = 0.0
-                state = TACH_ACQUIRING
-            elif ok_range and ok_jump:
-                w_meas = two_pi / period
-                if ngood < 1.0:
-                    omega = w_meas
-                    theta = omega * age
-                    acc = 0.0
-                else:
-                    phi = -((theta - omega * age + math.pi) % two_pi - math.pi)
-                    # innovation gate (once the loop has settled): an edge more than a sample
-                    # (at most 0.4 period) from where the loop predicted it, or a period more
-                    # than 1.5 samples off, cannot come from the sampled edge of the tracked
-                    # speed.  A step the jump test lets through (a 25 % step is inside it) would
-                    # otherwise alias: the wrapped phase error of 3 edges at 9,000 rpm averages
-                    # out against 4 revolutions at 12,000 and the loop stays at the old speed.
-                    if ngood >= MIN_EDGES:
-                        e_lim = dt if dt < 0.4 * period else 0.4 * period
-                        # (the period is the mean over the last revolution: compared with the
-                        # speed at its midpoint, ω − acc·period/2; with ω itself a 1,000 rpm/s
-                        # ramp failed the test on every edge below about 1,400 rpm)
-                        w_mid = omega - 0.5 * acc * period
-                        off = (abs(phi) > e_lim * omega
-                               or abs(period * w_mid / two_pi - 1.0) * two_pi > 1.5 * dt * omega)
-                        if off:
-                            if g[base + _OFF_RUN] == 0.0:
-                                g[base + _OFF_T0] = te
-                            g[base + _OFF_P1] = g[base + _OFF_P0]
-                            g[base + _OFF_P0] = period
-                            g[base + _OFF_RUN] += 1.0
-                        else:
-                            g[base + _OFF_RUN] = 0.0
-                    else:
-                        g[base + _OFF_RUN] = 0.0
-                    tau = g[base + C_TAU]
-                    if tau < MIN_EDGES * period:
-                        tau = MIN_EDGES * period       # at low speed: average at least 8 edges
-                    vt = math.exp(-period / tau)
-                    oa = 1.0 - vt
-                    # expanding memory for phase and speed right after (re-)acquisition
-                    ve = ngood / (ngood + 3.0)
-                    if ve < vt:
-                        vt = ve
-                    om = 1.0 - vt
-                    theta += (1.0 - vt * vt * vt) * phi
-                    omega += 1.5 * om * om * (1.0 + vt) * phi / period
-                    acc += oa * oa * oa * phi / (period * period)
-                    w_lo = two_pi * g[base + C_RPM_MIN] / 60.0
-                    if not (omega >= 0.5 * w_lo and omega <= 2.0 * two_pi * g[base + C_RPM_MAX] / 60.0):
-                        # a half-period phase error right after acquisition can drive the
-                        # speed out of range (or negative): start again from this period
-                        omega = w_meas
-                        theta = omega * age
-                        acc = 0.0
-                        ngood = 0.0
-                ngood += 1.0
-                g[base + _NGOOD] = ngood
-                g[base + _LAST_ACC_T] = te
-                g[base + _REJECT_RUN] = 0.0
-                g[base + TS_EDGES] += 1.0
-                g[base + TS_PERIOD_S] = period
-                state = TACH_LOCKED if ngood >= 2.0 else TACH_ACQUIRING
-                if g[base + _OFF_RUN] >= OFF_EDGES:
-                    # the speed stepped: flag it and re-acquire at this edge, the speed from
-                    # the mean period of the run (all its edges come after the step), the
-                    # loop memory expanding again from there
-                    # (on a speed ramp the run is the loop lagging, not a step: the acceleration
-                    # is then the run's from its last two periods, both after a step if there
-                    # was one, so a step reads 0 (and the first period, across the step, would
-                    # not: 12,000 -> 9,000 rpm then locked at a wrong speed); the mean period's
-                    # speed, the speed at the run's midpoint, is carried to this edge with it.
-                    # Restarted with acc = 0, a 1,000 rpm/s ramp lagged past the gate again
-                    # within 8-20 edges, 13 times from 1,000 to 5,000 rpm, each time an angle
-                    # error of up to 9° and a fade of the correction; docs/lms.md "Crossing
-                    # the critical speeds")
-                    n_off = g[base + _OFF_RUN]
-                    span = te - g[base + _OFF_T0]
-                    p0 = g[base + _OFF_P1]       # (_OFF_P0 is this edge's own period)
-                    w_run = two_pi * (n_off - 1.0) / span
-                    a_run = 0.0
-                    if p0 > 0.0 and span > 1.5 * period:
-                        a_run = (two_pi / period - two_pi / p0) / (0.5 * (p0 + period))
-                    if abs(a_run) <= RAMP_ACC_MAX and abs(p0 - period) >= RAMP_DP_MIN * dt:
-                        acc = a_run      # a lag on a ramp: the speed is still the loop's
-                        omega = w_run + 0.5 * a_run * span
-                    else:
-                        acc = 0.0        # a step
-                        omega = w_run
-                    theta = omega * age
-                    g[base + _OFF_RUN] = 0.0
-                    g[base + _NGOOD] = 1.0
-                    g[base + TS_IMPLAUSIBLE] += 1.0
-                    state = TACH_IMPLAUSIBLE
-            else:
-                if ok_range:
-                    g[base + _REJECT_RUN] += 1.0
-                else:
-                    # out of range: re-anchor so the next period is measured from this edge
-                    # (a speed beyond rpm_max must not be taken for its sub-harmonic)
-                    g[base + _REJECT_RUN] = 0.0
-                    g[base + _LAST_ACC_T] = te
-                    g[base + _NGOOD] = 0.0
-                g[base + TS_IMPLAUSIBLE] += 1.0
-                state = TACH_IMPLAUSIBLE
-    # 4. loss
+        g[base + TS_IMPLAUSIBLE] += 1.0
+        state = TACH_IMPLAUSIBLE
+    return theta, omega, acc, state
+
+
+@njit(cache=True, inline="always")
+def _loss_check(g, base, t, omega, state):
+    """4. Loss: no edge for ``loss_periods`` expected periods.  Returns the state."""
     if g[base + _HAVE_EDGE] != 0.0:
         if g[base + _NGOOD] >= 1.0 and omega > 0.0:
-            p_exp = two_pi / omega
+            p_exp = 2.0 * math.pi / omega
         else:
             p_exp = 60.0 / g[base + C_RPM_MIN]
         if t - g[base + _LAST_ANY_T] > g[base + C_LOSS_PERIODS] * p_exp:
@@ -322,6 +357,28 @@ def tach_tick(g, base, level, edge_age, edge_count):
             g[base + _NGOOD] = 0.0
             g[base + _REJECT_RUN] = 0.0
             g[base + _OFF_RUN] = 0.0
+    return state
+
+
+@njit(cache=True)
+def tach_tick(g, base, level, edge_age, edge_count):
+    """Advance the tracker by one sample (RT-safe).  Returns 1 if an edge was seen, else 0."""
+    dt = g[base + C_DT]
+    t = g[base + _T] + dt
+    g[base + _T] = t
+    omega = g[base + TS_OMEGA]
+    acc = g[base + _ACCEL]
+    theta = g[base + TS_ANGLE] + omega * dt + 0.5 * acc * dt * dt
+    omega += acc * dt
+    two_pi = 2.0 * math.pi
+
+    age = _edge_age(g, base, level, edge_age, edge_count, dt)
+    edge = age >= 0.0
+    g[base + TS_PULSE] = 1.0 if edge else 0.0
+    state = g[base + TS_STATE]
+    if edge:
+        theta, omega, acc, state = _on_edge(g, base, t, age, theta, omega, acc, state, dt)
+    state = _loss_check(g, base, t, omega, state)
     g[base + TS_SINCE_EDGE_S] = t - g[base + _LAST_ANY_T] if g[base + _LAST_ANY_T] > 0.0 else t
 
     theta = theta % two_pi
