@@ -2,11 +2,12 @@
 
 Importing the package checks that numba's on-disk cache of its kernels matches the sources.
 numba's ``cache=True`` only watches the file that *defines* a function, not the modules whose
-jitted functions it inlines (``bank._bank_tick`` inlines ``tach.tach_tick``, ``path.gain_at``
-and ``kernels.*``): after an edit of ``tach.py`` alone, a stale ``bank`` entry would run the old
-tach code.  So a hash of this package's sources (and of ``drivers/sample.py``, whose constants
-are compiled in) is kept beside the cache; when it changes, this package's cache files are
-removed once and numba recompiles.  Set-up time only (never in the loop).
+jitted functions it inlines (``bank_kernels._bank_tick`` inlines the other ``bank_*``
+modules, ``tach.tach_tick``, ``path.gain_at`` and ``kernels.*``): after an edit of ``tach.py``
+alone, a stale ``bank_kernels`` entry would run the old tach code.  So a hash of this
+package's sources (and of ``drivers/sample.py``, whose constants are compiled in) is kept beside
+the cache; when it changes, this package's cache files are removed once and numba recompiles.  Set-up time only (never in the loop).  Jitted code
+defined outside this package guards itself with :func:`lms_core.numba_cache.guard_frozen`.
 """
 
 from __future__ import annotations

@@ -47,11 +47,11 @@ from lms_core.bank_layout import (_ASLOW, _BASE_OK, _CLAMPFRAC, _DC0, _DCF, _DCS
                                   ST_ERROR_RMS_V, ST_FADE, ST_FAULT, ST_FORCE_RUNOUT_V, ST_MODE,
                                   ST_MU, ST_ON_S, ST_PATH_IM, ST_PATH_RE, ST_RUNOUT_V, ST_SAT_S,
                                   ST_STATE, ST_WEIGHT_NORM)
+from lms_core.bank_sync import _scheduled_mu, _sync_pass
 from lms_core.bank_tuning import (AUTO_SOFT_MU, AUTO_SOFT_S, GAIN_REUSE_REL, GROWTH_FLOOR_V,
                                   LOCK_FLOOR_V, LOCK_HOLD_S, LOCK_TOL, SAT_FRAC, SHED_DISP_FACTOR,
                                   STUCK_S, TAU_DC_S, TAU_DEMOD_S, TAU_FAST_S, TAU_LOCK_S,
                                   TAU_SLOW_S, UPOW_EXACT_TICKS)
-from lms_core.bank_sync import _scheduled_mu, _sync_pass
 from lms_core.kernels import _hyp
 from lms_core.path import fir_tap, gain_at
 from lms_core.tach import TACH_ACQUIRING, TACH_IMPLAUSIBLE, TACH_LOCKED
