@@ -6,8 +6,9 @@ jitted functions it inlines (``bank_kernels._bank_tick`` inlines the other ``ban
 modules, ``tach.tach_tick``, ``path.gain_at`` and ``kernels.*``): after an edit of ``tach.py``
 alone, a stale ``bank_kernels`` entry would run the old tach code.  So a hash of this
 package's sources (and of ``drivers/sample.py``, whose constants are compiled in) is kept beside
-the cache; when it changes, this package's cache files are removed once and numba recompiles.  Set-up time only (never in the loop).  Jitted code
-defined outside this package guards itself with :func:`lms_core.numba_cache.guard_frozen`.
+the cache; when it changes, this package's cache files are removed once and numba recompiles.
+Set-up time only (never in the loop).  Jitted code defined outside this package guards itself
+with :func:`lms_core.numba_cache.guard_frozen`.
 """
 
 from __future__ import annotations
