@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from daemon import loop as L
+from daemon import hardloop as L
 from daemon import shm
 from drivers import sample as S
 

@@ -436,7 +436,7 @@ def test_firmware_loop_on_the_host_hal():
 
 # --- the daemon's re-arm: an ARM frame immediately followed by the command -------------------
 def _daemon_rearm_bytes(newest: int, bseq: int, corr, ahead, rot: float, lead: int) -> bytes:
-    """The bytes ambd's loop writes to a tripped (or restarted) board: daemon/loop.py ``write``
+    """The bytes ambd's loop writes to a tripped (or restarted) board: daemon/hardloop.py ``write``
     with ``arm_pending`` calls ``drv.arm()`` and then ``drv.write(out, ahead, rot, lead,
     seq=bseq)``, back to back.  Made by the serial driver itself on a pty: ``newest`` is the
     newest sample it read (the ARM echoes it), ``bseq`` the sample the command answers."""
@@ -490,7 +490,7 @@ _REARM_CASES = [(5, 0, 1, 0), (5, 4, 3, 0), (5, 2, 3, 0), (12, 9, 3, 0), (20, 1,
                          ids=["in-period", "late-bridged", "late-before-rows", "late-past-rows", "backlog",
                               "after-fade", "never-armed"])
 def test_daemon_rearm_arm_then_command_both_boards_agree(after_trip, late, lead, backlog):
-    """daemon/loop.py re-arms a tripped board with an ARM frame (zero correction, version 3
+    """daemon/hardloop.py re-arms a tripped board with an ARM frame (zero correction, version 3
     with no rows, echoing the newest sample read) immediately followed by the command for the
     sample it processes.  Both boards take the pair the same way: armed again, TRIPPED
     cleared, the queue emptied by the ARM and then filled by the command's rows; the ARM's

@@ -1,6 +1,7 @@
-"""The numba cache staleness guard beyond lms_core (lms_core/numba_cache.py): ``daemon/loop.py``
+"""The numba cache staleness guard beyond lms_core (lms_core/numba_cache.py):
+``daemon/loop_record.py``
 ``_post_tick`` freezes the record columns of ``daemon/shm.py`` (and the sample layout, the bank's
-status columns, ``timing.hist_add``) into its cache entry, and numba re-checks only loop.py's
+status columns, ``timing.hist_add``) into its cache entry, and numba re-checks only loop_record.py's
 time stamp.  On a scratch copy of the tree: a constant changed in shm.py alone runs the old
 machine code without the guard, and the new one with it."""
 
@@ -24,9 +25,9 @@ PROBE = r"""
 import json, sys
 if sys.argv[1] == "noguard":
     import lms_core.numba_cache as nc
-    nc.guard_frozen = lambda f: False          # daemon.loop binds the name at its import
+    nc.guard_frozen = lambda f: False          # daemon.loop_record binds the name at its import
 import numpy as np
-from daemon import loop, shm, timing
+from daemon import loop_record as loop, shm, timing
 from drivers import sample as S
 data = np.zeros((4, shm.REC_LEN))
 hc = np.zeros((3, timing.N_BINS), dtype=np.int64)
@@ -63,9 +64,9 @@ def _swap_tick_and_board_seq(tree: Path) -> None:
     s2 = re.sub(r"^R_TICK = 1 ", "R_TICK = 2 ", s, flags=re.M)
     s2 = re.sub(r"^R_BSEQ = 2 ", "R_BSEQ = 1 ", s2, flags=re.M)
     assert s2 != s, "daemon/shm.py no longer has R_TICK = 1 / R_BSEQ = 2: update this test"
-    st = (tree / "daemon" / "loop.py").stat()
+    st = (tree / "daemon" / "loop_record.py").stat()
     p.write_text(s2)
-    os.utime(tree / "daemon" / "loop.py", ns=(st.st_atime_ns, st.st_mtime_ns))
+    os.utime(tree / "daemon" / "loop_record.py", ns=(st.st_atime_ns, st.st_mtime_ns))
 
 
 def test_a_constant_changed_in_shm_recompiles_post_tick(scratch):
@@ -90,7 +91,7 @@ def test_a_constant_changed_in_shm_recompiles_post_tick(scratch):
 def test_the_digest_follows_frozen_values_and_called_kernels_only(monkeypatch):
     from numba import njit
 
-    from daemon import loop, timing
+    from daemon import loop_record as loop, timing
     from drivers import sample as S
     from lms_core import numba_cache as nc
     d0 = nc.frozen_digest(loop._post_tick)
@@ -108,7 +109,7 @@ def test_the_digest_follows_frozen_values_and_called_kernels_only(monkeypatch):
         mp.setattr(timing, "hist_add", hist_add)
         assert nc.frozen_digest(loop._post_tick) != d0
     with monkeypatch.context() as mp:                    # what it does not use: no change
-        mp.setattr(loop, "horizon_periods", lambda cfg: 4)
+        mp.setattr(loop, "_warm_post_tick", lambda *a: None)
         mp.setattr(S, "TACH_EDGES", S.TACH_EDGES + 100)
         assert nc.frozen_digest(loop._post_tick) == d0
     assert nc.frozen_digest(loop._post_tick) == d0
