@@ -762,7 +762,7 @@ def test_dbc_loads_and_decodes_our_frames():
         assert d[f"sensor_{ax}"] == pytest.approx(src[S.SENSOR + i], abs=1e-7)
         assert d[f"control_{ax}"] == pytest.approx(src[S.CONTROL + i], abs=1e-7)
     assert d["tach"] == 5.0 and d["tach_edge_age"] == pytest.approx(0.0025, rel=1e-6)
-    assert d["tach_edges"] == 4242 and d["version"] == P.VERSION
+    assert d["tach_edges"] == 4242 and d["version"] == P.SAMPLE_VERSION
     bits = ("wd_armed", "wd_tripped", "period_bridged", "period_unbridged", "pid_off_1x",
             "pid_off_1y", "pid_off_2x", "pid_off_2y")
     assert [d[b] for b in bits] == [1, 0, 1, 0, 0, 0, 1, 0] and d["flags_reserved"] == 0

@@ -1,5 +1,5 @@
 /* amb_wire.c - frame encode/decode, CRC-16/CCITT-FALSE and the command stream parser.
- * Mirrors drivers/protocol.py (the reference) rule for rule; see amb_wire.h. */
+ * Mirrors drivers/protocol/ (the reference: codec.py, stream.py) rule for rule; see amb_wire.h. */
 #include "amb_wire.h"
 
 #include <string.h>
