@@ -141,14 +141,7 @@ def plant_event_problem(spec) -> str | None:
 
 def _imbalance_phase(plant) -> float:
     """The plant's current imbalance phase (a mass shed keeps it)."""
-    ph = getattr(plant, "imbalance_phase_rad", None)
-    if ph is not None:
-        return float(ph)
-    try:   # the plant exposes no property for it yet: its parameter block (hil_sim.plant)
-        from hil_sim.plant import M_IMB_PHASE
-        return float(plant._m[M_IMB_PHASE])
-    except Exception:
-        return 0.0
+    return float(getattr(plant, "imbalance_phase_rad", 0.0))   # 0 for a stand-in without one
 
 
 class Injector:

@@ -13,8 +13,8 @@ from hil_sim import frf, simulate
 from hil_sim.model import (IN_RES_V1, S_PID1, beam_mode_shape, discretise, expm, linear_frf,
                            pid_response, plane_matrices)
 from hil_sim.params import load_params
-from hil_sim.plant import (AUX_CONTACT, AUX_CURRENT, AUX_DISP, AUX_FORCE, AUX_LEN, AUX_RPM, AUX_XB, Plant,
-                           _eq10)
+from hil_sim.plant import AUX_CONTACT, AUX_CURRENT, AUX_DISP, AUX_FORCE, AUX_LEN, AUX_RPM, AUX_XB, Plant
+from hil_sim.plant_kernels import _eq10
 from lms_core.measure import sensor_volts_to_metres, sync_amplitude
 
 P = load_params()
