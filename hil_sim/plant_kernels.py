@@ -303,26 +303,133 @@ def _needs_micro(q0, q1, xn0, xn1, geo):
     return mask
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
-def _tick(xs, mats, geo, m, u, sample, noise, jit):
-    """Advance one tick (1/fs) with u held; write the sample at the end. RT-safe, no allocation.
-
-    Per substep: the residuals and contact states, the exact discretisation of that
-    piecewise-linear configuration (PID switches x contact states), ``x <- Phi x + Gamma w``;
-    a substep in which a bearing strikes or leaves the backup bearing is redone in micro-steps.
-    """
-    fs = geo[G_FS]
-    nsub = int(geo[G_SUB])
-    nmic = int(geo[G_MICRO])
-    h = 1.0 / (fs * nsub)
-    hm = h / nmic
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+def _hold_inputs(w0, w1, geo, u):
+    """The inputs held over the tick: the corrections through the input stage (per plane:
+    bearing 1, bearing 2) and gravity (y plane only).  Returns the four clipped corrections."""
     ulim = geo[G_ULIM]
+    uc0 = _clip_input(u[0], ulim)
+    uc1 = _clip_input(u[1], ulim)
+    uc2 = _clip_input(u[2], ulim)
+    uc3 = _clip_input(u[3], ulim)
+    w0[IN_U1] = uc0
+    w0[IN_U1 + 1] = uc2
+    w0[IN_GRAV] = 0.0
+    w1[IN_U1] = uc1
+    w1[IN_U1 + 1] = uc3
+    w1[IN_GRAV] = geo[G_GRAV]
+    return uc0, uc1, uc2, uc3
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+def _micro_steps(q0, q1, w0, w1, xn0, xn1, mats, geo, m, h, mask, phi, om, al_eff, me, ph,
+                 sinc_m, pid0, pid1):
+    """Redo the substep of length h just predicted in ``nmic`` micro-steps, for the planes in
+    ``mask`` (a bearing strikes or leaves the backup bearing there); the planes are independent:
+    a plane that does not need micro-steps keeps its normal step exactly (saved here, restored
+    after the micro-steps).  Returns 1.0 if in contact during any micro-step."""
+    nmic = int(geo[G_MICRO])
+    hm = h / nmic
+    for p in range(2):
+        if not (mask >> p) & 1:
+            xn = xn0 if p == 0 else xn1
+            for r_ in range(N_STATE):
+                m[M_SAVE + 16 * p + r_] = xn[r_]
+    c_keep = (m[M_CUR + 0], m[M_CUR + 1], m[M_CUR + 2], m[M_CUR + 3],
+              m[M_CUR + 4], m[M_CUR + 5], m[M_CUR + 6], m[M_CUR + 7])
+    c = 0.0
+    for jm in range(nmic):
+        tm = (jm + 0.5) * hm
+        pm = phi + om * tm + 0.5 * al_eff * tm * tm + ph
+        omt = om + al_eff * tm
+        cm = math.cos(pm)
+        sm = math.sin(pm)
+        w0[IN_IMB] = me * (omt * omt * cm + al_eff * sm) * sinc_m
+        w1[IN_IMB] = me * (omt * omt * sm - al_eff * cm) * sinc_m
+        cc = _advance(q0, q1, w0, w1, xn0, xn1, mats, N_CFG, geo, m, hm, pid0, pid1)
+        _commit(q0, q1, xn0, xn1, m, hm)
+        if cc > c:
+            c = cc
+    for p in range(2):
+        if not (mask >> p) & 1:
+            q = q0 if p == 0 else q1
+            for r_ in range(N_STATE):
+                q[r_] = m[M_SAVE + 16 * p + r_]
+            for j in range(4):
+                m[M_PREV + 4 * p + j] = c_keep[4 * p + j]
+            m[M_HPREV + p] = h
+    return c
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+def _write_sample(xs, geo, m, sample, noise, t, uc0, uc1, uc2, uc3):
+    """The sample at the end of the tick (time t, inputs uc* as clipped): sensors with their
+    cubic term and noise, control voltages, tach, flags; the truth (displacements, currents,
+    forces) into m for the aux row."""
     cub = geo[G_CUB]
     kk = geo[G_K]
     i0 = geo[G_I0]
     g0 = geo[G_G0]
     gfloor = geo[G_GFLOOR]
     ilim = geo[G_ILIM]
+    two_pi = 2.0 * math.pi
+    ni = int(m[M_NOISE_IDX])
+    sig = geo[G_NOISE]
+    lin = geo[G_LIN]
+    for p in range(2):
+        q = xs[p]
+        pid_cfg = int(m[M_CFG_X + p])
+        for k in range(2):
+            ax = _AXIS_TAB[p * 2 + k]
+            xsn = 0.0
+            xb = 0.0
+            for j in range(4):
+                xsn += geo[G_RS + 4 * k + j] * q[j]
+                xb += geo[G_RB + 4 * k + j] * q[j]
+            m[M_DISP + ax] = xsn
+            m[M_XB + ax] = xb
+            sample[S.SENSOR + ax] = lin * xsn + cub * xsn * xsn * xsn + sig * noise[ni, ax]
+            uc = uc0 if ax == 0 else (uc1 if ax == 1 else (uc2 if ax == 2 else uc3))
+            if (pid_cfg >> k) & 1:
+                sample[S.CONTROL + ax] = q[S_PID1 + 2 * k + 1] + uc
+            else:
+                sample[S.CONTROL + ax] = uc
+            ic = min(max(q[S_AMP1 + k], -ilim), ilim)
+            m[M_CURR + ax] = ic
+            m[M_FORCE + ax] = _eq10(xb, ic, kk, i0, g0, gfloor)
+    m[M_NOISE_IDX] = ni + 1
+    sample[S.SEQ] = m[M_SEQ] % 4294967296.0
+    m[M_SEQ] += 1.0
+    sample[S.T] = t
+    dphi = m[M_PHI] - m[M_EDGE_PHI]
+    sample[S.TACH] = S.TACH_HIGH_V if (dphi >= 0.0 and dphi < two_pi * geo[G_DUTY]) else 0.0
+    sample[S.TACH_EDGE_AGE] = t - m[M_EDGE_T]
+    sample[S.TACH_EDGES] = m[M_EDGES] % 65536.0
+    flags = 0
+    for p in range(2):
+        cfg = int(m[M_CFG_X + p])
+        for k in range(2):
+            if not (cfg >> k) & 1:
+                flags |= S.FLAG_PID_OFF_1X << _AXIS_TAB[p * 2 + k]
+    sample[S.FLAGS] = float(flags)
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _tick(xs, mats, geo, m, u, sample, noise, jit):
+    """Advance one tick (1/fs) with u held; write the sample at the end. RT-safe, no allocation.
+
+    Per substep: the residuals and contact states, the exact discretisation of that
+    piecewise-linear configuration (PID switches x contact states), ``x <- Phi x + Gamma w``;
+    a substep in which a bearing strikes or leaves the backup bearing is redone in micro-steps
+    (:func:`_micro_steps`); the inputs (:func:`_hold_inputs`) and the sample
+    (:func:`_write_sample`) are helpers too, inlined into this kernel at numba IR level.  The
+    rotor angle and tach edges stay written out here: as a helper their rounding under the
+    fast-math flags differs (a speed ramp's samples were no longer bit-identical).
+    """
+    fs = geo[G_FS]
+    nsub = int(geo[G_SUB])
+    nmic = int(geo[G_MICRO])
+    h = 1.0 / (fs * nsub)
     me = m[M_ME]
     ph = m[M_IMB_PHASE]
     two_pi = 2.0 * math.pi
@@ -334,16 +441,7 @@ def _tick(xs, mats, geo, m, u, sample, noise, jit):
     xn0 = m[o:o + NP]
     xn1 = m[o + NP:o + 2 * NP]
     contact = 0.0
-    uc0 = _clip_input(u[0], ulim)
-    uc1 = _clip_input(u[1], ulim)
-    uc2 = _clip_input(u[2], ulim)
-    uc3 = _clip_input(u[3], ulim)
-    w0[IN_U1] = uc0
-    w0[IN_U1 + 1] = uc2
-    w0[IN_GRAV] = 0.0
-    w1[IN_U1] = uc1
-    w1[IN_U1 + 1] = uc3
-    w1[IN_GRAV] = geo[G_GRAV]
+    uc0, uc1, uc2, uc3 = _hold_inputs(w0, w1, geo, u)
     pid0 = int(m[M_CFG_X])
     pid1 = int(m[M_CFG_Y])
     q0 = xs[0]
@@ -409,42 +507,12 @@ def _tick(xs, mats, geo, m, u, sample, noise, jit):
         c = _advance(q0, q1, w0, w1, xn0, xn1, mats, 0, geo, m, h, pid0, pid1)
         mask = _needs_micro(q0, q1, xn0, xn1, geo) if nmic > 1 else 0
         if mask:
-            # the planes are independent: a plane that does not need micro-steps keeps its
-            # normal step exactly (saved here, restored after the micro-steps)
-            for p in range(2):
-                if not (mask >> p) & 1:
-                    xn = xn0 if p == 0 else xn1
-                    for r_ in range(N_STATE):
-                        m[M_SAVE + 16 * p + r_] = xn[r_]
-            c_keep = (m[M_CUR + 0], m[M_CUR + 1], m[M_CUR + 2], m[M_CUR + 3],
-                      m[M_CUR + 4], m[M_CUR + 5], m[M_CUR + 6], m[M_CUR + 7])
-            c = 0.0
-            for jm in range(nmic):
-                tm = (jm + 0.5) * hm
-                pm = phi + om * tm + 0.5 * al_eff * tm * tm + ph
-                omt = om + al_eff * tm
-                cm = math.cos(pm)
-                sm = math.sin(pm)
-                w0[IN_IMB] = me * (omt * omt * cm + al_eff * sm) * sinc_m
-                w1[IN_IMB] = me * (omt * omt * sm - al_eff * cm) * sinc_m
-                cc = _advance(q0, q1, w0, w1, xn0, xn1, mats, N_CFG, geo, m, hm, pid0, pid1)
-                _commit(q0, q1, xn0, xn1, m, hm)
-                if cc > c:
-                    c = cc
-            for p in range(2):
-                if not (mask >> p) & 1:
-                    q = q0 if p == 0 else q1
-                    for r_ in range(N_STATE):
-                        q[r_] = m[M_SAVE + 16 * p + r_]
-                    for j in range(4):
-                        m[M_PREV + 4 * p + j] = c_keep[4 * p + j]
-                    m[M_HPREV + p] = h
-            if c > contact:
-                contact = c
+            c = _micro_steps(q0, q1, w0, w1, xn0, xn1, mats, geo, m, h, mask, phi, om, al_eff,
+                             me, ph, sinc_m, pid0, pid1)
         else:
             _commit(q0, q1, xn0, xn1, m, h)
-            if c > contact:
-                contact = c
+        if c > contact:
+            contact = c
         # rotor angle and tach edges
         phi_new = phi + om * h + 0.5 * al_eff * h * h
         m[M_OMEGA] = om_new
@@ -465,47 +533,8 @@ def _tick(xs, mats, geo, m, u, sample, noise, jit):
             m[M_NEXT_EDGE] = two_pi + jv
         m[M_PHI] = phi_new
         t += h
-    # --- the sample at the end of the tick ---
     m[M_T] = t
-    ni = int(m[M_NOISE_IDX])
-    sig = geo[G_NOISE]
-    lin = geo[G_LIN]
-    for p in range(2):
-        q = xs[p]
-        pid_cfg = int(m[M_CFG_X + p])
-        for k in range(2):
-            ax = _AXIS_TAB[p * 2 + k]
-            xsn = 0.0
-            xb = 0.0
-            for j in range(4):
-                xsn += geo[G_RS + 4 * k + j] * q[j]
-                xb += geo[G_RB + 4 * k + j] * q[j]
-            m[M_DISP + ax] = xsn
-            m[M_XB + ax] = xb
-            sample[S.SENSOR + ax] = lin * xsn + cub * xsn * xsn * xsn + sig * noise[ni, ax]
-            uc = uc0 if ax == 0 else (uc1 if ax == 1 else (uc2 if ax == 2 else uc3))
-            if (pid_cfg >> k) & 1:
-                sample[S.CONTROL + ax] = q[S_PID1 + 2 * k + 1] + uc
-            else:
-                sample[S.CONTROL + ax] = uc
-            ic = min(max(q[S_AMP1 + k], -ilim), ilim)
-            m[M_CURR + ax] = ic
-            m[M_FORCE + ax] = _eq10(xb, ic, kk, i0, g0, gfloor)
-    m[M_NOISE_IDX] = ni + 1
-    sample[S.SEQ] = m[M_SEQ] % 4294967296.0
-    m[M_SEQ] += 1.0
-    sample[S.T] = t
-    dphi = m[M_PHI] - m[M_EDGE_PHI]
-    sample[S.TACH] = S.TACH_HIGH_V if (dphi >= 0.0 and dphi < two_pi * geo[G_DUTY]) else 0.0
-    sample[S.TACH_EDGE_AGE] = t - m[M_EDGE_T]
-    sample[S.TACH_EDGES] = m[M_EDGES] % 65536.0
-    flags = 0
-    for p in range(2):
-        cfg = int(m[M_CFG_X + p])
-        for k in range(2):
-            if not (cfg >> k) & 1:
-                flags |= S.FLAG_PID_OFF_1X << _AXIS_TAB[p * 2 + k]
-    sample[S.FLAGS] = float(flags)
+    _write_sample(xs, geo, m, sample, noise, t, uc0, uc1, uc2, uc3)
     m[M_CONTACT] = contact
 
 
