@@ -45,14 +45,6 @@ TACH_HIGH_V = 5.0
 TACH_THRESHOLD_V = 2.5
 
 
-def sensor_slice() -> slice:
-    return slice(SENSOR, SENSOR + N_AXES)
-
-
-def control_slice() -> slice:
-    return slice(CONTROL, CONTROL + N_AXES)
-
-
 def new_sample() -> np.ndarray:
     """A zeroed sample buffer (allocates: set-up only)."""
     buf = np.zeros(SAMPLE_LEN, dtype=np.float64)

@@ -236,7 +236,6 @@ class Board:
 
     def counters(self) -> dict:
         """The board's own figures (what a real board reports in its health counters)."""
-        wd = self.wd
         return {"samples_made": self.n, "samples_sent": self.samples_sent,
                 "fifo_overflow": self.fifo.overflow, "fifo_high_water": self.fifo.high_water,
                 "fifo_capacity": self.fifo.capacity}

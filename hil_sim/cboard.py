@@ -407,14 +407,3 @@ class CBoard(_board.Board):
                  fifo: int | None = None):
         super().__init__(plant, fs, watchdog_ms, injector, trip_fade_ms, fifo)
         self.wd = CWatchdog(watchdog_ms * 1e-3, trip_fade_ms * 1e-3, self.fs)
-
-
-BOARDS = {"py": _board.Board, "c": CBoard}
-
-
-def board_class(name: str):
-    """The Board class for ``--board`` ``py`` (the Python model) or ``c`` (the C core)."""
-    try:
-        return BOARDS[name]
-    except KeyError:
-        raise ValueError(f"--board {name!r}: expected one of {', '.join(BOARDS)}") from None

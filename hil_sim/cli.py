@@ -171,7 +171,7 @@ def _add_sweep(sub) -> None:
                    help="run on this existing Dask cluster instead of a LocalCluster")
     w.add_argument("--no-dask", action="store_true", help="run in this process (with --workers 1; debugging)")
     w.add_argument("--batch", type=_batch, default=None,
-                   help=f"cases per Dask task (default: about 6 tasks per worker, at most 64)")
+                   help="cases per Dask task (default: about 6 tasks per worker, at most 64)")
     w.add_argument("--plot", metavar="F.png", nargs="?", const="", default=None,
                    help="draw the stability maps of this grid (default name: OUT with .png)")
     w.set_defaults(func=_cmd_sweep)
