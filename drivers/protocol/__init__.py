@@ -38,8 +38,9 @@ preallocated ``bytearray``/``memoryview`` buffers with ``struct.Struct.pack_into
 small transient objects such as the unpacked tuple).  :func:`crc16_ccitt` is the reference
 (pure-Python table) implementation and is not meant for the hot path.
 
-This package is the public API (``from drivers import protocol as P``; every name
-below is ``P.<name>``).  Its parts, each one concern:
+This package is the public API (``from drivers import protocol as P``; every name in
+``__all__`` is ``P.<name>``; what only the parts share -- the ``struct`` layouts, the internal
+status ``SILENT``, the CRC table -- stays in its part).  Its parts, each one concern:
 
 * :mod:`drivers.protocol.layout` -- the numbers: layouts, ranges, status codes, the record;
 * :mod:`drivers.protocol.crc` -- CRC-16/CCITT-FALSE (reference and fast);
@@ -57,38 +58,31 @@ from __future__ import annotations
 from .ahead import ahead_clean_into, ahead_to_raw, ahead_to_raw_into, warmup
 from .codec import (decode_command_can, decode_command_frame, decode_sample_can,
                     decode_sample_frame, encode_command_into, encode_sample_into)
-from .crc import CRC16_CHECK, CRC16_TABLE, crc16_ccitt, crc16_fast
-from .layout import (AHEAD_LSB_V, AHEAD_NONE, AHEAD_RAW_LIMIT, BAD_CODES, BAD_CRC, BAD_LENGTH,
-                     BAD_SYNC, BAD_TYPE, BAD_VALUE, BAD_VERSION, CAN_COMMAND_DLEN,
-                     CAN_COMMAND_V1_DLEN, CAN_ID_BASE_DEFAULT, CAN_ID_COMMAND_OFFSET,
-                     CAN_ID_SAMPLE_OFFSET, CAN_SAMPLE_DLEN, CMD_AHEAD, CMD_ARM, CMD_CORR,
-                     CMD_DISARM, CMD_FLAGS, CMD_FLAGS_MASK, CMD_LEAD, CMD_ROT, CMD_SEQ,
-                     CMD_VERSION, CMD_WD_US, COMMAND_FRAME_LEN, COMMAND_REC_LEN,
-                     COMMAND_STRUCT, COMMAND_V1_FRAME_LEN, COMMAND_V1_STRUCT, COMMAND_VERSION,
-                     COMMAND_VERSION_V1, COMMAND_VERSION_V2, COMMAND_VOLT_LIMIT, EDGE_AGE_MAX_S,
+from .crc import CRC16_CHECK, crc16_ccitt, crc16_fast
+from .layout import (AHEAD_LSB_V, AHEAD_NONE, BAD_CODES, BAD_CRC, BAD_LENGTH, BAD_SYNC, BAD_TYPE,
+                     BAD_VALUE, BAD_VERSION, CAN_COMMAND_DLEN, CAN_COMMAND_V1_DLEN,
+                     CAN_ID_BASE_DEFAULT, CAN_ID_COMMAND_OFFSET, CAN_ID_SAMPLE_OFFSET,
+                     CAN_SAMPLE_DLEN, CMD_AHEAD, CMD_ARM, CMD_CORR, CMD_DISARM, CMD_FLAGS, CMD_LEAD,
+                     CMD_ROT, CMD_SEQ, CMD_VERSION, CMD_WD_US, COMMAND_FRAME_LEN, COMMAND_REC_LEN,
+                     COMMAND_V1_FRAME_LEN, COMMAND_VERSION, COMMAND_VOLT_LIMIT, EDGE_AGE_MAX_S,
                      MAX_LEAD, N_AHEAD, NEED_MORE, OK, QLEN, ROT_LIMIT, SAMPLE_FRAME_LEN,
-                     SAMPLE_STRUCT, SAMPLE_VERSION, SAMPLE_VOLT_LIMIT, SILENT, STATUS_NAMES, SYNC,
-                     SYNC_U16, TRIP_FADE_DEFAULT_S, TYPE_COMMAND, TYPE_SAMPLE,
-                     WATCHDOG_DEFAULT_S, WATCHDOG_MAX_US)
+                     SAMPLE_VERSION, SAMPLE_VOLT_LIMIT, STATUS_NAMES, SYNC, TRIP_FADE_DEFAULT_S,
+                     TYPE_COMMAND, WATCHDOG_DEFAULT_S, WATCHDOG_MAX_US)
 from .stream import StreamParser
 from .watchdog import BoardWatchdog
 
 __all__ = [
     # layout
-    "AHEAD_LSB_V", "AHEAD_NONE", "AHEAD_RAW_LIMIT", "BAD_CODES", "BAD_CRC", "BAD_LENGTH",
-    "BAD_SYNC", "BAD_TYPE", "BAD_VALUE", "BAD_VERSION", "CAN_COMMAND_DLEN",
-    "CAN_COMMAND_V1_DLEN", "CAN_ID_BASE_DEFAULT", "CAN_ID_COMMAND_OFFSET",
-    "CAN_ID_SAMPLE_OFFSET", "CAN_SAMPLE_DLEN", "CMD_AHEAD", "CMD_ARM", "CMD_CORR",
-    "CMD_DISARM", "CMD_FLAGS", "CMD_FLAGS_MASK", "CMD_LEAD", "CMD_ROT", "CMD_SEQ",
-    "CMD_VERSION", "CMD_WD_US", "COMMAND_FRAME_LEN", "COMMAND_REC_LEN", "COMMAND_STRUCT",
-    "COMMAND_V1_FRAME_LEN", "COMMAND_V1_STRUCT", "COMMAND_VERSION", "COMMAND_VERSION_V1",
-    "COMMAND_VERSION_V2", "COMMAND_VOLT_LIMIT", "EDGE_AGE_MAX_S", "MAX_LEAD", "N_AHEAD",
-    "NEED_MORE", "OK", "QLEN", "ROT_LIMIT", "SAMPLE_FRAME_LEN", "SAMPLE_STRUCT",
-    "SAMPLE_VERSION", "SAMPLE_VOLT_LIMIT", "SILENT", "STATUS_NAMES", "SYNC", "SYNC_U16",
-    "TRIP_FADE_DEFAULT_S", "TYPE_COMMAND", "TYPE_SAMPLE", "WATCHDOG_DEFAULT_S",
-    "WATCHDOG_MAX_US",
+    "AHEAD_LSB_V", "AHEAD_NONE", "BAD_CODES", "BAD_CRC", "BAD_LENGTH", "BAD_SYNC", "BAD_TYPE",
+    "BAD_VALUE", "BAD_VERSION", "CAN_COMMAND_DLEN", "CAN_COMMAND_V1_DLEN", "CAN_ID_BASE_DEFAULT",
+    "CAN_ID_COMMAND_OFFSET", "CAN_ID_SAMPLE_OFFSET", "CAN_SAMPLE_DLEN", "CMD_AHEAD", "CMD_ARM",
+    "CMD_CORR", "CMD_DISARM", "CMD_FLAGS", "CMD_LEAD", "CMD_ROT", "CMD_SEQ", "CMD_VERSION",
+    "CMD_WD_US", "COMMAND_FRAME_LEN", "COMMAND_REC_LEN", "COMMAND_V1_FRAME_LEN", "COMMAND_VERSION",
+    "COMMAND_VOLT_LIMIT", "EDGE_AGE_MAX_S", "MAX_LEAD", "N_AHEAD", "NEED_MORE", "OK", "QLEN",
+    "ROT_LIMIT", "SAMPLE_FRAME_LEN", "SAMPLE_VERSION", "SAMPLE_VOLT_LIMIT", "STATUS_NAMES", "SYNC",
+    "TRIP_FADE_DEFAULT_S", "TYPE_COMMAND", "WATCHDOG_DEFAULT_S", "WATCHDOG_MAX_US",
     # crc
-    "CRC16_CHECK", "CRC16_TABLE", "crc16_ccitt", "crc16_fast",
+    "CRC16_CHECK", "crc16_ccitt", "crc16_fast",
     # ahead
     "ahead_clean_into", "ahead_to_raw", "ahead_to_raw_into", "warmup",
     # codec
