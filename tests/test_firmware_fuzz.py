@@ -1,10 +1,10 @@
 """The firmware's command parsers under AddressSanitizer + UndefinedBehaviorSanitizer, on
-bench/bench_fuzz.py's structure-aware inputs, 100,000 per target, differentially against
+bench/fuzz_wire.py's structure-aware inputs (``make bench``: bench_fuzz), 100,000 per target, differentially against
 drivers.protocol.
 
 Targets: ``amb_decode_command_serial`` (a serial frame), ``amb_decode_command_can`` (a CAN FD
 data field) and the stream parser (good and mutated frames and garbage, in pieces of 1..97
-bytes, now and then a reset).  The inputs are bench_fuzz's (``good_command_frame`` and
+bytes, now and then a reset).  The inputs are fuzz_wire's (``good_command_frame`` and
 ``_mutate``: random bytes, bit flips, bursts, truncation, extension, resealed random values,
 random headers).  ``firmware/build/fuzz_parser`` (``make -C firmware fuzz``: ``-fsanitize=
 address,undefined -fno-sanitize-recover=all``, every input in an exact-size heap buffer) decodes
@@ -22,7 +22,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from bench import bench_fuzz as F
+from bench import fuzz_wire as F
 from drivers import protocol as P
 from hil_sim import cboard as C
 
