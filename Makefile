@@ -45,7 +45,7 @@ firmware-tools:
 
 # the QEMU smoke test and the instruction count per sample on the emulated M4F (also in make test)
 qemu-smoke: $(STAMP) firmware-host firmware-tools
-	$(BIN)/python -m pytest -q tests/test_firmware_qemu.py
+	$(BIN)/python -m pytest -q tests/e2e/test_firmware_qemu.py
 
 # the STM32G474 image (.elf, .bin, sizes, cycle budget per sample)
 firmware: firmware-tools
@@ -64,7 +64,7 @@ clean:
 	rm -rf $(VENV) .numba-cache build *.egg-info .pytest_cache firmware/build
 
 # man pages and shell completions (share/), generated from the three parsers and checked in
-# (tests/test_cli_docs.py fails when they are stale); shtab comes with the dev extra
+# (tests/unit/daemon/test_cli_docs.py fails when they are stale); shtab comes with the dev extra
 cli-docs: $(STAMP)
 	$(BIN)/python tools/gen_cli_docs.py --write
 

@@ -2,7 +2,7 @@
 
 Shared by the soak and torture benches and the end-to-end tests (``from bench._procs import
 ...``: both run from the checkout; it lives in ``bench`` because a bench must not import
-``tests``, tests/test_layering.py).  Nothing here imports pytest or our packages at import time (the
+``tests``, tests/unit/test_layering.py).  Nothing here imports pytest or our packages at import time (the
 benches need neither pytest nor the daemon in their own process until they run); not
 real-time code.
 

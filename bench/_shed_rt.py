@@ -1,6 +1,6 @@
 """A mass shed through the real daemon in real time (issue 12 item 3), measured from the telemetry.
 
-Shared by ``tests/test_shed_realtime.py`` (``from bench._shed_rt import ...``) and
+Shared by ``tests/e2e/test_shed_realtime.py`` (``from bench._shed_rt import ...``) and
 ``bench/bench_envelope.py`` (``from tests._shed_rt import ...``), so that the bench reports
 exactly what the test asserts.  Not real-time code; nothing here imports pytest.
 

@@ -10,7 +10,7 @@ change and the ticks in touchdown contact.  The same runs as
 
 The real-time shed part (``_shed_rt_section``): the same sheds through
 ``ambd --driver serial`` and ``amb-hil serve --inject mass_shed@45:...`` in real time, measured
-from the daemon's record by ``bench/_shed_rt.py`` (what ``tests/test_shed_realtime.py`` asserts
+from the daemon's record by ``bench/_shed_rt.py`` (what ``tests/e2e/test_shed_realtime.py`` asserts
 on), one busy process per core beside each run.
 
 The force-mode part (``_force_section``; issue 12 item 1, branch ``force``): paper imbalance,
@@ -93,7 +93,7 @@ def _shed_section(quick: bool) -> list[str]:
 
 def _shed_rt_section(quick: bool) -> list[str]:
     """The same sheds through the daemon in real time (``bench/_shed_rt.py``, which the e2e test
-    ``tests/test_shed_realtime.py`` asserts on), with one busy process per core beside each run
+    ``tests/e2e/test_shed_realtime.py`` asserts on), with one busy process per core beside each run
     (the tests' ``cpu_noise``).  ``--quick``: the natural × 0.3 and the paper 90° cases only."""
     import tempfile
 

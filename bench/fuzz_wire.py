@@ -4,7 +4,7 @@ Good sample and command frames from random values (interesting float32 bit patte
 rotations), the mutations (random, bit flips, bursts, truncation, extension, a resealed CRC,
 header damage, good), and the targets: the fixed-length decoders (serial and CAN FD, sample and
 command) and the serial ``StreamParser``; each checks that a decoded frame's values are in the
-protocol's ranges and that a bad frame writes nothing.  ``tests/test_firmware_fuzz.py`` feeds the
+protocol's ranges and that a bad frame writes nothing.  ``tests/unit/firmware/test_firmware_fuzz.py`` feeds the
 same inputs to the C parsers."""
 
 from __future__ import annotations

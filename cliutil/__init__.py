@@ -7,5 +7,5 @@ self-overwriting progress line on a terminal.
 It is a leaf, like ``recfile``: it imports nothing of ours (standard library only), so both
 ``daemon`` and ``hil_sim`` may import it while neither imports the other, and the DSP package
 ``lms_core`` does not carry argparse code (docs/architecture.md, "Layering";
-tests/test_layering.py enforces it).  Not real-time code.
+tests/unit/test_layering.py enforces it).  Not real-time code.
 """

@@ -1,6 +1,6 @@
 """docs/config.md's key table, generated from the schema and the drivers' own signatures.
 
-``python -m daemon.config --markdown`` prints :func:`markdown_reference`; tests/test_config.py
+``python -m daemon.config --markdown`` prints :func:`markdown_reference`; tests/unit/daemon/test_config.py
 checks the page holds it.  The driver rows come from each registered driver's constructor
 (``Driver.config_keys``: type and default) and its ``config_doc`` (meaning): the ranges of
 those keys are the driver's own checks, named in its messages.  Owns the page's table only;

@@ -15,7 +15,7 @@ the embedded simulated rig, which lives with the plant).  The backends are impor
 
 Owns the driver contract (``drivers.base``), the wire protocol and the sample layout.  Imports
 nothing of ours outside this package: never ``lms_core``, ``daemon`` nor ``hil_sim``
-(tests/test_layering.py).
+(tests/unit/test_layering.py).
 """
 
 from __future__ import annotations

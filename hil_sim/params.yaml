@@ -158,8 +158,8 @@ integration:
   substeps:
     value: 4
     unit: "1"
-    source: "chosen: substeps per tick (8 kHz at 2 kHz). The linear part is exact (matrix exponential, the 7.2 kHz PID pole included) and the nonlinear residuals are second order (Adams-Bashforth 2), so 4 substeps stay within 0.2 % of a 128-substep reference (tests/test_plant.py)"
+    source: "chosen: substeps per tick (8 kHz at 2 kHz). The linear part is exact (matrix exponential, the 7.2 kHz PID pole included) and the nonlinear residuals are second order (Adams-Bashforth 2), so 4 substeps stay within 0.2 % of a 128-substep reference (tests/unit/hil_sim/test_plant.py)"
   contact_microsteps:
     value: 8
     unit: "1"
-    source: "chosen: a substep in which a bearing strikes or leaves the backup bearing is redone in this many micro-steps (16 us at 2 kHz), so a fast impact cannot overshoot the clearance by a whole substep's travel (tests/test_plant.py absurd-input test)"
+    source: "chosen: a substep in which a bearing strikes or leaves the backup bearing is redone in this many micro-steps (16 us at 2 kHz), so a fast impact cannot overshoot the clearance by a whole substep's travel (tests/unit/hil_sim/test_plant.py absurd-input test)"

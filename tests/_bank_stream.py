@@ -1,6 +1,6 @@
 """A deterministic closed loop for the bank that needs nothing but numpy and lms_core.
 
-Used by tests/test_bank_horizon.py to check that the four-row look-ahead at lead 1 (the default
+Used by tests/unit/lms_core/test_bank_horizon.py to check that the four-row look-ahead at lead 1 (the default
 horizon) still gives exactly what the bank gave before the configurable lead existed: the
 outputs and rows the bank produced then are stored in ``tests/data/bank_lead1_golden.npz``,
 written by ``python -m tests._bank_stream`` (run from the checkout) from the code of commit

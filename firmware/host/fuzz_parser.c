@@ -1,6 +1,6 @@
 /* fuzz_parser.c - runs the core's command parsers over a file of inputs (built with
  * -fsanitize=address,undefined: any memory error or undefined behaviour aborts the run) and
- * writes what they decoded, for tests/test_firmware_fuzz.py to compare with drivers.protocol.
+ * writes what they decoded, for tests/unit/firmware/test_firmware_fuzz.py to compare with drivers.protocol.
  *
  * input:  records  u8 kind | u32 len | len bytes
  *         kind 0: a serial command frame (amb_decode_command_serial over exactly len bytes)

@@ -3,7 +3,7 @@
  * (-serial pty), UART1 = a text log of the board's health (-serial file:...), SysTick = the
  * sample clock, and a synthetic sample source in place
  * of the ADCs: a runout at AMB_SPIN_HZ (50 Hz, 3,000 rpm) plus half the correction the board applies, and a
- * once-per-revolution tach edge.  tests/test_firmware_qemu.py runs it against ambd.
+ * once-per-revolution tach edge.  tests/e2e/test_firmware_qemu.py runs it against ambd.
  *
  * Why this machine: QEMU's PL011 model receives up to its 16-byte FIFO per turn of QEMU's
  * event loop; the CMSDK UART of the mps2 boards takes one byte per turn, ~11 kB/s here, far

@@ -13,7 +13,7 @@ from daemon.config import (AXES, ENV_VARS, Config, build_config, default_socket_
                            load_config, markdown_reference, override)
 from daemon.errors import ConfigError
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[3]
 EXAMPLES = sorted((ROOT / "systemd").glob("ambd-*.yaml"))
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from bench._procs import busy_cores
 
-HERE = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _alive(pid: int) -> bool:
@@ -60,7 +60,7 @@ def test_busy_processes_die_with_their_parent():
     gone and exits."""
     code = ("import sys, time; sys.path.insert(0, %r); from bench._procs import busy_cores\n"
             "with busy_cores(2) as pids:\n    print(*pids, flush=True)\n    time.sleep(60)\n"
-            % str(HERE.parent))
+            % str(ROOT))
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         pids = [int(x) for x in parent.stdout.readline().split()]

@@ -20,7 +20,7 @@ from lms_core.path import PathError, SecondaryPath
 from lms_core.tach import TACH_LEN
 
 FS = 2000.0
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def path_table(g_disp, g_force=None, cross=0.0):

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 #: our top-level names: an import of anything else is third-party or the standard library
 OURS = ("daemon", "drivers", "lms_core", "hil_sim", "recfile", "cliutil", "bench", "tests", "tools")

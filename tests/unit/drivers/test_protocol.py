@@ -16,7 +16,7 @@ from hypothesis import given, settings, strategies as st
 from drivers import protocol as P
 from drivers import sample as S
 
-DBC = Path(__file__).resolve().parents[1] / "drivers" / "ambalance.dbc"
+DBC = Path(__file__).resolve().parents[3] / "drivers" / "ambalance.dbc"
 
 volts = st.floats(-P.SAMPLE_VOLT_LIMIT, P.SAMPLE_VOLT_LIMIT, allow_nan=False, width=32)
 corr = st.floats(-P.COMMAND_VOLT_LIMIT, P.COMMAND_VOLT_LIMIT, allow_nan=False, width=32)
@@ -73,7 +73,7 @@ def test_worked_example_in_docs_is_what_the_encoder_produces():
     s = make_sample(seq=7, t=0.0035, sensors=(0.1, -0.2, 0.3, -0.4), control=(1, 2, 3, 4),
                     tach=5.0, age=0.001, edges=3, flags=1)
     hexed = frame(s).hex(" ")
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text().replace("\n", " ")
+    doc = (Path(__file__).resolve().parents[3] / "docs" / "protocol.md").read_text().replace("\n", " ")
     assert hexed in doc
     a = S.new_ahead()
     a[0] = (0.4, -0.3, 0.0, 0.0)

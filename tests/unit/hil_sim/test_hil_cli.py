@@ -14,7 +14,7 @@ import pytest
 from hil_sim.cli import main
 from recfile import Column, RecordError, RecordWriter, read_record, sidecar_path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _run(capsys, *argv):

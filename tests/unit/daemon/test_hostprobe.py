@@ -14,7 +14,7 @@ import pytest
 
 from daemon import hostprobe as H
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 class FakeClock:

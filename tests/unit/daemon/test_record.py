@@ -445,7 +445,7 @@ def test_record_format_doc_lists_the_daemons_columns_in_order():
     """docs/record-format.md's telemetry table is the recorder's columns, in the file's order
     (``a_1x`` … ``a_2y`` rows stand for the four axes)."""
     from pathlib import Path
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "record-format.md").read_text()
+    doc = (Path(__file__).resolve().parents[3] / "docs" / "record-format.md").read_text()
     table = doc.split("## Telemetry records", 1)[1].split("\n\n")[2]
     names = []
     for line in table.splitlines()[2:]:

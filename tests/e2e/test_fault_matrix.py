@@ -46,7 +46,7 @@ from bench._procs import Poller as _Poller
 from bench._procs import child_env as _env
 from bench._procs import wait_control, wait_ready_line
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 READY_TIMEOUT = 240.0          # a cold numba cache compiles the plant, bank and loop kernels
 

@@ -26,7 +26,7 @@ from drivers import sample as S
 from hil_sim import serve
 from tests._fakes import FakePlant
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 pytestmark = pytest.mark.timeout(120)
 # the real plant steps in ~3 µs jitted but ~1.2 ms interpreted: 2 kHz real time needs the JIT
 # (needs_jit, conftest.py); the real-time runs go with a busy process per core (cpu_noise)

@@ -16,7 +16,7 @@ import drivers
 from drivers import protocol as P
 from drivers import sample as S
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _frame(seq):

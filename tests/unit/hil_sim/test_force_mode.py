@@ -22,7 +22,7 @@ from lms_core import bank as B
 from lms_core import bank_layout as L
 from lms_core.measure import sync_amplitude
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[3]
 
 
 # --- unit: settings, config, command line ---------------------------------------------------------

@@ -285,7 +285,7 @@ def test_saturation_fault_default_is_the_documented_finite_one():
     from pathlib import Path
     cfg = build_config({})
     assert cfg.safety.saturation_fault_s == 10.0
-    safety_md = (Path(__file__).resolve().parents[1] / "docs" / "safety.md").read_text()
+    safety_md = (Path(__file__).resolve().parents[3] / "docs" / "safety.md").read_text()
     assert "`saturation_fault_s` (10 s by default" in safety_md
     assert build_config({"safety": {"saturation_fault_s": 0}}).safety.saturation_fault_s == 0.0
     with pytest.raises(ConfigError, match=r"safety.saturation_fault_s: got -1; expected a number"):

@@ -267,7 +267,7 @@ def test_an_18_ms_stall_is_bridged_by_the_newest_prediction_per_sample():
     per sample index, the newest row it was sent (near rows at lead 1, far rows at lead 37) and
     applies it over the 36 periods whose commands never come.  The sensor stays within 5 mV of
     the undisturbed run (the far rows are off by the tach's phase wander over 37 periods, ~1e-3
-    V; a hold over the stall is off by more than 1 V, tests/test_bank_ahead.py)."""
+    V; a hold over the stall is off by more than 1 V, tests/unit/lms_core/test_bank_ahead.py)."""
     from hil_sim.plant import Plant
 
     def one(miss, ticks=4300):

@@ -24,7 +24,7 @@ from lms_core.identify import Identifier
 from lms_core.measure import sync_amplitude
 from lms_core.path import SecondaryPath
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def truth_runout_um(res, t0, t1):

@@ -22,7 +22,7 @@ from bench._figures import AXES, failures, figures
 from bench._procs import AmbdProc
 from bench._procs import child_env as _env
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 AMBD = [sys.executable, "-m", "daemon.cli"]
 READY_TIMEOUT = 240.0       # a cold numba cache compiles the plant, bank and loop kernels
 RUN_S = 8.0                 # the convergence run: 0.5 s uncontrolled, 7.5 s balancing

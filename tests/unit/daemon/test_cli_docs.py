@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 SHARE = ROOT / "share"
 PROGS = ("ambd", "ambctl", "amb-hil")
 sys.path.insert(0, str(ROOT / "tools"))

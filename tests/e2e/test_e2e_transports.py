@@ -40,7 +40,7 @@ import pytest
 from bench._figures import AXES, TARGET_ATTENUATION, failures, figures
 from bench._procs import AmbdProc, ServeProc, mcast_group
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ROOT_USER = os.geteuid() == 0
 LOOP_PRIO = os.environ.get("AMB_E2E_LOOP_PRIO", "85" if ROOT_USER else "0")
 # above the 80/70 the other real-time runs on this shared machine use (the benchmarks, the soak,
