@@ -97,6 +97,33 @@ def _type_text(tp) -> str:
             str: "a string", dict: "a mapping"}.get(tp, getattr(tp, "__name__", str(tp)))
 
 
+def _number(integer: bool, value, md, path, errs: _Errors, source, text: bool):
+    """An int or float leaf: text parsed (int in any base, ``0x``/``0o``), then its type, that a
+    float is finite, and the range; returns (ok, value).  Errors on a float name the value as
+    given, on an int the value parsed."""
+    orig = value
+    if text:
+        try:
+            value = int(value.strip(), 0) if integer else float(value.strip())
+        except ValueError:
+            pass
+    rng = _range_text(md, integer)
+    kind = "an integer" if integer else "a finite number"
+    if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)):
+        errs.add(path, value, kind + (f" {rng}" if rng else ""), source)
+        return False, None
+    if not integer:
+        value = float(value)
+        if not math.isfinite(value):
+            errs.add(path, orig, kind + (f" {rng}" if rng else ""), source)
+            return False, None
+    if not _in_range(value, md):
+        errs.add(path, value if integer else orig,
+                 f"{'an integer' if integer else 'a number'} {rng}", source)
+        return False, None
+    return True, value
+
+
 def _convert(tp, value, md, path, errs: _Errors, source, text: bool):
     """Convert/validate one leaf value; returns (ok, value)."""
     origin = get_origin(tp)
@@ -140,40 +167,8 @@ def _convert(tp, value, md, path, errs: _Errors, source, text: bool):
             return True, value
         errs.add(path, value, "true or false", source)
         return False, None
-    if tp is int:
-        if text:
-            try:
-                value = int(value.strip(), 0)
-            except ValueError:
-                pass
-        if isinstance(value, bool) or not isinstance(value, int):
-            rng = _range_text(md, True)
-            errs.add(path, value, "an integer" + (f" {rng}" if rng else ""), source)
-            return False, None
-        if not _in_range(value, md):
-            errs.add(path, value, f"an integer {_range_text(md, True)}", source)
-            return False, None
-        return True, value
-    if tp is float:
-        orig = value
-        if text:
-            try:
-                value = float(value.strip())
-            except ValueError:
-                pass
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            rng = _range_text(md)
-            errs.add(path, value, "a finite number" + (f" {rng}" if rng else ""), source)
-            return False, None
-        value = float(value)
-        if not math.isfinite(value):
-            rng = _range_text(md)
-            errs.add(path, orig, "a finite number" + (f" {rng}" if rng else ""), source)
-            return False, None
-        if not _in_range(value, md):
-            errs.add(path, orig, f"a number {_range_text(md)}", source)
-            return False, None
-        return True, value
+    if tp is int or tp is float:
+        return _number(tp is int, value, md, path, errs, source, text)
     if tp is str:
         if isinstance(value, str) and value != "" and "\0" not in value:
             return True, value
