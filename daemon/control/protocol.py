@@ -207,20 +207,16 @@ def _parse_args(cmd: str, obj: dict) -> dict:
         seconds = _positive_number(obj, "seconds")
         if action != "start" and seconds is not None:
             raise ValueError(f"seconds only goes with record start, not {action}")
-        mkdir = obj.get("mkdir", False)
-        if not isinstance(mkdir, bool):
-            raise ValueError(f"record mkdir must be true or false, got {_type_name(mkdir)} "
-                             f"{shorten(mkdir)}")
-        if mkdir and action != "start":
-            raise ValueError(f"record mkdir only goes with start, not {action}")
-        overwrite = obj.get("overwrite", False)
-        if not isinstance(overwrite, bool):
-            raise ValueError(f"record overwrite must be true or false, got "
-                             f"{_type_name(overwrite)} {shorten(overwrite)}")
-        if overwrite and action != "start":
-            raise ValueError(f"record overwrite only goes with start, not {action}")
-        return {"action": action, "path": path, "seconds": seconds, "mkdir": mkdir,
-                "overwrite": overwrite}
+        out = {"action": action, "path": path, "seconds": seconds}
+        for flag in ("mkdir", "overwrite"):  # the two start-only switches
+            on = obj.get(flag, False)
+            if not isinstance(on, bool):
+                raise ValueError(f"record {flag} must be true or false, got {_type_name(on)} "
+                                 f"{shorten(on)}")
+            if on and action != "start":
+                raise ValueError(f"record {flag} only goes with start, not {action}")
+            out[flag] = on
+        return out
     raise AssertionError(cmd)  # pragma: no cover - guarded by the caller
 
 
