@@ -187,6 +187,24 @@ def bench_proc(*argv):
 
 
 @pytest.fixture
+def bench():
+    """``bench(*argv)`` starts ``amb-hil serve *argv --json`` in its own process and returns it
+    once ready (the ``--link`` it was given is there, or it said ready); the test's benches that
+    still run at its end are killed."""
+    procs = []
+
+    def start(*argv):
+        procs.append(bench_proc(*argv))
+        wait_ready(procs[-1], argv[argv.index("--link") + 1] if "--link" in argv else None)
+        return procs[-1]
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
+@pytest.fixture
 def as_the_loop():
     """The test process plays ambd's hard loop against the bench: SCHED_FIFO 20 (above the
     bench's 10) for the test where permitted, as the loop runs; the default scheduler after."""
@@ -221,183 +239,159 @@ def run_loop(drv, seconds, sample, cmd, value=0.01, timeout=0.05, rearm=None, ar
 @pytest.mark.needs_jit
 @pytest.mark.realtime
 @pytest.mark.usefixtures("cpu_noise", "as_the_loop")
-def test_serial_pty_realtime_watchdog_and_bench_killed(tmp_path):
+def test_serial_pty_realtime_watchdog_and_bench_killed(tmp_path, bench):
     link = str(tmp_path / "board")
-    proc = bench_proc("--transport", "serial", "--link", link, "--seconds", "30", "--rt-priority", "10")
+    proc = bench("--transport", "serial", "--link", link, "--seconds", "30", "--rt-priority", "10")
     sample, cmd = S.new_sample(), S.new_command()
-    try:
-        wait_ready(proc, link)
-        with drivers.open_driver("serial", url=link) as drv:
-            assert drv.read(sample, 0.5)
-            drv.arm()
-            rearms, armed = [], []
-            n = run_loop(drv, 1.0, sample, cmd, rearm=rearms, armed=armed)
-            h = drv.health()
-            print(f"\npty 2 kHz, 1 s: {n} samples, frames_bad {h['frames_bad']}, seq_gaps {h['seq_gaps']}, "
-                  f"timeouts {h['timeouts']}, watchdog trips re-armed {len(rearms)}")
-            # a shared 2-core machine can stall the (non-RT) test process: thresholds leave room
-            assert n >= 1000 and h["frames_bad"] == 0 and h["timeouts"] <= 2
-            assert len(armed) > n // 2            # the board ran armed on our commands
-            # stop answering: the board's watchdog zeroes the output (TRIPPED in the samples)
-            seen = False
-            for _ in range(200):
-                if drv.read(sample, 0.05) and int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED:
-                    seen = True
-                    break
-            assert seen
-            # SIGTERM: clean exit, link removed, the bench reports when its watchdog fired
-            proc.send_signal(signal.SIGTERM)
-            out, err = proc.communicate(timeout=10)
-            assert proc.returncode == 0, err
-            summ = json.loads(out.strip().splitlines()[-1])
-            delay = summ["watchdog"]["trip_delay_ms"][-1]
-            print(f"bench watchdog: output zeroed {delay} ms after the last valid command "
-                  f"(timeout {summ['watchdog']['timeout_ms']} ms, checked every tick); "
-                  f"command latency {summ['command_latency']}")
-            wd_ms = P.WATCHDOG_DEFAULT_S * 1e3    # the driver's default, sent with its ARM
-            assert summ["watchdog"]["timeout_ms"] == wd_ms == 50.0
-            assert wd_ms < delay <= wd_ms + 2 * 0.5 + 1.0
-            assert not os.path.lexists(link)
-            t0 = time.monotonic()
-            while drv.read(sample, 0.01):   # whatever was still in flight
-                t0 = time.monotonic()
-            assert time.monotonic() - t0 < 0.02
-            # a new bench on the same link: the driver re-opens it and reads again
-            proc = bench_proc("--transport", "serial", "--link", link, "--seconds", "30")
-            wait_ready(proc, link)          # a loaded machine may take a while to start Python
-            t0 = time.monotonic()
-            while not drv.read(sample, 0.01):
-                if proc.poll() is not None:
-                    raise AssertionError(f"restarted bench exited rc={proc.returncode}: "
-                                         f"{proc.stderr.read()[-2000:]}")
-                assert time.monotonic() - t0 < 60, "no samples from the restarted bench"
-            h = drv.health()
-            print(f"restarted bench: samples again after {time.monotonic() - t0:.2f} s "
-                  f"(reopens {h['reopens']}, seq_restarts {h['seq_restarts']})")
-            assert h["reopens"] >= 1 and h["seq_restarts"] >= 1
-            run_loop(drv, 0.2, sample, cmd)
-            # kill it: the driver's read (timeout 10 ms) reports the loss
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(5)
-            t0 = time.monotonic()
-            while drv.read(sample, 0.01):
-                t0 = time.monotonic()
-            dt = time.monotonic() - t0
-            print(f"bench killed: read returned False {1e3 * dt:.1f} ms after the last sample")
-            assert dt < 0.02
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
-
-
-def test_serial_lockstep_sigterm_removes_link_and_reports(tmp_path):
-    link = str(tmp_path / "board")
-    proc = bench_proc("--transport", "serial", "--link", link, "--lockstep")
-    sample, cmd = S.new_sample(), S.new_command()
-    try:
-        wait_ready(proc, link)
-        with drivers.open_driver("serial", url=link) as drv:
-            assert drv.read(sample, 1.0)
-            drv.arm()
-            t0 = time.monotonic()
-            seqs = []
-            for _ in range(2000):           # 1 s of plant time, faster than real time
-                drv.write(cmd)
-                assert drv.read(sample, 1.0)
-                seqs.append(int(sample[S.SEQ]))
-            wall = time.monotonic() - t0
-            print(f"\nlockstep pty: 2000 ticks (1 s plant time) in {wall:.2f} s wall")
-            assert np.all(np.diff(seqs) == 1)
-            assert drv.health()["frames_bad"] == 0
+    with drivers.open_driver("serial", url=link) as drv:
+        assert drv.read(sample, 0.5)
+        drv.arm()
+        rearms, armed = [], []
+        n = run_loop(drv, 1.0, sample, cmd, rearm=rearms, armed=armed)
+        h = drv.health()
+        print(f"\npty 2 kHz, 1 s: {n} samples, frames_bad {h['frames_bad']}, seq_gaps {h['seq_gaps']}, "
+              f"timeouts {h['timeouts']}, watchdog trips re-armed {len(rearms)}")
+        # a shared 2-core machine can stall the (non-RT) test process: thresholds leave room
+        assert n >= 1000 and h["frames_bad"] == 0 and h["timeouts"] <= 2
+        assert len(armed) > n // 2            # the board ran armed on our commands
+        # stop answering: the board's watchdog zeroes the output (TRIPPED in the samples)
+        seen = False
+        for _ in range(200):
+            if drv.read(sample, 0.05) and int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED:
+                seen = True
+                break
+        assert seen
+        # SIGTERM: clean exit, link removed, the bench reports when its watchdog fired
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
         assert proc.returncode == 0, err
-        assert not os.path.lexists(link)
         summ = json.loads(out.strip().splitlines()[-1])
-        assert summ["mode"] == "lockstep" and summ["ticks"] >= 2001
-        assert summ["commands"]["bad"] == 0 and summ["commands"]["arms"] == 1
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
+        delay = summ["watchdog"]["trip_delay_ms"][-1]
+        print(f"bench watchdog: output zeroed {delay} ms after the last valid command "
+              f"(timeout {summ['watchdog']['timeout_ms']} ms, checked every tick); "
+              f"command latency {summ['command_latency']}")
+        wd_ms = P.WATCHDOG_DEFAULT_S * 1e3    # the driver's default, sent with its ARM
+        assert summ["watchdog"]["timeout_ms"] == wd_ms == 50.0
+        assert wd_ms < delay <= wd_ms + 2 * 0.5 + 1.0
+        assert not os.path.lexists(link)
+        t0 = time.monotonic()
+        while drv.read(sample, 0.01):   # whatever was still in flight
+            t0 = time.monotonic()
+        assert time.monotonic() - t0 < 0.02
+        # a new bench on the same link: the driver re-opens it and reads again
+        # (a loaded machine may take a while to start Python)
+        proc = bench("--transport", "serial", "--link", link, "--seconds", "30")
+        t0 = time.monotonic()
+        while not drv.read(sample, 0.01):
+            if proc.poll() is not None:
+                raise AssertionError(f"restarted bench exited rc={proc.returncode}: "
+                                     f"{proc.stderr.read()[-2000:]}")
+            assert time.monotonic() - t0 < 60, "no samples from the restarted bench"
+        h = drv.health()
+        print(f"restarted bench: samples again after {time.monotonic() - t0:.2f} s "
+              f"(reopens {h['reopens']}, seq_restarts {h['seq_restarts']})")
+        assert h["reopens"] >= 1 and h["seq_restarts"] >= 1
+        run_loop(drv, 0.2, sample, cmd)
+        # kill it: the driver's read (timeout 10 ms) reports the loss
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+        t0 = time.monotonic()
+        while drv.read(sample, 0.01):
+            t0 = time.monotonic()
+        dt = time.monotonic() - t0
+        print(f"bench killed: read returned False {1e3 * dt:.1f} ms after the last sample")
+        assert dt < 0.02
+
+
+def test_serial_lockstep_sigterm_removes_link_and_reports(tmp_path, bench):
+    link = str(tmp_path / "board")
+    proc = bench("--transport", "serial", "--link", link, "--lockstep")
+    sample, cmd = S.new_sample(), S.new_command()
+    with drivers.open_driver("serial", url=link) as drv:
+        assert drv.read(sample, 1.0)
+        drv.arm()
+        t0 = time.monotonic()
+        seqs = []
+        for _ in range(2000):           # 1 s of plant time, faster than real time
+            drv.write(cmd)
+            assert drv.read(sample, 1.0)
+            seqs.append(int(sample[S.SEQ]))
+        wall = time.monotonic() - t0
+        print(f"\nlockstep pty: 2000 ticks (1 s plant time) in {wall:.2f} s wall")
+        assert np.all(np.diff(seqs) == 1)
+        assert drv.health()["frames_bad"] == 0
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert not os.path.lexists(link)
+    summ = json.loads(out.strip().splitlines()[-1])
+    assert summ["mode"] == "lockstep" and summ["ticks"] >= 2001
+    assert summ["commands"]["bad"] == 0 and summ["commands"]["arms"] == 1
 
 
 @pytest.mark.needs_jit
 @pytest.mark.realtime
 @pytest.mark.usefixtures("cpu_noise", "as_the_loop")
-def test_can_udp_multicast_two_processes():
+def test_can_udp_multicast_two_processes(bench):
     pytest.importorskip("msgpack")
     port = str(random.Random(os.getpid()).randrange(43200, 44900))
-    proc = bench_proc("--transport", "can", "--can-interface", "udp_multicast",
-                      "--can-channel", "239.74.163.2", "--can-opt", f"port={port}", "--seconds", "30",
-                      "--rt-priority", "10")
+    proc = bench("--transport", "can", "--can-interface", "udp_multicast",
+                 "--can-channel", "239.74.163.2", "--can-opt", f"port={port}", "--seconds", "30",
+                 "--rt-priority", "10")
     sample, cmd = S.new_sample(), S.new_command()
-    try:
-        wait_ready(proc)
-        with drivers.open_driver("can", interface="udp_multicast", channel="239.74.163.2",
-                                 port=int(port)) as drv:
-            assert drv.read(sample, 1.0)
-            drv.arm()
-            rearms, armed = [], []
-            n = run_loop(drv, 1.0, sample, cmd, value=0.02, rearm=rearms, armed=armed)
-            h = drv.health()
-            print(f"\nudp_multicast CAN FD 2 kHz, 1 s: {n} samples, frames_bad {h['frames_bad']}, "
-                  f"seq_gaps {h['seq_gaps']}, frames_other {h['frames_other']}, "
-                  f"watchdog trips re-armed {len(rearms)}")
-            assert n >= 1000 and h["frames_bad"] == 0
-            assert len(armed) > n // 2            # the board ran armed on our commands
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=10)
-        summ = json.loads(out.strip().splitlines()[-1])
-        assert proc.returncode == 0
-        assert summ["commands"]["valid"] >= n and summ["commands"]["bad"] == 0
-        print(f"bench: command latency {summ['command_latency']}")
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
+    with drivers.open_driver("can", interface="udp_multicast", channel="239.74.163.2",
+                             port=int(port)) as drv:
+        assert drv.read(sample, 1.0)
+        drv.arm()
+        rearms, armed = [], []
+        n = run_loop(drv, 1.0, sample, cmd, value=0.02, rearm=rearms, armed=armed)
+        h = drv.health()
+        print(f"\nudp_multicast CAN FD 2 kHz, 1 s: {n} samples, frames_bad {h['frames_bad']}, "
+              f"seq_gaps {h['seq_gaps']}, frames_other {h['frames_other']}, "
+              f"watchdog trips re-armed {len(rearms)}")
+        assert n >= 1000 and h["frames_bad"] == 0
+        assert len(armed) > n // 2            # the board ran armed on our commands
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=10)
+    summ = json.loads(out.strip().splitlines()[-1])
+    assert proc.returncode == 0
+    assert summ["commands"]["valid"] >= n and summ["commands"]["bad"] == 0
+    print(f"bench: command latency {summ['command_latency']}")
 
 
 @pytest.mark.needs_jit
 @pytest.mark.realtime
 @pytest.mark.usefixtures("cpu_noise", "as_the_loop")
-def test_injected_faults_are_counted_and_never_reach_the_sample(tmp_path):
+def test_injected_faults_are_counted_and_never_reach_the_sample(tmp_path, bench):
     link = str(tmp_path / "board")
-    proc = bench_proc("--transport", "serial", "--link", link, "--seconds", "2.2", "--rt-priority", "10",
-                      "--inject", "corrupt@0.6+0.2:rate=0.2", "--inject", "duplicate@0.8+0.2:rate=0.1",
-                      "--inject", "reorder@1.0+0.2:rate=0.1", "--inject", "sensor_nan@1.2+0.05:axis=2y",
-                      "--inject", "stall@1.4+0.05")
+    proc = bench("--transport", "serial", "--link", link, "--seconds", "2.2", "--rt-priority", "10",
+                 "--inject", "corrupt@0.6+0.2:rate=0.2", "--inject", "duplicate@0.8+0.2:rate=0.1",
+                 "--inject", "reorder@1.0+0.2:rate=0.1", "--inject", "sensor_nan@1.2+0.05:axis=2y",
+                 "--inject", "stall@1.4+0.05")
     sample, cmd = S.new_sample(), S.new_command()
-    try:
-        wait_ready(proc, link)
-        with drivers.open_driver("serial", url=link) as drv:
-            assert drv.read(sample, 1.0)
-            drv.arm()
-            t_end = time.monotonic() + 5.0
-            tripped_seen = False
-            while time.monotonic() < t_end and proc.poll() is None:
-                if drv.read(sample, 0.02):
-                    assert np.isfinite(sample[S.SENSOR:S.SENSOR + 4]).all()
-                    if int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED:
-                        tripped_seen = True     # the stall starved it; re-arm and go on
-                        drv.arm()
-                    drv.write(cmd)
-            h = drv.health()
-        out, _ = proc.communicate(timeout=10)
-        inj = json.loads(out.strip().splitlines()[-1])["injected"]
-        print(f"\ninjected {inj}; driver bad_crc+sync+version+type {h['frames_bad'] - h['bad_value']}, "
-              f"bad_value {h['bad_value']}, duplicates {h['duplicates']}, out_of_order {h['out_of_order']}, "
-              f"timeouts {h['timeouts']}")
-        assert h["frames_bad"] - h["bad_value"] == inj["corrupt"] > 0
-        assert h["bad_value"] == inj.get("sensor_nan", 0) > 0
-        assert h["duplicates"] == inj["duplicate"] > 0
-        assert h["out_of_order"] == inj["reorder"] > 0
-        assert h["timeouts"] >= 1 and tripped_seen
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
+    with drivers.open_driver("serial", url=link) as drv:
+        assert drv.read(sample, 1.0)
+        drv.arm()
+        t_end = time.monotonic() + 5.0
+        tripped_seen = False
+        while time.monotonic() < t_end and proc.poll() is None:
+            if drv.read(sample, 0.02):
+                assert np.isfinite(sample[S.SENSOR:S.SENSOR + 4]).all()
+                if int(sample[S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED:
+                    tripped_seen = True     # the stall starved it; re-arm and go on
+                    drv.arm()
+                drv.write(cmd)
+        h = drv.health()
+    out, _ = proc.communicate(timeout=10)
+    inj = json.loads(out.strip().splitlines()[-1])["injected"]
+    print(f"\ninjected {inj}; driver bad_crc+sync+version+type {h['frames_bad'] - h['bad_value']}, "
+          f"bad_value {h['bad_value']}, duplicates {h['duplicates']}, out_of_order {h['out_of_order']}, "
+          f"timeouts {h['timeouts']}")
+    assert h["frames_bad"] - h["bad_value"] == inj["corrupt"] > 0
+    assert h["bad_value"] == inj.get("sensor_nan", 0) > 0
+    assert h["duplicates"] == inj["duplicate"] > 0
+    assert h["out_of_order"] == inj["reorder"] > 0
+    assert h["timeouts"] >= 1 and tripped_seen
 
 
 class EventPlant(FakePlant):
@@ -441,26 +435,20 @@ def test_injector_sample_and_plant_faults():
             Injector([bad])
 
 
-def test_injected_death_is_seen_as_loss(tmp_path):
+def test_injected_death_is_seen_as_loss(tmp_path, bench):
     link = str(tmp_path / "board")
-    proc = bench_proc("--transport", "serial", "--link", link, "--lockstep", "--inject", "die@0.05")
+    proc = bench("--transport", "serial", "--link", link, "--lockstep", "--inject", "die@0.05")
     sample, cmd = S.new_sample(), S.new_command()
-    try:
-        wait_ready(proc, link)
-        with drivers.open_driver("serial", url=link) as drv:
-            assert drv.read(sample, 1.0)
-            n = 0
-            while True:
-                drv.write(cmd)
-                if not drv.read(sample, 0.02):
-                    break
-                n += 1
-        assert proc.wait(5) == -signal.SIGKILL
-        assert 90 <= n <= 110                     # died at 0.05 s of plant time = tick 100
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
+    with drivers.open_driver("serial", url=link) as drv:
+        assert drv.read(sample, 1.0)
+        n = 0
+        while True:
+            drv.write(cmd)
+            if not drv.read(sample, 0.02):
+                break
+            n += 1
+    assert proc.wait(5) == -signal.SIGKILL
+    assert 90 <= n <= 110                     # died at 0.05 s of plant time = tick 100
 
 
 def test_injector_frame_faults_drop_delay_jitter():
