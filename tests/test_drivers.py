@@ -348,6 +348,21 @@ def loop_driver(**kw):
     return drivers.open_driver("serial", url="loop://", port=port, **kw), port
 
 
+class SentField:
+    """Reads back what a ``loop_driver`` wrote: each call parses the next command frame from
+    ``port`` into ``rec`` (asserting it is good) and returns its ``field``."""
+
+    def __init__(self, port, field):
+        self.port, self.field = port, field
+        self.rec = np.zeros(P.COMMAND_REC_LEN)
+        self.parser = P.StreamParser("command")
+
+    def __call__(self):
+        self.parser.feed(self.port.read(self.port.in_waiting))
+        assert self.parser.next_into(self.rec) == P.OK
+        return self.rec[self.field]
+
+
 def test_serial_loop_bad_frames_counted_and_skipped():
     drv, port = loop_driver()
     sample = S.new_sample()
@@ -394,9 +409,7 @@ def test_serial_latest_skips_stale_and_restart_after_timeout():
 
 
 def test_serial_write_sanitises_commands():
-    import serial
-    port = serial.serial_for_url("loop://", timeout=0, do_not_open=True)
-    drv = drivers.open_driver("serial", url="loop://", port=port, watchdog_ms=2.5)
+    drv, port = loop_driver(watchdog_ms=2.5)
     rec = np.zeros(P.COMMAND_REC_LEN)
     try:
         drv.arm()
@@ -441,19 +454,11 @@ def test_write_rot_float_array_none_and_bad_values():
     """write(cmd, ahead, rot): a float or a 1-element array (read in place) goes out as f32;
     None/NaN as NaN (uncounted); +-inf as NaN (cmd_nonfinite); beyond [-1, 1] as NaN
     (cmd_rot_invalid); a wrong type or shape is a ValueError naming it; arm/disarm send NaN."""
-    import serial
-    port = serial.serial_for_url("loop://", timeout=0, do_not_open=True)
-    drv = drivers.open_driver("serial", url="loop://", port=port)
-    rec = np.zeros(P.COMMAND_REC_LEN)
-    parser = P.StreamParser("command")
+    drv, port = loop_driver()
+    sent = SentField(port, P.CMD_ROT)
+    rec = sent.rec
     c = math.cos(2 * math.pi * 200 / 2000)
     bank_rot = np.array([c])
-
-    def sent():
-        parser.feed(port.read(port.in_waiting))
-        assert parser.next_into(rec) == P.OK
-        return rec[P.CMD_ROT]
-
     try:
         ahead = S.new_ahead()
         drv.write(np.zeros(4), ahead, bank_rot)
@@ -497,18 +502,10 @@ def test_write_lead_int_or_array_and_bad_values():
     """write(cmd, ahead, rot, lead): an int or a 1-element array (read in place, like bank.lead)
     goes out in the frame's lead byte; anything but an integer 1..252 is a ValueError naming it
     and nothing is sent; arm/disarm send lead 1; the sim board files the rows under it."""
-    import serial
-    port = serial.serial_for_url("loop://", timeout=0, do_not_open=True)
-    drv = drivers.open_driver("serial", url="loop://", port=port)
-    rec = np.zeros(P.COMMAND_REC_LEN)
-    parser = P.StreamParser("command")
+    drv, port = loop_driver()
+    sent = SentField(port, P.CMD_LEAD)
+    rec = sent.rec
     bank_lead = np.array([37.0])
-
-    def sent():
-        parser.feed(port.read(port.in_waiting))
-        assert parser.next_into(rec) == P.OK
-        return rec[P.CMD_LEAD]
-
     try:
         ahead = S.new_ahead()
         ahead[0] = 0.5
