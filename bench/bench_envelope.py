@@ -51,10 +51,35 @@ SHED_BEFORE = {("natural", 0.3, 0.0): "0.49 s", ("natural", 1.0, 90.0): "0.24 s"
                ("paper", 1.0, 90.0): "`displacement_limit` 1x, 1y", ("paper", 0.3, 90.0): "`displacement_limit` 1y, 2y"}
 
 
-def _shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
+def runout_before_um(res) -> np.ndarray:
+    """The uncontrolled 1× runout per axis, µm, on 0.3-0.5 s of a closed-loop run (before the
+    balancer comes on at 0.5 s): what the time to 20 dB is measured against."""
+    from lms_core.measure import sync_amplitude
+
+    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
+    return np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6
+                     for a in range(4)])
+
+
+def converge_case(rpm, converge_s, seconds=2.0):
+    """Natural imbalance at constant ``rpm``, sync on all four axes at 0.5 s: returns (time to
+    20 dB of the true 1× displacement, the bank); ``tests/test_envelope.py`` asserts on it."""
+    from hil_sim.plant import Plant
+    from hil_sim import closed_loop as CL
+
+    cfg = CL.LmsConfig(on_at=0.5, converge_s=converge_s)
+    res, bank, _ = CL.run(Plant(rpm=rpm, imbalance="natural", seed=0), seconds, cfg)
+    return CL.time_to(res, 0.5, runout_before_um(res), 20.0, (0, 1, 2, 3)), bank
+
+
+def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
+    """12,000 rpm, converged (sync, ``converge_s`` 0.2 s, on at 0.5 s), the imbalance × ``factor``
+    and turned by ``dphase`` degrees at ``t_shed``: the time back to 20 dB of the new
+    uncontrolled runout (the old one × factor, the plant is linear in it), the faults, the
+    re-convergence events, the peak displacement and the contact ticks after the change;
+    ``tests/test_envelope.py`` asserts on it."""
     from hil_sim.plant import AUX_CONTACT, Plant
     from hil_sim import closed_loop as CL
-    from lms_core.measure import sync_amplitude
 
     cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
     pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
@@ -65,9 +90,7 @@ def _shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
             p.set_imbalance(p.mass_ecc_kg_m * factor, p.imbalance_phase_rad + math.radians(dphase))
 
     res, bank, _ = CL.run(pl, seconds, cfg, on_tick=hook)
-    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
-    before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
-    t20 = CL.time_to(res, t_shed, before * factor, 20.0, (0, 1, 2, 3))
+    t20 = CL.time_to(res, t_shed, runout_before_um(res) * factor, 20.0, (0, 1, 2, 3))
     faults = [bank.fault_name(a) for a in range(4)]
     return {"t20": t20, "faults": faults, "events": [bank.reconverge_count(a) for a in range(4)],
             "peak_um": float(np.max(np.abs(res.disp_m[k_shed:]))) * 1e6,
@@ -80,7 +103,7 @@ def _shed_section(quick: bool) -> list[str]:
              "| imbalance | change | before the detector (main) | time to 20 dB | faults | events (1x,1y,2x,2y) | peak after | contact ticks |",
              "|---|---|---|---|---|---|---|---|"]
     for imb, f, d in SHED_CASES:
-        r = _shed_case(imb, f, d)
+        r = shed_case(imb, f, d)
         ch = " and ".join(x for x in ((f"× {f:g}" if f != 1.0 else ""), (f"{d:g}°" if d else "")) if x)
         t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
         fl = ", ".join(f"{a} {x}" for a, x in zip(("1x", "1y", "2x", "2y"), r["faults"]) if x) or "none"
@@ -173,9 +196,7 @@ UNIFORM_RPM = (1000.0, 2700.0, 4200.0, 6000.0, 12000.0, 24000.0, 40000.0)
 
 
 def _uniform_section(quick: bool) -> list[str]:
-    from hil_sim.plant import Plant
-    from hil_sim import closed_loop as CL
-    from lms_core.measure import sync_amplitude
+    from lms_core import bank as B
 
     speeds = (2700.0, 12000.0) if quick else UNIFORM_RPM
     lines = ["### Uniform convergence across speed (issue 12 item 2)", "",
@@ -188,16 +209,11 @@ def _uniform_section(quick: bool) -> list[str]:
         row = [f"{rpm:,.0f}"]
         fl, mu = [], ""
         for cs in (0.0, 0.2):
-            cfg = CL.LmsConfig(on_at=0.5, converge_s=cs)
-            res, bank, _ = CL.run(Plant(rpm=rpm, imbalance="natural", seed=0), 2.0, cfg)
-            i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
-            before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
-            t = CL.time_to(res, 0.5, before, 20.0, (0, 1, 2, 3))
+            t, bank = converge_case(rpm, cs)
             per[cs].append(t)
             row.append(fmt(t))
             fl += [f"{'cs' if cs else 'raw'} {a} {f}" for a, f in enumerate(bank.fault_name(x) for x in range(4)) if f]
             if cs:
-                from lms_core import bank as B
                 mu = f"{bank.status[0, B.ST_MU]:.4f}"
         lines.append(f"| {' | '.join(row)} | {mu} | {', '.join(fl) or 'none'} |")
     for cs, ts in per.items():

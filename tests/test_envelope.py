@@ -21,11 +21,11 @@ import math
 import numpy as np
 import pytest
 
+from bench.bench_envelope import converge_case, shed_case
 from hil_sim import closed_loop as CL
 from hil_sim.plant import Plant
 from lms_core import bank as B
 from lms_core import bank_layout as L
-from lms_core.measure import sync_amplitude
 from lms_core.path import SecondaryPath
 
 DT = 1.0 / 2000.0
@@ -125,13 +125,9 @@ def test_config_and_settable_accept_converge_s():
     assert SETTABLE["converge_s"] == "converge_s"
 
 
-def _t20(rpm, converge_s, noise=True, seconds=2.0):
-    cfg = CL.LmsConfig(on_at=0.5, converge_s=converge_s)
-    res, bank, _ = CL.run(Plant(rpm=rpm, imbalance="natural", seed=0, noise=noise), seconds, cfg)
-    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
-    before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
-    faults = [bank.fault_name(a) for a in range(4)]
-    return CL.time_to(res, 0.5, before, 20.0, (0, 1, 2, 3)), faults
+def _t20(rpm, converge_s):
+    t, bank = converge_case(rpm, converge_s)
+    return t, [bank.fault_name(a) for a in range(4)]
 
 
 @pytest.mark.needs_jit
@@ -149,23 +145,11 @@ def test_uniform_convergence_across_speed():
     assert max(t.values()) <= 2.0 * min(t.values()), t
 
 
-def _shed(imbalance, factor, dphase_deg, t_shed=1.5, seconds=2.3):
-    """12,000 rpm, converged (on at 0.5 s), the imbalance × ``factor`` and turned by
-    ``dphase_deg`` at ``t_shed``; returns (time back to 20 dB of the new uncontrolled runout —
-    the old one × factor, the plant is linear in it —, the faults, the re-convergence events)."""
-    cfg = CL.LmsConfig(on_at=0.5, converge_s=CONVERGE_S)
-    pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
-    k_shed = int(round(t_shed * pl.fs))
-
-    def hook(k, p):
-        if k == k_shed:
-            p.set_imbalance(p.mass_ecc_kg_m * factor, p.imbalance_phase_rad + math.radians(dphase_deg))
-
-    res, bank, _ = CL.run(pl, seconds, cfg, on_tick=hook)
-    i0, i1 = int(0.3 * res.fs), int(0.5 * res.fs)
-    before = np.array([sync_amplitude(res.disp_m[i0:i1, a], res.angle[i0:i1], 1)[0] * 1e6 for a in range(4)])
-    return (CL.time_to(res, t_shed, before * factor, 20.0, (0, 1, 2, 3)), [bank.fault_name(a) for a in range(4)],
-            [bank.reconverge_count(a) for a in range(4)])
+def _shed(imbalance, factor, dphase_deg):
+    """``bench_envelope.shed_case``: (time back to 20 dB of the new uncontrolled runout, the
+    faults, the re-convergence events)."""
+    r = shed_case(imbalance, factor, dphase_deg)
+    return r["t20"], r["faults"], r["events"]
 
 
 @pytest.mark.needs_jit
