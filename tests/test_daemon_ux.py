@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from bench._procs import terminate
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ENV = dict(os.environ, NUMBA_CACHE_DIR=os.environ.get("NUMBA_CACHE_DIR",
@@ -53,13 +55,7 @@ def lockstep_at_0_rpm(tmp_path_factory):
         yield {"tmp": tmp, "sock": sock, "proc": proc, "t_ready": t_ready,
                "err": (tmp / "ambd.err").read_text()}
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        terminate(proc, 20, 5)
         out.close()
         err.close()
 
