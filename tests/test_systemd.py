@@ -24,6 +24,8 @@ from pathlib import Path
 
 import pytest
 
+from bench._procs import terminate
+
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEMD = ROOT / "systemd"
 UNIT = SYSTEMD / "ambd.service"
@@ -398,7 +400,9 @@ def test_memory_deny_write_execute_really_breaks_numba():
 # the system-call filter applied for real (libseccomp, as systemd does) to what the daemon does
 # ------------------------------------------------------------------------------------------
 
-SECCOMP_PROBE = r'''
+#: the head of both scripts below: ``load_filter(allowed)`` applies the unit's system-call
+#: filter (every call not in ``allowed`` fails with EPERM) to this process, as systemd does
+SECCOMP_LOAD = r'''
 import ctypes, errno, json, os, sys
 
 
@@ -417,7 +421,9 @@ def load_filter(allowed):
             n += 1
     assert lib.seccomp_load(ctx) == 0, "seccomp_load failed"
     return n
+'''
 
+SECCOMP_PROBE = SECCOMP_LOAD + r'''
 
 def step(name, fn):
     try:
@@ -766,20 +772,8 @@ def test_watchdog_pings_stop_when_the_loop_dies(manager):
 
 INSTALLED_PY = "/opt/ambalance/venv/bin/python"
 
-AS_SERVICE = r'''
-import ctypes, errno, json, os, sys
-lib = ctypes.CDLL("libseccomp.so.2", use_errno=True)
-lib.seccomp_init.restype = ctypes.c_void_p
-lib.seccomp_init.argtypes = [ctypes.c_uint32]
-lib.seccomp_syscall_resolve_name.argtypes = [ctypes.c_char_p]
-lib.seccomp_rule_add.argtypes = [ctypes.c_void_p, ctypes.c_uint32, ctypes.c_int, ctypes.c_uint]
-lib.seccomp_load.argtypes = [ctypes.c_void_p]
-ctx = lib.seccomp_init(0x00050000 | errno.EPERM)
-for name in json.load(open(sys.argv[1])):
-    nr = lib.seccomp_syscall_resolve_name(name.encode())
-    if nr >= 0:
-        lib.seccomp_rule_add(ctx, 0x7FFF0000, nr, 0)
-assert lib.seccomp_load(ctx) == 0
+AS_SERVICE = SECCOMP_LOAD + r'''
+load_filter(json.load(open(sys.argv[1])))
 os.execv(sys.argv[2], sys.argv[2:])
 '''
 
@@ -1015,12 +1009,8 @@ def test_install_gives_an_operator_status_plot_man_and_completion_on_the_path():
                                  capture_output=True, text=True, timeout=60, cwd="/")
             assert man.returncode == 0 and "ambctl status" in man.stdout, man.stderr
     finally:
-        if daemon is not None and daemon.poll() is None:
-            daemon.send_signal(signal.SIGTERM)
-            try:
-                daemon.wait(20)
-            except subprocess.TimeoutExpired:
-                daemon.kill()
+        if daemon is not None:
+            terminate(daemon, 20, 5)
         shutil.rmtree(tmp, ignore_errors=True)
 
 
