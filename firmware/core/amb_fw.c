@@ -80,24 +80,45 @@ void amb_fw_apply(amb_fw_t *fw, const amb_cmd_t *cmd, int64_t now_ns)
     }
 }
 
+/* Every whole command the parser holds: the good ones to apply(), the bad ones counted. */
+static void take_parsed(amb_fw_t *fw, amb_cmd_t *cmd, amb_fw_apply_fn apply)
+{
+    for (;;) {
+        int st = amb_parser_next(&fw->parser, cmd);
+        if (st == AMB_NEED_MORE)
+            return;
+        if (st == AMB_OK)
+            apply(fw, cmd);
+        else
+            fw->health.cmds_bad[st]++;
+    }
+}
+
+static void apply_now(amb_fw_t *fw, const amb_cmd_t *cmd)
+{
+    amb_fw_apply(fw, cmd, hal_now_ns());
+}
+
 void amb_fw_on_rx(amb_fw_t *fw, const uint8_t *p, size_t n)
 {
     while (n) {
         size_t k = amb_parser_feed(&fw->parser, p, n);
         p += k;
         n -= k;
-        for (;;) {
-            int st = amb_parser_next(&fw->parser, &fw->cmd);
-            if (st == AMB_NEED_MORE)
-                break;
-            if (st == AMB_OK)
-                amb_fw_apply(fw, &fw->cmd, hal_now_ns());
-            else
-                fw->health.cmds_bad[st]++;
-        }
+        take_parsed(fw, &fw->cmd, apply_now);
         if (!k)
             break;
     }
+}
+
+size_t amb_fw_take_serial(amb_fw_t *fw, amb_cmd_t *cmd, amb_fw_apply_fn apply)
+{
+    size_t room;
+    uint8_t *w = amb_parser_writable(&fw->parser, &room);
+    size_t n = hal_uart_read(w, room);
+    amb_parser_commit(&fw->parser, n);
+    take_parsed(fw, cmd, apply);
+    return n;
 }
 
 void amb_fw_on_can(amb_fw_t *fw, uint32_t id, const uint8_t *data, size_t len)

@@ -40,6 +40,13 @@ void amb_fw_init(amb_fw_t *fw, float fs, int64_t default_timeout_ns, float fade_
 void amb_fw_on_sample_clock(amb_fw_t *fw);
 /* Received serial bytes (from the UART interrupt / DMA): every command is applied at once. */
 void amb_fw_on_rx(amb_fw_t *fw, const uint8_t *p, size_t n);
+/* What the main loop does with a command it took (amb_fw_apply at hal_now_ns, as the port
+ * guards it against the sample interrupt). */
+typedef void (*amb_fw_apply_fn)(amb_fw_t *fw, const amb_cmd_t *cmd);
+/* The main loop's serial side: what hal_uart_read has, read straight into the parser; each
+ * good command to apply(fw, cmd) in turn (decoded into *cmd, the main loop's own: fw->cmd
+ * belongs to the interrupts), each bad one counted.  Returns the bytes read (0: none came). */
+size_t amb_fw_take_serial(amb_fw_t *fw, amb_cmd_t *cmd, amb_fw_apply_fn apply);
 /* A received CAN FD frame. */
 void amb_fw_on_can(amb_fw_t *fw, uint32_t id, const uint8_t *data, size_t len);
 /* Move queued samples to the link while it takes them (call from the main loop / TX IRQ). */

@@ -269,11 +269,11 @@ void SysTick_Handler(void)
         isr_ct_max = d;
 }
 
-static void apply_timed(const amb_cmd_t *c)
+static void apply_timed(amb_fw_t *f, const amb_cmd_t *c)
 {
     irq_off();
     uint32_t c0 = SYST_CVR;
-    amb_fw_apply(&fw, c, hal_now_ns());
+    amb_fw_apply(f, c, hal_now_ns());
     uint32_t d = elapsed(c0, SYST_CVR);
     irq_on();
     cmd_ct_sum += d;
@@ -335,20 +335,7 @@ int main(void)
     static amb_cmd_t cmd;
     uint32_t next_report = 0;
     for (;;) {
-        size_t room;
-        uint8_t *wp = amb_parser_writable(&fw.parser, &room);
-        size_t n = hal_uart_read(wp, room);
-        amb_parser_commit(&fw.parser, n);
-        for (;;) {
-            int st = amb_parser_next(&fw.parser, &cmd);
-            if (st == AMB_NEED_MORE)
-                break;
-            if (st != AMB_OK) {
-                fw.health.cmds_bad[st]++;
-                continue;
-            }
-            apply_timed(&cmd);
-        }
+        amb_fw_take_serial(&fw, &cmd, apply_timed);
 #if AMB_SELFTEST
         static uint32_t answered = 0xFFFFFFFFu;
         if (fw.started && fw.n != answered) {

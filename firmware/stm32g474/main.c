@@ -34,6 +34,14 @@ void TIM6_DAC_IRQHandler(void)
     }
 }
 
+/* a command from the main loop, applied with the sample interrupt held off */
+static void apply_locked(amb_fw_t *f, const amb_cmd_t *c)
+{
+    irq_off();
+    amb_fw_apply(f, c, hal_now_ns());
+    irq_on();
+}
+
 int main(void)
 {
     amb_fw_init(&fw, AMB_FS, AMB_WATCHDOG_DEFAULT_NS, 0.020f,
@@ -41,23 +49,7 @@ int main(void)
     board_init(&fw, AMB_FS, AMB_BAUD, AMB_USE_CAN, AMB_CAN_ID_BASE);
     static amb_cmd_t cmd;
     for (;;) {
-        size_t room;
-        uint8_t *w = amb_parser_writable(&fw.parser, &room);
-        size_t n = hal_uart_read(w, room);
-        amb_parser_commit(&fw.parser, n);
-        for (;;) {
-            int st = amb_parser_next(&fw.parser, &cmd);
-            if (st == AMB_NEED_MORE)
-                break;
-            if (st != AMB_OK) {
-                fw.health.cmds_bad[st]++;
-                continue;
-            }
-            irq_off();
-            amb_fw_apply(&fw, &cmd, hal_now_ns());
-            irq_on();
-        }
-        if (!n)
+        if (!amb_fw_take_serial(&fw, &cmd, apply_locked))
             __asm volatile("wfi");
     }
 }
