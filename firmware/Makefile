@@ -42,7 +42,7 @@ firmware: $(G474_ELF)
 	@echo "ambalance-g474.bin: $$(stat -c %s $(BUILD)/ambalance-g474.bin) bytes (flash 524288)"
 	@echo "cycle budget per sample at $(F_CPU_HZ) Hz: 2 kHz $$(( $(F_CPU_HZ) / 2000 )) cycles (500 us), 20 kHz $$(( $(F_CPU_HZ) / 20000 )) cycles (50 us)"
 
-$(G474_ELF): $(G474_SRC) $(CORE_H) stm32g474/regs.h stm32g474/hal_stm32g474.h cortexm/cm4.h stm32g474/stm32g474re.ld cortexm/cortexm.ld | $(BUILD)
+$(G474_ELF): $(G474_SRC) $(CORE_H) stm32g474/regs.h stm32g474/hal_stm32g474.h cortexm/cm4.h cortexm/uart_ring.h stm32g474/stm32g474re.ld cortexm/cortexm.ld | $(BUILD)
 	$(ARM_CC) $(ARM_FLAGS) -Istm32g474 -Tstm32g474/stm32g474re.ld -o $@ $(G474_SRC) $(ARM_LD)
 
 QEMU_SRC := $(CORE) cortexm/crt.c qemu/main.c
@@ -52,7 +52,7 @@ QEMU_FS  ?= 2000
 qemu: $(QEMU_ELF)
 	@$(ARM_SIZE) $(QEMU_ELF)
 
-$(QEMU_ELF): $(QEMU_SRC) $(CORE_H) cortexm/cm4.h qemu/lm3s6965.ld cortexm/cortexm.ld | $(BUILD)
+$(QEMU_ELF): $(QEMU_SRC) $(CORE_H) cortexm/cm4.h cortexm/uart_ring.h qemu/lm3s6965.ld cortexm/cortexm.ld | $(BUILD)
 	$(ARM_CC) $(ARM_FLAGS) -DAMB_FS=$(QEMU_FS)u -Tqemu/lm3s6965.ld -o $@ $(QEMU_SRC) $(ARM_LD)
 
 # instructions per sample on the emulated M4F: the self-test image (a PC inside the firmware)

@@ -127,48 +127,29 @@ void hal_tach_capture(uint16_t *edges, int64_t *last_edge_ns)
 
 uint16_t hal_pid_off_bits(void) { return 0; }
 
-#define RING 2048u
-static volatile uint8_t tx_ring[RING];
-static volatile uint32_t tx_head, tx_tail;    /* head: the sample ISR, tail: the main loop */
+#define AMB_UART_RING 2048u
+#include "uart_ring.h"
+static amb_ring_t tx;                         /* head: the sample ISR, tail: the main loop */
 
-size_t hal_uart_tx_room(void) { return RING - (tx_head - tx_tail); }
+size_t hal_uart_tx_room(void) { return ring_room(&tx); }
 
-void hal_uart_write(const uint8_t *p, size_t n)
-{
-    for (size_t i = 0; i < n && tx_head - tx_tail < RING; i++) {
-        tx_ring[tx_head & (RING - 1u)] = p[i];
-        tx_head++;
-    }
-}
+void hal_uart_write(const uint8_t *p, size_t n) { ring_write(&tx, p, n); }
 
 /* receive: the UART0 RX interrupt moves each byte into a ring; the main loop sleeps (WFI)
  * when there is nothing to do, so QEMU's event loop is free to deliver the next byte */
-static volatile uint8_t rx_ring[RING];
-static volatile uint32_t rx_head, rx_tail, rx_dropped;
+static amb_ring_t rx;
+static volatile uint32_t rx_dropped;
 
 void UART0_IRQHandler(void)
 {
     UART_ICR(UART0) = UART_INT_RX;
     while (!(UART_FR(UART0) & UART_FR_RXFE)) {
-        uint8_t b = (uint8_t)UART_DR(UART0);
-        if (rx_head - rx_tail < RING) {
-            rx_ring[rx_head & (RING - 1u)] = b;
-            rx_head++;
-        } else {
+        if (!ring_put(&rx, (uint8_t)UART_DR(UART0)))
             rx_dropped++;
-        }
     }
 }
 
-size_t hal_uart_read(uint8_t *p, size_t n)
-{
-    size_t k = 0;
-    while (k < n && rx_tail != rx_head) {
-        p[k++] = rx_ring[rx_tail & (RING - 1u)];
-        rx_tail++;
-    }
-    return k;
-}
+size_t hal_uart_read(uint8_t *p, size_t n) { return ring_read(&rx, p, n); }
 
 int hal_can_send(uint32_t id, const uint8_t *data, size_t len)
 {
@@ -344,17 +325,15 @@ int main(void)
             continue;                         /* parse it now */
         }
 #endif
-        while (tx_tail != tx_head && !(UART_FR(UART0) & UART_FR_TXFF)) {
-            UART_DR(UART0) = tx_ring[tx_tail & (RING - 1u)];
-            tx_tail++;
-        }
+        while (!ring_empty(&tx) && !(UART_FR(UART0) & UART_FR_TXFF))
+            UART_DR(UART0) = ring_take(&tx);
         uint32_t t_ms = ticks * 1000u / AMB_FS;
         if (t_ms >= next_report) {
             report(t_ms);
             next_report = t_ms + 250u;
         }
         irq_off();                            /* sleep unless a byte or a frame is waiting */
-        if (rx_tail == rx_head && tx_tail == tx_head)
+        if (ring_empty(&rx) && ring_empty(&tx))
             __asm volatile("wfi");
         irq_on();
     }

@@ -166,9 +166,9 @@ void hal_dac_write(const float corr[4])
 }
 
 /* --- USART1 --------------------------------------------------------------------------------- */
-#define RING 1024u                             /* power of two */
-static volatile uint8_t tx_ring[RING], rx_ring[RING];
-static volatile uint32_t tx_head, tx_tail, rx_head, rx_tail;
+#define AMB_UART_RING 1024u
+#include "uart_ring.h"
+static amb_ring_t tx, rx;
 volatile uint32_t hal_rx_overruns;
 
 void USART1_IRQHandler(void)
@@ -179,42 +179,24 @@ void USART1_IRQHandler(void)
         hal_rx_overruns++;
     }
     while (USART_ISR(USART1_BASE) & USART_ISR_RXNE) {
-        uint8_t b = (uint8_t)USART_RDR(USART1_BASE);
-        if (rx_head - rx_tail < RING) {
-            rx_ring[rx_head & (RING - 1u)] = b;
-            rx_head++;
-        } else {
+        if (!ring_put(&rx, (uint8_t)USART_RDR(USART1_BASE)))
             hal_rx_overruns++;
-        }
     }
-    while ((USART_ISR(USART1_BASE) & USART_ISR_TXE) && tx_tail != tx_head) {
-        USART_TDR(USART1_BASE) = tx_ring[tx_tail & (RING - 1u)];
-        tx_tail++;
-    }
-    if (tx_tail == tx_head)
+    while ((USART_ISR(USART1_BASE) & USART_ISR_TXE) && !ring_empty(&tx))
+        USART_TDR(USART1_BASE) = ring_take(&tx);
+    if (ring_empty(&tx))
         USART_CR1(USART1_BASE) &= ~USART_CR1_TXEIE;
 }
 
-size_t hal_uart_tx_room(void) { return RING - (tx_head - tx_tail); }
+size_t hal_uart_tx_room(void) { return ring_room(&tx); }
 
 void hal_uart_write(const uint8_t *p, size_t n)
 {
-    for (size_t i = 0; i < n && tx_head - tx_tail < RING; i++) {
-        tx_ring[tx_head & (RING - 1u)] = p[i];
-        tx_head++;
-    }
+    ring_write(&tx, p, n);
     USART_CR1(USART1_BASE) |= USART_CR1_TXEIE;
 }
 
-size_t hal_uart_read(uint8_t *p, size_t n)
-{
-    size_t k = 0;
-    while (k < n && rx_tail != rx_head) {
-        p[k++] = rx_ring[rx_tail & (RING - 1u)];
-        rx_tail++;
-    }
-    return k;
-}
+size_t hal_uart_read(uint8_t *p, size_t n) { return ring_read(&rx, p, n); }
 
 /* --- FDCAN1 --------------------------------------------------------------------------------- */
 #define SRAMCAN(off) REG32(SRAMCAN_BASE + (off))
