@@ -105,6 +105,15 @@ def child_env() -> dict:
     return env
 
 
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (exists and is neither a zombie nor dead)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
+
+
 def _failed(msg: str) -> BaseException:
     import pytest
     return pytest.fail.Exception(msg)

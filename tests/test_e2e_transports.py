@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from bench._figures import AXES, TARGET_ATTENUATION, failures, figures
-from bench._procs import AmbdProc, ServeProc, mcast_group
+from bench._procs import AmbdProc, ServeProc, alive, mcast_group
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOT_USER = os.geteuid() == 0
@@ -298,14 +298,6 @@ def _converge(d: "Daemon", timeout=5.0, max_resets=3):
     return None, d.poller.latest(), resets
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-    except OSError:
-        return False
-
-
 @pytest.mark.slow
 def test_bench_killed_safe_nothing_sent_keeps_running_and_recovers(tmp_path, cpu_noise):
     """CAN FD over udp_multicast, with a third node on the bus listening (kernel timestamps):
@@ -424,16 +416,16 @@ def test_daemon_killed_board_watchdog_zeroes_the_correction(tmp_path, transport,
                           ("converging", "locked") and abs(s["axes"]["1x"]["weight_norm"]) > 0, 10,
                           "1x on and adapting", d.proc)
         loop_pid = d.loop_pid()
-        assert _alive(loop_pid)
+        assert alive(loop_pid)
         d.poller.stop_evt.set()
         d.poller.join(5)
         t_kill = time.monotonic()
         os.kill(d.proc.pid, signal.SIGKILL)
         d.proc.wait(10)
-        while _alive(loop_pid) and time.monotonic() < t_kill + 5.0:
+        while alive(loop_pid) and time.monotonic() < t_kill + 5.0:
             time.sleep(0.001)
         loop_gone = time.monotonic() - t_kill
-        assert not _alive(loop_pid), "the hard loop outlived the daemon's main process"
+        assert not alive(loop_pid), "the hard loop outlived the daemon's main process"
         time.sleep(0.3)
         summ = bench.stop()
         wd = summ["watchdog"]

@@ -17,7 +17,7 @@ import time
 
 import pytest
 import test_e2e_transports as E
-from bench._procs import ServeProc
+from bench._procs import ServeProc, alive
 
 pytestmark = E.pytestmark
 
@@ -47,7 +47,7 @@ def test_serial_daemon_against_the_c_board_converges_and_trips_when_killed(tmp_p
         os.kill(d.proc.pid, signal.SIGKILL)
         d.proc.wait(10)
         t_kill = time.monotonic()
-        while E._alive(loop_pid) and time.monotonic() < t_kill + 5.0:
+        while alive(loop_pid) and time.monotonic() < t_kill + 5.0:
             time.sleep(0.001)
         time.sleep(0.3)
         summ = bench.stop()

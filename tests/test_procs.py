@@ -10,17 +10,9 @@ import sys
 import time
 from pathlib import Path
 
-from bench._procs import busy_cores
+from bench._procs import alive, busy_cores
 
 HERE = Path(__file__).resolve().parent
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-    except OSError:
-        return False
 
 
 def _cpu_ticks(pid: int) -> int:
@@ -31,9 +23,9 @@ def _cpu_ticks(pid: int) -> int:
 
 def _wait_gone(pids, timeout: float) -> list[int]:
     end = time.monotonic() + timeout
-    while time.monotonic() < end and any(_alive(p) for p in pids):
+    while time.monotonic() < end and any(alive(p) for p in pids):
         time.sleep(0.02)
-    return [p for p in pids if _alive(p)]
+    return [p for p in pids if alive(p)]
 
 
 def test_one_busy_process_per_core_at_normal_priority_gone_after():
@@ -47,7 +39,7 @@ def test_one_busy_process_per_core_at_normal_priority_gone_after():
             assert os.sched_getscheduler(p) == os.SCHED_OTHER
             assert os.getpriority(os.PRIO_PROCESS, p) == 0
             assert _cpu_ticks(p) > t0[p], "not busy"        # it ran on the CPU meanwhile
-    assert not any(_alive(p) for p in pids)                 # killed and reaped on the way out
+    assert not any(alive(p) for p in pids)                 # killed and reaped on the way out
 
 
 def test_busy_processes_end_by_themselves():
@@ -64,7 +56,7 @@ def test_busy_processes_die_with_their_parent():
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         pids = [int(x) for x in parent.stdout.readline().split()]
-        assert len(pids) == 2 and all(_alive(p) for p in pids)
+        assert len(pids) == 2 and all(alive(p) for p in pids)
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)
         assert _wait_gone(pids, 10.0) == [], "busy processes outlived their SIGKILLed parent"
