@@ -114,6 +114,17 @@ def alive(pid: int) -> bool:
         return False
 
 
+def ambd_serial(cfg, link: str, sock: str, log, *args: str) -> subprocess.Popen:
+    """``ambd --config cfg --driver serial --url link --socket sock *args`` with the summary
+    JSON on stdout (a pipe) and the JSON log on ``log`` (an open file); see ``AmbdProc`` for
+    one that writes its own config."""
+    return subprocess.Popen([PY, "-m", "daemon.cli", "--config", str(cfg), "--driver", "serial",
+                             "--url", link, "--socket", sock, *args, "--summary-json",
+                             "--log-format", "json"],
+                            stdout=subprocess.PIPE, stderr=log, text=True, env=child_env(),
+                            cwd=ROOT)
+
+
 def _failed(msg: str) -> BaseException:
     import pytest
     return pytest.fail.Exception(msg)

@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 from bench._procs import child_env as _env
-from bench._procs import terminate, wait_control, wait_ready_line
+from bench._procs import ambd_serial, terminate, wait_control, wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -136,11 +136,7 @@ def run(minutes: float = 30.0, interval: float = 60.0, out: str | None = None, f
         b = Bench(link, [], bench_log, fs, seed)   # placeholder bench until the daemon is up
         benches.append(b)
         b.wait_ready()
-        d = subprocess.Popen([PY, "-m", "daemon.cli", "--config", str(cfg), "--driver", "serial",
-                              "--url", link, "--socket", sock, "--enable-at", "1.0",
-                              "--summary-json", "--log-format", "json"],
-                             stdout=subprocess.PIPE, stderr=daemon_log, text=True, env=_env(),
-                             cwd=ROOT)
+        d = ambd_serial(cfg, link, sock, daemon_log, "--enable-at", "1.0")
         ctl = wait_control(d, sock, 300, poll_s=0.2, exited=lambda rc: f"ambd exited {rc} at start",
                            error=RuntimeError)
         # the real bench, with the schedule relative to the soak's start; the placeholder

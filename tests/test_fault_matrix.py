@@ -44,7 +44,7 @@ import numpy as np
 import pytest
 from bench._procs import Poller as _Poller
 from bench._procs import child_env as _env
-from bench._procs import wait_control, wait_ready_line
+from bench._procs import ambd_serial, wait_control, wait_ready_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -178,11 +178,7 @@ def matrix(tmp_path_factory, cpu_noise_module):
     d = None
     try:
         b0.wait_ready()
-        d = subprocess.Popen([PY, "-m", "daemon.cli", "--config", str(cfg), "--driver", "serial",
-                              "--url", link, "--socket", sock, "--seconds", "400",
-                              "--summary-json", "--log-format", "json"],
-                             stdout=subprocess.PIPE, stderr=daemon_err, text=True, env=_env(),
-                             cwd=ROOT)
+        d = ambd_serial(cfg, link, sock, daemon_err, "--seconds", "400")
         ctl = wait_control(d, sock, READY_TIMEOUT, poll_s=0.1,
                            exited=lambda rc: f"ambd exited {rc}: {(tmp / 'ambd.log').read_text()[-3000:]}")
         res["record_start"] = ctl.call("record", action="start", path=rec)
