@@ -112,6 +112,43 @@ def schedule(minutes: float, interval: float) -> list[tuple[float, str]]:
     return out
 
 
+def _operator_resets(ctl, st, latched_since, now, el, reset_after, res, say) -> None:
+    """The operator: an axis latched (``LATCHED``) for ``reset_after`` s gets ``reset``."""
+    for a in AXES:
+        if st["axes"][a]["fault"] in LATCHED:
+            latched_since.setdefault(a, now)
+        else:
+            latched_since.pop(a, None)
+    due = [a for a, t0 in latched_since.items() if now - t0 >= reset_after]
+    if not due:
+        return
+    try:
+        ctl.call("reset", axes=due)
+        res["resets"] += 1
+        say(f"t={el:7.1f} s operator reset {due} ({[st['axes'][a]['fault'] for a in due]})")
+    except Exception as exc:  # noqa: BLE001
+        say(f"reset failed: {exc}")
+    for a in due:
+        latched_since.pop(a, None)
+
+
+def _log_counts(path: Path) -> dict:
+    """The daemon's JSON log: faults raised and cleared, other error events, by name."""
+    log = []
+    for ln in path.read_text().splitlines():
+        if ln.startswith("{"):
+            try:
+                log.append(json.loads(ln))
+            except json.JSONDecodeError:
+                pass
+    ev = collections.Counter
+    return {"log_faults_raised": dict(ev(ln["fault"] for ln in log if ln.get("event") == "axis_fault")),
+            "log_faults_cleared": dict(ev(ln["fault"] for ln in log
+                                          if ln.get("event") == "axis_fault_cleared")),
+            "log_errors": ev(ln["event"] for ln in log
+                             if ln.get("level") == "error" and ln.get("event") != "axis_fault")}
+
+
 def run(minutes: float = 30.0, interval: float = 60.0, out: str | None = None, fs: float = 2000.0,
         reset_after: float = 5.0, seed: int = 0, quiet: bool = False) -> dict:
     def say(*a):
@@ -192,23 +229,7 @@ def run(minutes: float = 30.0, interval: float = 60.0, out: str | None = None, f
                 rss0 = {"supervisor_kb": rss_kb(sup_pid), "loop_kb": rss_kb(lpid) if lpid else None,
                         "t_s": round(el, 1)}
                 say(f"memory at {el:.0f} s: {rss0}")
-            for a in AXES:
-                f = st["axes"][a]["fault"]
-                if f in LATCHED:
-                    latched_since.setdefault(a, now)
-                else:
-                    latched_since.pop(a, None)
-            due = [a for a, t0 in latched_since.items() if now - t0 >= reset_after]
-            if due:
-                try:
-                    ctl.call("reset", axes=due)
-                    res["resets"] += 1
-                    say(f"t={el:7.1f} s operator reset {due} "
-                        f"({[st['axes'][a]['fault'] for a in due]})")
-                except Exception as exc:  # noqa: BLE001
-                    say(f"reset failed: {exc}")
-                for a in due:
-                    latched_since.pop(a, None)
+            _operator_resets(ctl, st, latched_since, now, el, reset_after, res, say)
             if d.poll() is not None:
                 raise RuntimeError(f"ambd exited {d.returncode} during the soak")
             time.sleep(0.5)
@@ -234,19 +255,7 @@ def run(minutes: float = 30.0, interval: float = 60.0, out: str | None = None, f
             d.kill()
             d.communicate()
         daemon_log.close()
-    log = []
-    for ln in (tmp / "ambd.log").read_text().splitlines():
-        if ln.startswith("{"):
-            try:
-                log.append(json.loads(ln))
-            except json.JSONDecodeError:
-                pass
-    raised = collections.Counter(ln["fault"] for ln in log if ln.get("event") == "axis_fault")
-    cleared = collections.Counter(ln["fault"] for ln in log if ln.get("event") == "axis_fault_cleared")
-    res["log_faults_raised"] = dict(raised)
-    res["log_faults_cleared"] = dict(cleared)
-    res["log_errors"] = collections.Counter(ln["event"] for ln in log
-                                            if ln.get("level") == "error" and ln.get("event") != "axis_fault")
+    res.update(_log_counts(tmp / "ambd.log"))
     res["work_dir"] = str(tmp)
     md = report(res)
     if out:
