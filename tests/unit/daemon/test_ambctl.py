@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -426,7 +427,7 @@ def test_plot_says_why_when_no_window_of_whole_revolutions_is_gap_free(tmp_path,
 # ------------------------------------------------------------------------------------------
 # against the real daemon (ambd --sim in real time): the acceptance tests
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = str(Path(__file__).resolve().parents[3])
 
 
 def _runout_trace(client, axis, seconds, rate_hz=50.0):
