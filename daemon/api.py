@@ -217,6 +217,7 @@ class ControlAPI:
             "headroom": head,
             "orbit_margin": omarg,
             "reconverge_events": self._monitor.reconverge_events[a],
+            "touchdown_events": self._monitor.touchdown_events[a],
         }
 
     def _safety_status(self) -> dict:

@@ -8,7 +8,8 @@ Owns, in the supervisor process (never the hard loop):
   supervisor connected (the attenuation references, the recorder);
 * the **faults** in the records: one log line per axis fault raised or cleared, the counts for
   ``status.safety``, the tick and code of the fault each axis now holds, and the entries into
-  state ``reconverging``;
+  state ``reconverging`` and into state ``touchdown`` (the rotor on the backup bearing inside
+  an event: a warning line each);
 * the **loop's health**: the heartbeat (a loop that stops ticking is noticed within
   ``loop.stall_ms``), the loop process's exit, the systemd watchdog fed only while the loop
   ticks, the loop's event counters summarised in the log once a second at most, and the
@@ -173,6 +174,7 @@ class Monitor:
         self.fault_code = {a: 0 for a in AXES}
         self._state_prev = np.zeros(N_AXES)
         self.reconverge_events = {a: 0 for a in AXES}   # entries into state "reconverging"
+        self.touchdown_events = {a: 0 for a in AXES}    # entries into state "touchdown"
         self._limiter = RateLimiter(1.0)
         self._prev_counts: dict[str, int] = {}
         self._subs: list[Subscription] = []
@@ -274,16 +276,23 @@ class Monitor:
         return self.last if self.have_last else None
 
     def _count_reconverge(self, blk: np.ndarray) -> None:
-        """Count and log (info) each entry of an axis into state ``reconverging`` (the bank
-        detected a sudden imbalance change: a mass shed, a tool change) from the records."""
-        code = B.STATE_RECONVERGING
+        """Count and log each entry of an axis into state ``reconverging`` (info: the bank
+        detected a sudden imbalance change, a mass shed, a tool change) and into state
+        ``touchdown`` (warning: inside that event the rotor rides the backup bearing) from the
+        records.  An event goes reconverging → touchdown → reconverging: the return is not a
+        new event."""
+        code, td = B.STATE_RECONVERGING, B.STATE_TOUCHDOWN
         for i, a in enumerate(AXES):
             col = blk[:, shm.R_STATE + i]
             prev = np.concatenate(([self._state_prev[i]], col[:-1]))
-            for j in np.flatnonzero((col == code) & (prev != code)):
+            for j in np.flatnonzero((col == code) & (prev != code) & (prev != td)):
                 self.reconverge_events[a] += 1
                 log.info("axis_reconverge", axis=a, t=round(float(blk[j, shm.R_T]), 4),
                          tick=int(blk[j, shm.R_TICK]), events=self.reconverge_events[a])
+            for j in np.flatnonzero((col == td) & (prev != td)):
+                self.touchdown_events[a] += 1
+                log.warning("axis_touchdown", axis=a, t=round(float(blk[j, shm.R_T]), 4),
+                            tick=int(blk[j, shm.R_TICK]), events=self.touchdown_events[a])
             self._state_prev[i] = col[-1]
 
     def _log_faults(self, blk: np.ndarray) -> None:

@@ -67,7 +67,8 @@ State codes: STATE_IDLE (disabled), STATE_CONVERGING, STATE_LOCKED (runout stead
 (output held at the clamp), STATE_FAULTED (see ST_FAULT), STATE_RECONVERGING (5: for SHED_EVENT_S
 after a sudden imbalance change, bank_shed._shed_tick), STATE_ORBIT_LIMIT (6, error = auto: the orbit
 reached SET_ORBIT_LIMIT_V with the actuator at its limit; RECONVERGING shows over it while an
-event lasts).  ``STATE_NAMES`` gives the strings.
+event lasts), STATE_TOUCHDOWN (7: in an event the sensor went past SET_DISP_LIMIT_V, the rotor
+rides the backup bearing; bank_shed).  ``STATE_NAMES`` gives the strings.
 
 Fault codes (ST_FAULT): FAULT_NONE; latched until ``reset`` or a re-enable —
 FAULT_NONFINITE_INPUT (NaN/inf error signal), FAULT_NONFINITE_STATE (weights or output),
@@ -100,7 +101,7 @@ from drivers.sample import CONTROL, N_AXES, SAMPLE_LEN, SENSOR, TACH, new_sample
 from lms_core.bank_kernels import _bank_apply, _bank_reset, _bank_step, _bank_tick, _settings_ok
 from lms_core.bank_layout import *  # noqa: F401,F403 - the public columns and codes (bank_layout.__all__)
 from lms_core.bank_layout import (_M_AXLEN, _M_HDR, _M_N, _M_OAX, _M_OG, _M_OIO, _M_OPATH, _M_OSET,
-                                  _M_PLEN, _SH_COUNT, AHEAD, ALGO_FXLMS, ALGO_PAPER, ALGO_SYNC,
+                                  _M_PLEN, _SH_COUNT, _TD_COUNT, AHEAD, ALGO_FXLMS, ALGO_PAPER, ALGO_SYNC,
                                   DEFAULT_SETTINGS, ERR_AUTO, ERR_DISPLACEMENT, ERR_FORCE,
                                   FAULT_NAMES, G_AHEAD, G_HOLD, G_HORIZON, G_LEAD, G_LEN,
                                   G_LOOKAHEAD, G_PATHVER, G_ROT, G_TAPS, MAX_HORIZON,
@@ -324,6 +325,11 @@ class Bank:
         """Re-convergence events (a sudden imbalance change detected) on ``axis`` since
         construction or its last reset (docs/lms.md, "After a mass shed")."""
         return int(self._ax[axis, _SH_COUNT])
+
+    def touchdown_count(self, axis: int) -> int:
+        """Touchdowns inside a re-convergence event (state TOUCHDOWN entered) on ``axis`` since
+        construction or its last reset (docs/lms.md, "After a mass shed")."""
+        return int(self._ax[axis, _TD_COUNT])
 
     def state_name(self, axis: int) -> str:
         return STATE_NAMES[int(self.status[axis, ST_STATE])]

@@ -27,7 +27,8 @@ from lms_core.bank_layout import (_ASLOW, _BASE_OK, _CLAMPFRAC, _DC0, _DCF, _DCS
                                   _EN_PREV, _FPOS, _FX_A, _FX_B, _FX_GI, _FX_GR, _FX_Q, _FX_WT,
                                   _GC_F, _GC_IM, _GC_MODE, _GC_RE, _GC_VER, _LATCH, _LOCK_S,
                                   _MODE_T, _OUT, _OVER, _PBASE, _PFAST, _POS, _PSLOW, _RPOS,
-                                  _SEEN_S, _SET_OK, _SH_K, _SH_OVER, _SH_T, _STUCK, _UPOW,
+                                  _SEEN_S, _SET_OK, _SH_AGE, _SH_K, _SH_OVER, _SH_T, _STUCK,
+                                  _TD_NOW, _TD_S, _UPOW,
                                   _UPOW_ALGO, _UPOW_K, _VPREV, _VS, _W0, _YHOLD, _w_fxhist,
                                   _w_rawhist, _w_xhist, ALGO_FXLMS, ALGO_PAPER, ALGO_SYNC,
                                   FAULT_BAD_SETTINGS, FAULT_DISPLACEMENT_LIMIT, FAULT_ERROR_GROWTH,
@@ -42,7 +43,8 @@ from lms_core.bank_layout import (_ASLOW, _BASE_OK, _CLAMPFRAC, _DC0, _DCF, _DCS
                                   SET_NORMALISE, SET_PATH_MODEL, SET_REFERENCE, SET_SAT_FAULT_S,
                                   SET_SLEW_V_PER_S, SET_WEIGHT_LIMIT, STATE_CONVERGING,
                                   STATE_FAULTED, STATE_IDLE, STATE_LOCKED, STATE_ORBIT_LIMIT,
-                                  STATE_RECONVERGING, STATE_SATURATED, ST_ADAPTING,
+                                  STATE_RECONVERGING, STATE_SATURATED, STATE_TOUCHDOWN,
+                                  ST_ADAPTING,
                                   ST_BASELINE_RUNOUT_V, ST_CORRECTION_V, ST_DISP_RUNOUT_V,
                                   ST_ERROR_RMS_V, ST_FADE, ST_FAULT, ST_FORCE_RUNOUT_V, ST_MODE,
                                   ST_MU, ST_ON_S, ST_PATH_IM, ST_PATH_RE, ST_RUNOUT_V, ST_SAT_S,
@@ -50,7 +52,7 @@ from lms_core.bank_layout import (_ASLOW, _BASE_OK, _CLAMPFRAC, _DC0, _DCF, _DCS
 from lms_core.bank_sync import _scheduled_mu, _sync_pass
 from lms_core.bank_tuning import (AUTO_SOFT_MU, AUTO_SOFT_S, GAIN_REUSE_REL, GROWTH_FLOOR_V,
                                   LOCK_FLOOR_V, LOCK_HOLD_S, LOCK_TOL, SAT_FRAC, SHED_DISP_FACTOR,
-                                  STUCK_S, TAU_DC_S, TAU_DEMOD_S, TAU_FAST_S, TAU_LOCK_S,
+                                  STUCK_S, TD_DISP_FACTOR, TAU_DC_S, TAU_DEMOD_S, TAU_FAST_S, TAU_LOCK_S,
                                   TAU_SLOW_S, UPOW_EXACT_TICKS)
 from lms_core.kernels import _hyp
 from lms_core.path import fir_tap, gain_at
@@ -73,7 +75,11 @@ def _push_pow(m, A, base, pos, n, x):
 def _over_limit(m, S, A):
     """Sensor beyond ``disp_limit_v`` from its value at enable for 3 ticks in a row."""
     v = m[A + _VS]
-    lim = m[S + SET_DISP_LIMIT_V] * (SHED_DISP_FACTOR if m[A + _SH_T] > 0.0 else 1.0)
+    lim = m[S + SET_DISP_LIMIT_V]
+    if m[A + _TD_S] > 0.0:
+        lim *= TD_DISP_FACTOR       # touchdown in an event: the rotor rides the backup bearing
+    elif m[A + _SH_T] > 0.0:
+        lim *= SHED_DISP_FACTOR     # an event: the plant's first swing after the change
     if math.isfinite(v) and abs(v - m[A + _DC0]) > lim:
         m[A + _OVER] += 1.0
     else:
@@ -112,6 +118,9 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
         m[A + _SH_OVER] = 0.0
         m[A + _SH_K] = 0.0
         m[A + _SH_T] = 0.0
+        m[A + _SH_AGE] = 0.0
+        m[A + _TD_NOW] = 0.0
+        m[A + _TD_S] = 0.0
     m[A + _EN_PREV] = 1.0 if en else 0.0
     force = _force_error(m, S, A)
     raw = vc if force else vs
@@ -352,7 +361,7 @@ def _guard(m, S, A, en, ok_set, running, wn, y, sat_now, dt):
             m[A + _LATCH] = FAULT_SENSOR_STUCK
         elif wn > m[S + SET_WEIGHT_LIMIT]:
             m[A + _LATCH] = FAULT_WEIGHT_LIMIT
-        elif running and m[A + _BASE_OK] != 0.0 and \
+        elif running and m[A + _BASE_OK] != 0.0 and m[A + _SH_T] <= 0.0 and \
                 m[A + _PFAST] > m[S + SET_GROWTH_LIMIT] * m[S + SET_GROWTH_LIMIT] * \
                 max(m[A + _PBASE], GROWTH_FLOOR_V * GROWTH_FLOOR_V):
             m[A + _LATCH] = FAULT_ERROR_GROWTH
@@ -386,6 +395,8 @@ def _axis_state(m, A, en, fault_now, adapting, saturated, dt):
         state = STATE_FAULTED
     elif not en:
         state = STATE_IDLE
+    elif m[A + _TD_S] > 0.0:
+        state = STATE_TOUCHDOWN       # in an event, the rotor on the backup bearing
     elif m[A + _SH_T] > 0.0:
         state = STATE_RECONVERGING    # for SHED_EVENT_S, also in mode limit (ST_MODE still says
     elif m[A + ST_MODE] == MODE_LIMIT:  # limit): the daemon counts the entries into this state

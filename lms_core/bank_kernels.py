@@ -22,8 +22,9 @@ from lms_core.bank_ahead import _lead_table
 from lms_core.bank_auto import _auto_modes
 from lms_core.bank_axis import _axis_main, _axis_pre
 from lms_core.bank_layout import (_CLAMPFRAC, _FPOS, _LATCH, _LOCK_S, _M_AXLEN, _M_N, _M_OAX, _M_OG,
-                                  _M_OIO, _M_OPATH, _M_OSET, _POS, _RPOS, _SET_OK, _SH_COUNT, _SH_K,
-                                  _SH_OVER, _SH_T, _UPOW, _UPOW_ALGO, _W0, _YHOLD, AHEAD, G_COS,
+                                  _M_OIO, _M_OPATH, _M_OSET, _POS, _RPOS, _SET_OK, _SH_AGE, _SH_COUNT,
+                                  _SH_K, _SH_OVER, _SH_T, _TD_COUNT, _TD_NOW, _TD_S, _UPOW,
+                                  _UPOW_ALGO, _W0, _YHOLD, AHEAD, G_COS,
                                   G_HORIZON, G_LEAD, G_LOOKAHEAD, G_RCOS, G_ROT, G_RSIN, G_SIN,
                                   G_TAPS, G_TICKS, MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM,
                                   SET_CLAMP_V, SET_CONVERGE_S, SET_DISP_LIMIT_V, SET_ERROR,
@@ -108,6 +109,10 @@ def _axis_reset(m, A, axl):
     m[A + _SH_K] = 0.0
     m[A + _SH_T] = 0.0
     m[A + _SH_COUNT] = 0.0
+    m[A + _SH_AGE] = 0.0
+    m[A + _TD_NOW] = 0.0
+    m[A + _TD_S] = 0.0
+    m[A + _TD_COUNT] = 0.0
 
 
 @njit(cache=True, inline="always")

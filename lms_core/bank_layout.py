@@ -178,7 +178,9 @@ STATE_SATURATED = 3
 STATE_FAULTED = 4
 STATE_RECONVERGING = 5  # a sudden imbalance change is being re-converged (bank_shed)
 STATE_ORBIT_LIMIT = 6  # error = auto: the orbit reached orbit_limit_v with the actuator at its limit
-STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted", "reconverging", "orbit_limit")
+STATE_TOUCHDOWN = 7  # in a re-convergence event the sensor went past disp_limit_v: the rotor rides the backup bearing
+STATE_NAMES = ("idle", "converging", "locked", "saturated", "faulted", "reconverging", "orbit_limit",
+               "touchdown")
 
 FAULT_NONE = 0
 FAULT_NONFINITE_INPUT = 1
@@ -262,6 +264,11 @@ _SH_T = AXIS.field("_SH_T")              #   (1 = control voltage: a block that 
 _SH_COUNT = AXIS.field("_SH_COUNT")      #   change is dropped, its two signals are not one phasor)
 _EAC = AXIS.field("_EAC")
 _SH_MODE = AXIS.field("_SH_MODE")
+_SH_AGE = AXIS.field("_SH_AGE")          # touchdown in an event (bank_shed): time since the event's detection, s,
+_TD_NOW = AXIS.field("_TD_NOW")          #   1 on a tick with the sensor past disp_limit_v in the event,
+_TD_S = AXIS.field("_TD_S")              #   touchdown hold left (s; state TOUCHDOWN), touchdowns counted
+_TD_COUNT = AXIS.field("_TD_COUNT")      #   since construction or reset (Bank.touchdown_count),
+_SH_TDN = AXIS.field("_SH_TDN")          #   the open block's touchdown ticks
 _W0 = AXIS.size                          # the taps-long regions start here (ax_len, _w_* below)
 
 RH_N = 64             # raw reference history for the filtered-x path filter

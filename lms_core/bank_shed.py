@@ -17,12 +17,13 @@ import math
 from numba import njit
 
 from lms_core.bank_auto import _force_error
-from lms_core.bank_layout import (_EAC, _LATCH, _PSLOW, _SET_OK, _SH_COUNT, _SH_EI, _SH_ER, _SH_K,
-                                  _SH_MODE, _SH_N, _SH_OVER, _SH_T, _w_sync, ALGO_SYNC, G_HOLD,
-                                  MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V,
-                                  SET_CONVERGE_S, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
+from lms_core.bank_layout import (_DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE, _SH_COUNT, _SH_EI,
+                                  _SH_ER, _SH_K, _SH_MODE, _SH_N, _SH_OVER, _SH_T, _SH_TDN, _TD_COUNT,
+                                  _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
+                                  N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
+                                  SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
 from lms_core.bank_tuning import (SHED_ARM_S, SHED_BLOCK_S, SHED_EVENT_S, SHED_FLOOR_V, SHED_K,
-                                  SHED_TICKS)
+                                  SHED_TICKS, TD_BLOCK_FRAC, TD_HOLD_S, TD_MAX_S)
 from lms_core.kernels import _hyp
 from lms_core.path import gain_at
 
@@ -57,6 +58,32 @@ def _shed_step(m, A, taps, clamp_v, dr, di):
 
 
 @njit(cache=True, inline="always")
+def _shed_touchdown(m, S, A, dt):
+    """Touchdown inside an event: a tick with the sensor past ``disp_limit_v`` from its value at
+    enable is a touchdown tick (``_TD_NOW``: the sync update takes the contact path's direction,
+    :func:`lms_core.bank_sync._sync_pass`); state TOUCHDOWN until TD_HOLD_S after the last one
+    (counted once per entry); the event lasts while the touchdown does, at most TD_MAX_S from
+    its detection.  Outside an event nothing here is set."""
+    if m[A + _SH_T] <= 0.0:
+        m[A + _TD_NOW] = 0.0
+        m[A + _TD_S] = 0.0
+        return
+    m[A + _SH_AGE] += dt
+    v = m[A + _VS]
+    over = math.isfinite(v) and abs(v - m[A + _DC0]) > m[S + SET_DISP_LIMIT_V]
+    if over:
+        if m[A + _TD_S] <= 0.0:
+            m[A + _TD_COUNT] += 1.0
+        m[A + _TD_NOW] = 1.0
+        m[A + _TD_S] = TD_HOLD_S
+        if m[A + _SH_AGE] < TD_MAX_S and m[A + _SH_T] < TD_HOLD_S:
+            m[A + _SH_T] = TD_HOLD_S
+    else:
+        m[A + _TD_NOW] = 0.0
+        m[A + _TD_S] = max(0.0, m[A + _TD_S] - dt)
+
+
+@njit(cache=True, inline="always")
 def _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt):
     """Count down the events in progress and run the innovation test on every armed axis;
     True when one of them saw SHED_TICKS ticks over the threshold in a row."""
@@ -66,6 +93,7 @@ def _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt):
         A = O_A + a * axl
         if m[A + _SH_T] > 0.0:
             m[A + _SH_T] = max(0.0, m[A + _SH_T] - dt)
+        _shed_touchdown(m, S, A, dt)
         if not _shed_armed(m, S, A, G, tach_ok):
             m[A + _SH_OVER] = 0.0
             m[A + _SH_K] = 0.0
@@ -96,7 +124,9 @@ def _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
             m[A + _SH_N] = nb
             m[A + _SH_ER] = 0.0
             m[A + _SH_EI] = 0.0
+            m[A + _SH_TDN] = 0.0
             m[A + _SH_T] = SHED_EVENT_S
+            m[A + _SH_AGE] = 0.0
             m[A + _SH_COUNT] += 1.0
             m[A + _SH_OVER] = 0.0
             m[A + _SH_MODE] = 1.0 if _force_error(m, S, A) else 0.0
@@ -119,6 +149,7 @@ def _shed_measure(m, n, O_S, O_A, axl, c, sn):
             e = m[A + _EAC] * w
             m[A + _SH_ER] += 2.0 * e * c
             m[A + _SH_EI] -= 2.0 * e * sn
+            m[A + _SH_TDN] += m[A + _TD_NOW]
             m[A + _SH_K] -= 1.0
             if m[A + _SH_K] == 0.0:
                 m[A + _SH_K] = -1.0                  # measured this tick: step below
@@ -130,9 +161,21 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
     inverse where the partner measured the same error signal too, else −E/Ĝ_aa (marked −2:
     the partner still reads E this tick)."""
     f1 = omega / (2.0 * math.pi)
+    # one rigid rotor: a touchdown at any bearing changes the response at every sensor, so a
+    # block that rode the backup bearing (more than TD_BLOCK_FRAC of its ticks) voids them all
+    contact = False
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] == -1.0 and m[A + _SH_TDN] > TD_BLOCK_FRAC * m[A + _SH_N]:
+            contact = True
     for a in range(n):
         A = O_A + a * axl
         if m[A + _SH_K] != -1.0:
+            continue
+        if contact:
+            # measured on the backup bearing: not the levitated response Ĝ maps; no step (the
+            # LMS goes on in the contact path's direction until lift-off)
+            m[A + _SH_K] = -2.0
             continue
         S = O_S + a * N_SETTINGS
         mode = int(m[A + _SH_MODE])              # the error the block measured (auto: its mode)

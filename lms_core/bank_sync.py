@@ -20,8 +20,8 @@ from numba import njit
 
 from lms_core import kernels as K
 from lms_core.bank_auto import _force_error
-from lms_core.bank_layout import (_E, _LOCK_S, _SC_F, _SC_KEY, _SC_MIMO, _SC_MU, _w_sync, ALGO_SYNC,
-                                  G_COS, G_PATHVER, G_SIN, MAX_HARMONICS, SET_ALGORITHM,
+from lms_core.bank_layout import (_E, _LOCK_S, _SC_F, _SC_KEY, _SC_MIMO, _SC_MU, _TD_NOW, _w_sync,
+                                  ALGO_SYNC, G_COS, G_PATHVER, G_SIN, MAX_HARMONICS, SET_ALGORITHM,
                                   SET_CONVERGE_S, SET_ENABLE, SET_FADE_S, SET_HARMONICS, SET_MIMO)
 from lms_core.bank_tuning import (AXIS_LOOP_MAX, GAIN_REUSE_REL, HARMONIC_MAX_FRAC, LOCKED_MU,
                                   LOCK_HOLD_S, RAMP_FF_MAX_STEP, RHO_MIMO_MAX, SLOW_FLOOR)
@@ -189,7 +189,12 @@ def _sync_pass(m, a, pa, S, A, SP, AP, P, G, mode, force, hmask, taps, omega, dt
     mimo = (m[S + SET_MIMO] == 1.0 if sched_mimo < 0.0 else sched_mimo == 1.0) and m[SP + SET_ENABLE] > 0.5 and int(m[SP + SET_ALGORITHM]) == ALGO_SYNC \
         and _force_error(m, SP, AP) == force and int(m[SP + SET_HARMONICS]) == hmask
     ep = m[AP + _E]
-    if not math.isfinite(ep):
+    # touchdown in an event (bank_shed._shed_touchdown): the rotor is pressed on the backup
+    # bearing, a stiff spring, so the sensor follows the net rotating force in phase, where the
+    # levitated path above the rigid-body criticals (the mass line) has it opposite: the step
+    # takes the contact path's direction, −H, on this axis's own error (docs/lms.md)
+    contact = m[A + _TD_NOW] > 0.0
+    if not math.isfinite(ep) or contact:
         mimo = False
     if adapting and (hmask & 1) and not force and m[S + SET_CONVERGE_S] > 0.0:
         # the optimum 1× weight grows as ω² along a speed ramp: carry it forward
@@ -220,6 +225,8 @@ def _sync_pass(m, a, pa, S, A, SP, AP, P, G, mode, force, hmask, taps, omega, dt
                 wr, wi = K._sync_update(wr, wi, ep, c, sn, h2r, h2i, muk, 1.0)
             else:
                 hr, hi = K._phase_correction(gr, gi, normalise)
+                if contact:
+                    hr, hi = -hr, -hi
                 wr, wi = K._sync_update(wr, wi, e, c, sn, hr, hi, muk, keep)
             if above:
                 # above HARMONIC_MAX_FRAC·fs: not adapted, the weight decays (no aliased output)

@@ -81,6 +81,24 @@ SHED_TICKS = 2
 SHED_BLOCK_S = 0.02
 SHED_EVENT_S = 0.1
 SHED_DISP_FACTOR = 1.5
+#: touchdown inside an event (bank_shed._shed_touchdown; docs/lms.md "After a mass shed"): a tick
+#: with the sensor past disp_limit_v (0.8 V ≈ 145 µm of the 200 µm clearance) while an event
+#: lasts is a touchdown tick; the state shows TOUCHDOWN until TD_HOLD_S after the last one (the
+#: pressed rotor leaves and meets the backup bearing once a revolution: 5 ms at 12,000 rpm), and
+#: the event (its widened guards, its held growth test) lasts while the touchdown does, but at
+#: most TD_MAX_S from its detection: a rotor still pressed then is not the first swing of a
+#: recognised change, the normal guards come back and latch.  While in touchdown the
+#: displacement guard's limit is TD_DISP_FACTOR × disp_limit_v (2.0 V ≈ 287 µm: past the
+#: clearance plus the backup bearing's compliance; the pressed orbit measured 246-253 µm), so a
+#: reading beyond it (a sensor spike) still trips
+#: a measuring block with more than TD_BLOCK_FRAC of its ticks in touchdown measured the rotor on the
+#: backup bearing, not the levitated response Ĝ maps: no Newton step from it (the LMS carries on
+#: in the contact path's direction); a touch on a tick or two (paper × 0.3 and 90°: 1 tick of
+#: 40) leaves the step valid
+TD_BLOCK_FRAC = 0.25
+TD_HOLD_S = 0.02
+TD_MAX_S = 0.5
+TD_DISP_FACTOR = 2.5
 SAT_FRAC = 0.1          # fraction of recent ticks (τ 50 ms) at the clamp (FIR: output; sync: weight
                         # amplitude) that counts as saturated
 

@@ -164,7 +164,7 @@ def test_block_layout_is_generated_contiguous_and_named():
 
 def test_codes_and_columns_are_documented_and_distinct():
     assert B.STATE_NAMES == ("idle", "converging", "locked", "saturated", "faulted", "reconverging",
-                             "orbit_limit")
+                             "orbit_limit", "touchdown")
     assert len(B.SETTING_NAMES) == B.N_SETTINGS == len(B.DEFAULT_SETTINGS)
     assert len(set(B.FAULT_NAMES)) == len(B.FAULT_NAMES)
     assert B.validate_settings(np.tile(B.DEFAULT_SETTINGS, (4, 1))) == []
