@@ -63,23 +63,40 @@ def runout_before_um(res) -> np.ndarray:
 
 def converge_case(rpm, converge_s, seconds=2.0):
     """Natural imbalance at constant ``rpm``, sync on all four axes at 0.5 s: returns (time to
-    20 dB of the true 1× displacement, the bank); ``tests/test_envelope.py`` asserts on it."""
+    20 dB of the true 1× displacement, the bank, the uncontrolled runout per axis in µm);
+    ``tests/unit/hil_sim/test_envelope.py`` asserts on it."""
     from hil_sim.plant import Plant
     from hil_sim import closed_loop as CL
 
     cfg = CL.LmsConfig(on_at=0.5, converge_s=converge_s)
     res, bank, _ = CL.run(Plant(rpm=rpm, imbalance="natural", seed=0), seconds, cfg)
-    return CL.time_to(res, 0.5, runout_before_um(res), 20.0, (0, 1, 2, 3)), bank
+    before = runout_before_um(res)
+    return CL.time_to(res, 0.5, before, 20.0, (0, 1, 2, 3)), bank, before
+
+
+def estimate_floor_um(t_s: float, fs: float = 2000.0) -> float:
+    """The rms error of the best 1× phasor estimate from ``t_s`` of sensor data: 2σ/√N (the
+    least-squares cos and sin coefficients of a sinusoid in white noise σ each have variance
+    2σ²/N), σ the plant's sensor noise (``sensor.noise_v_rms`` over ``sensor.lin_v_per_m``), µm.
+    No balancer that learns from the sensor can leave a smaller 1× residual after ``t_s``."""
+    from hil_sim.params import load_params
+
+    p = load_params()
+    sigma_um = p.sensor.noise_v_rms / p.sensor.lin_v_per_m * 1e6
+    return 2.0 * sigma_um / math.sqrt(t_s * fs)
 
 
 def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
     """12,000 rpm, converged (sync, ``converge_s`` 0.2 s, on at 0.5 s), the imbalance × ``factor``
     and turned by ``dphase`` degrees at ``t_shed``: the time back to 20 dB of the new
     uncontrolled runout (the old one × factor, the plant is linear in it), the faults, the
-    re-convergence events, the peak displacement and the contact ticks after the change;
-    ``tests/test_envelope.py`` asserts on it."""
+    re-convergence events, the peak displacement and the contact ticks after the change, the
+    lift-off (``lift_s``: the end of the last contact tick after the change, s from it; 0 when
+    none), the bank's touchdown counts and whether the state showed ``touchdown`` on every axis
+    that counted one; ``tests/unit/hil_sim/test_envelope.py`` asserts on it."""
     from hil_sim.plant import AUX_CONTACT, Plant
     from hil_sim import closed_loop as CL
+    from lms_core import bank as B
 
     cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
     pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
@@ -89,28 +106,36 @@ def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
         if k == k_shed:
             p.set_imbalance(p.mass_ecc_kg_m * factor, p.imbalance_phase_rad + math.radians(dphase))
 
-    res, bank, _ = CL.run(pl, seconds, cfg, on_tick=hook)
+    res, bank, st = CL.run(pl, seconds, cfg, on_tick=hook, record_status=True)
     t20 = CL.time_to(res, t_shed, runout_before_um(res) * factor, 20.0, (0, 1, 2, 3))
     faults = [bank.fault_name(a) for a in range(4)]
+    touch = np.flatnonzero(res.aux[k_shed:, AUX_CONTACT])
+    td = [bank.touchdown_count(a) for a in range(4)]
+    shown = [bool(np.any(st[k_shed:, a, B.ST_STATE] == B.STATE_TOUCHDOWN)) for a in range(4)]
     return {"t20": t20, "faults": faults, "events": [bank.reconverge_count(a) for a in range(4)],
             "peak_um": float(np.max(np.abs(res.disp_m[k_shed:]))) * 1e6,
-            "contact": int(res.aux[k_shed:, AUX_CONTACT].sum())}
+            "contact": int(touch.size), "lift_s": (int(touch[-1]) + 1) / pl.fs if touch.size else 0.0,
+            "touchdowns": td, "touchdown_shown": shown}
 
 
 def _shed_section(quick: bool) -> list[str]:
     lines = ["### Mass shed at 12,000 rpm (issue 12 part 3)", "",
              "Target: back to 20 dB within 0.3 s, no fault, no guard trip.", "",
-             "| imbalance | change | before the detector (main) | time to 20 dB | faults | events (1x,1y,2x,2y) | peak after | contact ticks |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| imbalance | change | before the detector (main) | time to 20 dB | faults | events (1x,1y,2x,2y) | peak after | contact ticks | lift-off | 20 dB after lift-off | touchdowns (state) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for imb, f, d in SHED_CASES:
         r = shed_case(imb, f, d)
         ch = " and ".join(x for x in ((f"× {f:g}" if f != 1.0 else ""), (f"{d:g}°" if d else "")) if x)
         t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
         fl = ", ".join(f"{a} {x}" for a, x in zip(("1x", "1y", "2x", "2y"), r["faults"]) if x) or "none"
+        lift = f"{r['lift_s'] * 1e3:.1f} ms" if r["contact"] else "—"
+        after = (f"{r['t20'] - r['lift_s']:.2f} s" if math.isfinite(r["t20"]) else "never") if r["contact"] else "—"
         lines.append(f"| {imb} | {ch} | {SHED_BEFORE[(imb, f, d)]} | {t} | {fl} | {r['events']} | "
-                     f"{r['peak_um']:.0f} µm | {r['contact']} |")
-    lines += ["", "The paper 90° step touches down 2 ms after the change whatever the balancer does (with the "
-              "exact new weights from the next tick on: contact at +4 ticks; docs/lms.md).", ""]
+                     f"{r['peak_um']:.0f} µm | {r['contact']} | {lift} | {after} | {r['touchdowns']} |")
+    lines += ["", "Lift-off: the end of the last contact tick after the change; 20 dB after lift-off: the "
+              "time to 20 dB less that (its 0.05 s windows included).  Touchdowns: the bank's count of "
+              "entries into state `touchdown` (in an event, the sensor past `disp_limit_v`; "
+              "docs/lms.md, \"After a mass shed\").", ""]
     return lines
 
 
@@ -202,26 +227,32 @@ def _uniform_section(quick: bool) -> list[str]:
     lines = ["### Uniform convergence across speed (issue 12 item 2)", "",
              "Target: time to 20 dB within a factor 2 of each other, the slowest <= 0.3 s, one "
              "configuration; natural imbalance, four axes on at 0.5 s, 2 s runs.", "",
-             "| rpm | raw μ 0.01 | `converge_s` 0.2 s | μ in use at the end (1x; locked: 0.25 × the schedule's) | faults |", "|---|---|---|---|---|"]
+             "| rpm | raw μ 0.01 | `converge_s` 0.2 s | μ in use at the end (1x; locked: 0.25 × the schedule's) | 20 dB level, smallest axis | faults |", "|---|---|---|---|---|---|"]
     fmt = (lambda t: f"{t:.2f} s" if math.isfinite(t) else "never")
     per = {0.0: [], 0.2: []}
     for rpm in speeds:
         row = [f"{rpm:,.0f}"]
-        fl, mu = [], ""
+        fl, mu, lvl = [], "", ""
         for cs in (0.0, 0.2):
-            t, bank = converge_case(rpm, cs)
+            t, bank, before = converge_case(rpm, cs)
+            lvl = f"{before.min() / 10.0:.4f} µm"
             per[cs].append(t)
             row.append(fmt(t))
             fl += [f"{'cs' if cs else 'raw'} {a} {f}" for a, f in enumerate(bank.fault_name(x) for x in range(4)) if f]
             if cs:
                 mu = f"{bank.status[0, B.ST_MU]:.4f}"
-        lines.append(f"| {' | '.join(row)} | {mu} | {', '.join(fl) or 'none'} |")
+        lines.append(f"| {' | '.join(row)} | {mu} | {lvl} | {', '.join(fl) or 'none'} |")
     for cs, ts in per.items():
         fin = [t for t in ts if math.isfinite(t)]
         name = f"converge_s {cs:g} s" if cs else "raw μ 0.01"
         if fin:
             lines.append(f"\n{name}: {len(fin)} of {len(ts)} speeds reach 20 dB, {min(fin):.2f}-{max(fin):.2f} s "
                          f"(factor {max(fin) / min(fin):.2f})")
+    lines.append(f"\nThe sensor noise's floor under any 1× estimate (2σ/√N, the plant's sensor noise): "
+                 f"{estimate_floor_um(0.3):.4f} µm after 0.3 s of data, {estimate_floor_um(1.5):.4f} µm "
+                 f"after the 1.5 s the balancer is on here.  A 20 dB level below it cannot be reached "
+                 f"in that time by any balancer that learns from the sensor (docs/lms.md, "
+                 f"\"Convergence schedule\").")
     lines.append("")
     return lines
 

@@ -126,7 +126,7 @@ def test_config_and_settable_accept_converge_s():
 
 
 def _t20(rpm, converge_s):
-    t, bank = converge_case(rpm, converge_s)
+    t, bank, _ = converge_case(rpm, converge_s)
     return t, [bank.fault_name(a) for a in range(4)]
 
 
@@ -162,12 +162,32 @@ def test_mass_shed_reconverges_without_a_fault(imbalance, factor, dphase):
     every axis and back to 20 dB of the new runout within 0.3 s, with no fault and no guard
     trip.  On main before the detector: natural × 0.3 took 0.49 s, × 0.3 and 90° 0.38 s, and
     the paper imbalance tripped ``displacement_limit`` (docs/lms.md).  The paper 90° step alone
-    is not here: the rotor touches down 2 ms after it even with the exact new weights from the
-    next tick (docs/lms.md, "After a mass shed")."""
+    is the next test: the rotor touches down 2 ms after it."""
     t, faults, events = _shed(imbalance, factor, dphase)
     assert faults == [None] * 4, (t, faults)
     assert events == [1] * 4, events
     assert t <= 0.3, t
+
+
+@pytest.mark.needs_jit
+@pytest.mark.slow
+def test_mass_shed_touchdown_lifts_off_and_reconverges_without_a_fault():
+    """The paper imbalance turned by 90° at 12,000 rpm touches down 2 ms after the change (before
+    any measurement can end).  It is one event per axis, the state shows ``touchdown`` on every
+    axis whose sensor went past ``disp_limit_v``, no guard latches a fault for the recognised
+    change, the LMS in the contact path's direction lifts the rotor off, and it is back to 20 dB
+    of the new runout before the run ends.  Before: 1,035 contact ticks to the end of the run,
+    ``error_growth`` on all four axes, never back (docs/lms.md, "After a mass shed"); measured
+    now: lift-off at +76 ms, 20 dB at +0.32 s (the 0.3 s target is missed by 0.02 s)."""
+    r = shed_case("paper", 1.0, 90.0)
+    assert r["faults"] == [None] * 4, r
+    assert r["events"] == [1] * 4, r
+    assert r["contact"] > 0, r                     # the case still touches down: it tests the path
+    assert all(n >= 1 for n in r["touchdowns"]), r
+    assert r["touchdown_shown"] == [n >= 1 for n in r["touchdowns"]], r
+    assert 0.0 < r["lift_s"] <= 0.1, r
+    assert r["t20"] <= 0.4, r
+    assert B.STATE_NAMES[B.STATE_TOUCHDOWN] == "touchdown"
 
 
 @pytest.mark.needs_jit
