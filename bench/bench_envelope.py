@@ -146,7 +146,7 @@ def _shed_rt_section(quick: bool) -> list[str]:
     import tempfile
 
     from bench._procs import busy_cores, warm_numba_cache
-    from bench._shed_rt import CASES, WINDOW_S, change_label, run_shed, shed_figures
+    from bench._shed_rt import CASES, WINDOW_S, LateStart, change_label, run_shed, shed_figures
 
     warm_numba_cache()
     cases = (CASES[0], CASES[4]) if quick else CASES
@@ -169,7 +169,7 @@ def _shed_rt_section(quick: bool) -> list[str]:
         with tempfile.TemporaryDirectory(prefix="shed_rt_") as tmp, busy_cores():
             try:
                 r = shed_figures(run_shed(tmp, imb, f, d, error=RuntimeError))
-            except RuntimeError as e:
+            except (RuntimeError, LateStart) as e:     # a late start on a loaded machine: this row only
                 lines.append(f"| {imb} | {change_label(f, d)} | run failed: {str(e)[:200]} ||||||||")
                 continue
         print(f"bench_envelope: real-time shed {imb} {change_label(f, d)}: "
