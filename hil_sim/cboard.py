@@ -137,17 +137,11 @@ class CWatchdog:
 
     def __init__(self, default_timeout_s: float = P.WATCHDOG_DEFAULT_S,
                  fade_s: float = P.TRIP_FADE_DEFAULT_S, fs: float = 2000.0):
-        if not (default_timeout_s > 0.0 and math.isfinite(default_timeout_s)):
-            raise ValueError(f"watchdog default timeout {default_timeout_s!r} s: expected > 0")
-        if not (fade_s >= 0.0 and math.isfinite(fade_s)):
-            raise ValueError(f"watchdog trip fade {fade_s!r} s: expected >= 0 (0 = cut at once)")
-        if not (fs > 0.0 and math.isfinite(fs)):
-            raise ValueError(f"watchdog sample rate fs={fs!r} Hz: expected > 0")
+        self.fade_n = P.watchdog_fade_periods(default_timeout_s, fade_s, fs)
         lib = self._lib = load()
         self.default_timeout_s = float(default_timeout_s)
         self.fade_s = float(fade_s)
         self.fs = float(fs)
-        self.fade_n = int(round(self.fade_s * self.fs))
         self._wd = _buf(lib.amb_host_sizeof(0))
         self._p = ct.addressof(self._wd)
         self._cmd = _Cmd()

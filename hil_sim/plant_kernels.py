@@ -8,15 +8,11 @@ them with the state, the exact-discretisation matrices and the seeded random buf
 :func:`aux_row_kernel`.  The kernels check nothing: :class:`hil_sim.plant.Plant` builds the
 blob, validates every argument and is their only caller.  The layout lives here, beside the
 kernels that compile it in, because numba's ``cache=True`` watches only the defining file.
-Imports ``numpy``, ``numba``, ``drivers.sample`` and ``hil_sim.model``.
+Imports ``numpy``, ``numba``, ``drivers.sample``, ``lms_core.kernels`` (the clamp of the input
+stage), ``lms_core.numba_cache`` (the cache guard of the kernels) and ``hil_sim.model``.
 
-Physics per substep: the linear part (mechanics with the linearised actuator, PIDs,
-amplifiers, and the backup-bearing springs while pressed) is advanced by its exact matrix
-exponential (one per PID-switch x contact configuration, computed at construction); the
-nonlinear residuals (eq. 10 minus its linearisation, the cubic term of eq. 7) are held at
-their Adams-Bashforth-2 midpoint value (second order), the rotating imbalance at the
-substep's midpoint angle; a substep in which a bearing strikes or leaves the backup bearing
-is redone in micro-steps.
+The physics per substep (exact linear part, Adams-Bashforth-2 residuals, micro-steps at the
+backup bearing) is described once, in :mod:`hil_sim.plant`'s docstring and docs/plant.md.
 """
 
 from __future__ import annotations
@@ -27,6 +23,8 @@ import numpy as np
 from numba import njit
 
 from drivers import sample as S
+from lms_core.kernels import _clamp
+from lms_core.numba_cache import guard_frozen
 
 from .model import IN_GRAV, IN_IMB, IN_RES_F1, IN_RES_V1, IN_U1, N_IN, N_STATE, S_AMP1, S_PID1
 
@@ -138,16 +136,35 @@ def _eq10(x, i, k, i0, g0, gfloor):
 _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
-@njit(cache=True, error_model="numpy")
-def _clip_input(v, lim):
-    """The correction input stage: +-lim V; a non-finite value reads as 0 V (safe)."""
-    if v != v:
-        return 0.0
-    if v > lim:
-        return lim
-    if v < -lim:
-        return -lim
-    return v
+@njit(cache=True, error_model="numpy", inline="always")
+def _bearing_force(geo, xb, ist):
+    """``(eq. 10 force, N; current after the limit, A)`` at bearing displacement ``xb``, amplifier
+    current ``ist`` (written out in :func:`_advance`: there a helper rounds differently)."""
+    ilim = geo[G_ILIM]
+    ic = min(max(ist, -ilim), ilim)
+    return _eq10(xb, ic, geo[G_K], geo[G_I0], geo[G_G0], geo[G_GFLOOR]), ic
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+def _sincs(om, h, nmic):
+    """The held midpoint value of a rotating force, scaled so its impulse over the step is the
+    true one (the mean of cos over it is sinc(w h / 2) times its midpoint value): substep, micro."""
+    hw = 0.5 * om * h
+    sinc_c = 1.0 if hw < 1e-8 else math.sin(hw) / hw
+    hwm = hw / nmic
+    sinc_m = 1.0 if hwm < 1e-8 else math.sin(hwm) / hwm
+    return sinc_c, sinc_m
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+def _constant_part(c, mat, q, m, key, cfg):
+    """One plane's part of the inputs constant over the tick (u1, u2, g: ``q[NVAR:]``) through
+    ``mat`` into ``c``; recomputed only when ``m[key]`` says it was made for another ``cfg``."""
+    if m[key] != cfg:
+        for r_ in range(NP):
+            c[r_] = (mat[NVAR, r_] * q[NVAR] + mat[NVAR + 1, r_] * q[NVAR + 1]
+                     + mat[NVAR + 2, r_] * q[NVAR + 2])
+        m[key] = cfg
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
@@ -223,16 +240,8 @@ def _advance(q0, q1, w0, w1, xn0, xn1, mats, cfg_base, geo, m, hh, pid0, pid1):
     o = M_LEN + 2 * N_IN + 2 * NP
     c0 = m[o:o + NP]
     c1 = m[o + NP:o + 2 * NP]
-    if m[M_CCFG] != i0m:
-        for r_ in range(NP):
-            c0[r_] = (mat0[NVAR, r_] * q0[NVAR] + mat0[NVAR + 1, r_] * q0[NVAR + 1]
-                      + mat0[NVAR + 2, r_] * q0[NVAR + 2])
-        m[M_CCFG] = i0m
-    if m[M_CCFG + 1] != i1m:
-        for r_ in range(NP):
-            c1[r_] = (mat1[NVAR, r_] * q1[NVAR] + mat1[NVAR + 1, r_] * q1[NVAR + 1]
-                      + mat1[NVAR + 2, r_] * q1[NVAR + 2])
-        m[M_CCFG + 1] = i1m
+    _constant_part(c0, mat0, q0, m, M_CCFG, i0m)
+    _constant_part(c1, mat1, q1, m, M_CCFG + 1, i1m)
     # x_{n+1} = [Phi | Gamma] z_n, stored transposed (column-major): blocks of four rows held
     # in registers, one column at a time (SIMD over rows)
     for rb in range(0, NP, 4):
@@ -306,12 +315,13 @@ def _needs_micro(q0, q1, xn0, xn1, geo):
 @njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
 def _hold_inputs(w0, w1, geo, u):
     """The inputs held over the tick: the corrections through the input stage (per plane:
-    bearing 1, bearing 2) and gravity (y plane only).  Returns the four clipped corrections."""
+    bearing 1, bearing 2: the bank's clamp, NaN reads as 0 V) and gravity (y plane only).
+    Returns the four clipped corrections."""
     ulim = geo[G_ULIM]
-    uc0 = _clip_input(u[0], ulim)
-    uc1 = _clip_input(u[1], ulim)
-    uc2 = _clip_input(u[2], ulim)
-    uc3 = _clip_input(u[3], ulim)
+    uc0 = _clamp(u[0], ulim)
+    uc1 = _clamp(u[1], ulim)
+    uc2 = _clamp(u[2], ulim)
+    uc3 = _clamp(u[3], ulim)
     w0[IN_U1] = uc0
     w0[IN_U1 + 1] = uc2
     w0[IN_GRAV] = 0.0
@@ -367,11 +377,6 @@ def _write_sample(xs, geo, m, sample, noise, t, uc0, uc1, uc2, uc3):
     cubic term and noise, control voltages, tach, flags; the truth (displacements, currents,
     forces) into m for the aux row."""
     cub = geo[G_CUB]
-    kk = geo[G_K]
-    i0 = geo[G_I0]
-    g0 = geo[G_G0]
-    gfloor = geo[G_GFLOOR]
-    ilim = geo[G_ILIM]
     two_pi = 2.0 * math.pi
     ni = int(m[M_NOISE_IDX])
     sig = geo[G_NOISE]
@@ -394,9 +399,9 @@ def _write_sample(xs, geo, m, sample, noise, t, uc0, uc1, uc2, uc3):
                 sample[S.CONTROL + ax] = q[S_PID1 + 2 * k + 1] + uc
             else:
                 sample[S.CONTROL + ax] = uc
-            ic = min(max(q[S_AMP1 + k], -ilim), ilim)
+            f, ic = _bearing_force(geo, xb, q[S_AMP1 + k])
             m[M_CURR + ax] = ic
-            m[M_FORCE + ax] = _eq10(xb, ic, kk, i0, g0, gfloor)
+            m[M_FORCE + ax] = f
     m[M_NOISE_IDX] = ni + 1
     sample[S.SEQ] = m[M_SEQ] % 4294967296.0
     m[M_SEQ] += 1.0
@@ -456,12 +461,7 @@ def _tick(xs, mats, geo, m, u, sample, noise, jit):
     # at 40,000 rpm, behind: a 180 N force error for the rest of the tick).
     om = m[M_OMEGA]
     om_tick = om
-    # the held midpoint value of a rotating force, scaled so its impulse over the step is the
-    # true one: the mean of cos over the step is sinc(w h / 2) times its midpoint value
-    hw = 0.5 * om * h
-    sinc_c = 1.0 if hw < 1e-8 else math.sin(hw) / hw
-    hwm = hw / nmic
-    sinc_m = 1.0 if hwm < 1e-8 else math.sin(hwm) / hwm
+    sinc_c, sinc_m = _sincs(om, h, nmic)
     restart = True
     cs = 0.0
     sn = 0.0
@@ -492,10 +492,7 @@ def _tick(xs, mats, geo, m, u, sample, noise, jit):
                 crot = math.cos(om * h)
                 srot = math.sin(om * h)
                 if om != om_tick:          # the ramp ended inside this tick
-                    hw = 0.5 * om * h
-                    sinc_c = 1.0 if hw < 1e-8 else math.sin(hw) / hw
-                    hwm = hw / nmic
-                    sinc_m = 1.0 if hwm < 1e-8 else math.sin(hwm) / hwm
+                    sinc_c, sinc_m = _sincs(om, h, nmic)
                 restart = False
         omm = om + 0.5 * al_eff * h
         w0[IN_IMB] = me * (omm * omm * cs + al_eff * sn) * sinc_c
@@ -595,3 +592,9 @@ def aux_row_kernel(m, row):
     for a in range(4):
         row[AUX_XB + a] = m[M_XB + a]
 
+
+
+# the entries freeze lms_core.kernels._clamp, drivers.sample, hil_sim.model: recompile on a change
+guard_frozen(_tick)
+guard_frozen(step_kernel)
+guard_frozen(run_kernel)

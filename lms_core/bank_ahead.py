@@ -59,6 +59,17 @@ def _lead_table(m, G, theta, omega, dt, lead):
     m[G + G_XKEY] = -1.0
 
 
+@njit(cache=True, inline="always")
+def _pulse_offset(ref, wd):
+    """What the pulse reference ``ref`` subtracts from each pulse at ``wd`` = ω·dt rad per
+    period: 1/samples per revolution for the zero-mean pulse (when a revolution spans more
+    than one sample), else 0."""
+    if ref != REF_PULSE_ZERO_MEAN:
+        return 0.0
+    spr = 2.0 * math.pi / wd if wd > 0.0 else 0.0
+    return 1.0 / spr if spr > 1.0 else 0.0
+
+
 @njit(cache=True)
 def _future_reference(m, G, ref, hmask, qlo, qhi, lead, omega, dt):
     """Lead > 1, FIR modes (RT-safe): the reference the bank will push at ticks n+q,
@@ -75,10 +86,7 @@ def _future_reference(m, G, ref, hmask, qlo, qhi, lead, omega, dt):
     if pulse:
         two_pi = 2.0 * math.pi
         wd = omega * dt
-        off = 0.0
-        if ref == REF_PULSE_ZERO_MEAN:
-            spr = two_pi / wd if wd > 0.0 else 0.0
-            off = 1.0 / spr if spr > 1.0 else 0.0
+        off = _pulse_offset(ref, wd)
         th = m[G + TS_ANGLE]
         rp = math.floor((th + (qlo - 1) * wd) / two_pi)
         for q in range(qlo, qhi + 1):
@@ -175,10 +183,7 @@ def _near_reference(m, S, G, hmask, omega, dt):
     if ref == REF_PULSE or ref == REF_PULSE_ZERO_MEAN:
         two_pi = 2.0 * math.pi
         wd = omega * dt
-        off = 0.0
-        if ref == REF_PULSE_ZERO_MEAN:
-            spr = two_pi / wd if wd > 0.0 else 0.0
-            off = 1.0 / spr if spr > 1.0 else 0.0
+        off = _pulse_offset(ref, wd)
         r0 = math.floor(m[G + TS_ANGLE] / two_pi)
         r1 = math.floor((m[G + TS_ANGLE] + wd) / two_pi)
         r2 = math.floor((m[G + TS_ANGLE] + 2.0 * wd) / two_pi)

@@ -3,7 +3,8 @@
 Two layers, in the manner of stumpy: each kernel is a private ``@njit(cache=True)`` function
 (``_push``, ``_fir_output`` ...) that works on caller-owned preallocated arrays, allocates
 nothing and checks nothing (real-time safe when called from jitted code: the bank's tick and
-:mod:`lms_core.offline`'s loops call these); each has a public wrapper of the same name without
+:mod:`lms_core.offline`'s loops call these, and the plant's input stage ``hil_sim.plant_kernels``
+calls :func:`_clamp`, guarded by :func:`lms_core.numba_cache.guard_frozen`); each has a public wrapper of the same name without
 the underscore (``push``, ``fir_output`` ...) for Python callers, which checks the arguments
 first — arrays 1-D float64 and long enough for the offsets given, indices integers in range,
 scalars finite — and raises ``ValueError`` naming the argument, its value and what was

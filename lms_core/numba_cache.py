@@ -14,7 +14,7 @@ or an edit elsewhere in those modules does not change the fingerprint (no needle
 
 The package-wide guard of :mod:`lms_core` itself (a hash of its sources, ``lms_core/__init__``)
 covers the kernels defined in lms_core; this one is for jitted code defined outside it
-(``daemon/loop_record.py`` ``_post_tick``).
+(``daemon/loop_record.py`` ``_post_tick``, the plant kernels of ``hil_sim/plant_kernels.py``).
 
 Owns: nothing at run time.  May import: the standard library, numpy, numba.
 """

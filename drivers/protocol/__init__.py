@@ -47,7 +47,8 @@ status ``SILENT``, the CRC table -- stays in its part).  Its parts, each one con
 * :mod:`drivers.protocol.ahead` -- look-ahead volts <-> int16 wire values (jitted kernels);
 * :mod:`drivers.protocol.codec` -- one frame encoded / decoded, serial and CAN FD;
 * :mod:`drivers.protocol.stream` -- :class:`StreamParser`, frames found in a serial byte stream;
-* :mod:`drivers.protocol.watchdog` -- :class:`BoardWatchdog`, the board side's reference model.
+* :mod:`drivers.protocol.watchdog` -- :class:`BoardWatchdog`, the board side's reference model
+  (its set-up check :func:`watchdog_fade_periods` serves the C core's too).
 
 Each part imports only the standard library, numpy/numba, ``drivers.sample`` and the parts
 listed above it; nothing here imports another package of ours.
@@ -69,7 +70,7 @@ from .layout import (AHEAD_LSB_V, AHEAD_NONE, BAD_CODES, BAD_CRC, BAD_LENGTH, BA
                      SAMPLE_VERSION, SAMPLE_VOLT_LIMIT, STATUS_NAMES, SYNC, TRIP_FADE_DEFAULT_S,
                      TYPE_COMMAND, WATCHDOG_DEFAULT_S, WATCHDOG_MAX_US)
 from .stream import StreamParser
-from .watchdog import BoardWatchdog
+from .watchdog import BoardWatchdog, watchdog_fade_periods
 
 __all__ = [
     # layout
@@ -89,5 +90,5 @@ __all__ = [
     "decode_command_can", "decode_command_frame", "decode_sample_can", "decode_sample_frame",
     "encode_command_into", "encode_sample_into",
     # stream, watchdog
-    "StreamParser", "BoardWatchdog",
+    "StreamParser", "BoardWatchdog", "watchdog_fade_periods",
 ]

@@ -24,6 +24,19 @@ _QMASK = QLEN - 1
 _FRESH, _BRIDGED, _UNBRIDGED = 1, 2, 3          # how an armed period was served (0: not counted)
 
 
+def watchdog_fade_periods(default_timeout_s: float, fade_s: float, fs: float) -> int:
+    """A board watchdog's set-up arguments checked (``ValueError`` naming the value and what was
+    expected), and its trip fade's length in periods, ``round(fade_s * fs)`` (0: cut at once).
+    For :class:`BoardWatchdog` and the C core's (``hil_sim.cboard.CWatchdog``).  Not RT-safe."""
+    if not (default_timeout_s > 0.0 and math.isfinite(default_timeout_s)):
+        raise ValueError(f"watchdog default timeout {default_timeout_s!r} s: expected > 0")
+    if not (fade_s >= 0.0 and math.isfinite(fade_s)):
+        raise ValueError(f"watchdog trip fade {fade_s!r} s: expected >= 0 (0 = cut at once)")
+    if not (fs > 0.0 and math.isfinite(fs)):
+        raise ValueError(f"watchdog sample rate fs={fs!r} Hz: expected > 0")
+    return int(round(float(fade_s) * float(fs)))
+
+
 class BoardWatchdog:
     """The board's end of the arm/watchdog contract, its prediction queue and the continuation
     where the queue is empty (docs/protocol.md, "The board watchdog" and "Look-ahead").
@@ -89,17 +102,11 @@ class BoardWatchdog:
 
     def __init__(self, default_timeout_s: float = WATCHDOG_DEFAULT_S,
                  fade_s: float = TRIP_FADE_DEFAULT_S, fs: float = 2000.0):
-        if not (default_timeout_s > 0.0 and math.isfinite(default_timeout_s)):
-            raise ValueError(f"watchdog default timeout {default_timeout_s!r} s: expected > 0")
-        if not (fade_s >= 0.0 and math.isfinite(fade_s)):
-            raise ValueError(f"watchdog trip fade {fade_s!r} s: expected >= 0 (0 = cut at once)")
-        if not (fs > 0.0 and math.isfinite(fs)):
-            raise ValueError(f"watchdog sample rate fs={fs!r} Hz: expected > 0")
+        self.fade_n = watchdog_fade_periods(default_timeout_s, fade_s, fs)   # 0: cut
         self.default_timeout_s = default_timeout_s
         self.timeout_s = default_timeout_s
         self.fade_s = float(fade_s)
         self.fs = float(fs)
-        self.fade_n = int(round(self.fade_s * self.fs))   # fade length in periods (0: cut)
         self.armed = False
         self.tripped = False
         self.last_feed = 0.0

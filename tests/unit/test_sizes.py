@@ -12,11 +12,7 @@ PACKAGES = ("daemon", "drivers", "lms_core", "hil_sim", "recfile", "cliutil", "b
 MODULE_MAX = 600
 FUNCTION_MAX = 120
 #: (file, function) -> why it may be longer
-EXCEPTIONS = {
-    ("hil_sim/plant_kernels.py", "_tick"):
-        "jitted; the rotor-angle/tach-edge block stays inline: as a helper the fast-math "
-        "flags rounded it differently and the speed-ramp hashes changed (its docstring)",
-}
+EXCEPTIONS: dict[tuple[str, str], str] = {}
 
 
 def _sizes():
