@@ -26,7 +26,7 @@ values.  An unannotated keyword (``plant=``, ``port=``, ``bus=``) is an object p
 (tests), not configuration.  A ``**kwargs`` parameter takes any further key (``can`` passes
 them to python-can).  Construction only checks, stores and allocates: it acquires nothing and
 compiles nothing (:meth:`open` does), so the daemon constructs a driver to validate its
-configuration.
+configuration; :func:`config_number` is the numeric keyword check the backends share.
 
 A driver never imports ``lms_core``, ``daemon`` or ``hil_sim`` (only this package).
 """
@@ -56,6 +56,20 @@ class DriverError(RuntimeError):
 
 class DriverConfigError(ValueError):
     """A driver configuration value is wrong; the message names it and what was expected."""
+
+
+def config_number(name: str, value, conv, lo: float, hi: float, what: str, span: str):
+    """A numeric driver keyword, checked: ``conv(value)`` (``int`` or ``float``) within
+    ``lo .. hi`` (NaN is not), returned converted.  Else :class:`DriverConfigError`
+    ``"<name>=<value>: expected <what>"`` when it does not convert, ``"...: expected <span>"``
+    (the converted value) when out of range.  Set-up time only."""
+    try:
+        v = conv(value)
+    except (TypeError, ValueError):
+        raise DriverConfigError(f"{name}={value!r}: expected {what}") from None
+    if not (lo <= v <= hi):
+        raise DriverConfigError(f"{name}={v!r}: expected {span}")
+    return v
 
 
 class Driver:

@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from drivers import protocol as P
-from drivers.base import Driver, DriverConfigError, DriverError
+from drivers.base import Driver, DriverConfigError, DriverError, config_number
 
 
 class SerialDriver(Driver):
@@ -51,21 +51,12 @@ class SerialDriver(Driver):
         if port is None and (not isinstance(url, str) or not url):
             raise DriverConfigError(f"url={url!r}: expected a pyserial URL or device path "
                                     "(/dev/ttyUSB0, a pty path, socket://host:port, loop://)")
-        try:
-            baudrate = int(baudrate)
-        except (TypeError, ValueError):
-            raise DriverConfigError(f"baudrate={baudrate!r}: expected an integer baud rate") from None
-        if not (1200 <= baudrate <= 20_000_000):
-            raise DriverConfigError(f"baudrate={baudrate!r}: expected 1200 .. 20000000")
+        baudrate = config_number("baudrate", baudrate, int, 1200, 20_000_000,
+                                 "an integer baud rate", "1200 .. 20000000")
         if not isinstance(rx_buffer, int) or rx_buffer < 4 * P.SAMPLE_FRAME_LEN:
             raise DriverConfigError(f"rx_buffer={rx_buffer!r}: expected an int >= {4 * P.SAMPLE_FRAME_LEN}")
-        try:
-            reconnect_s = float(reconnect_s)
-        except (TypeError, ValueError):
-            raise DriverConfigError(f"reconnect_s={reconnect_s!r}: expected seconds (0 = never)") from None
-        if not (0.0 <= reconnect_s <= 60.0):
-            raise DriverConfigError(f"reconnect_s={reconnect_s!r}: expected 0 .. 60 s (0 = never)")
-        self.reconnect_s = reconnect_s
+        self.reconnect_s = config_number("reconnect_s", reconnect_s, float, 0.0, 60.0,
+                                         "seconds (0 = never)", "0 .. 60 s (0 = never)")
         self._hangup = False
         self._next_reopen = 0.0
         self._reopens = 0

@@ -51,7 +51,7 @@ from typing import Literal
 import numpy as np
 
 from drivers import protocol as P
-from drivers.base import DRAIN, Driver, DriverConfigError
+from drivers.base import DRAIN, Driver, DriverConfigError, config_number
 
 
 def _check_speed(rpm, ramp, end) -> None:
@@ -110,12 +110,7 @@ class SimDriver(Driver):
                 raise DriverConfigError(f"inject[{i}]={spec!r}: {problem}")
         self._inject = tuple(inject)
         self._injector = None
-        try:
-            fs = float(fs)
-        except (TypeError, ValueError):
-            raise DriverConfigError(f"fs={fs!r}: expected a sample rate in Hz") from None
-        if not (math.isfinite(fs) and 1.0 <= fs <= 1e6):
-            raise DriverConfigError(f"fs={fs!r}: expected 1 .. 1e6 Hz")
+        fs = config_number("fs", fs, float, 1.0, 1e6, "a sample rate in Hz", "1 .. 1e6 Hz")
         if mode not in ("realtime", "lockstep"):
             raise DriverConfigError(f"mode={mode!r}: expected 'realtime' or 'lockstep'")
         _check_speed(rpm, rpm_ramp, rpm_end)
@@ -128,20 +123,11 @@ class SimDriver(Driver):
             raise DriverConfigError(f"pid_enabled={pid_enabled!r}: expected 4 flags (1x, 1y, "
                                     "2x, 2y)")
         realtime = mode == "realtime"
-        try:
-            fade = float(trip_fade_ms)
-        except (TypeError, ValueError):
-            raise DriverConfigError(f"trip_fade_ms={trip_fade_ms!r}: expected milliseconds") from None
-        if not (0.0 <= fade <= 1000.0):
-            raise DriverConfigError(f"trip_fade_ms={trip_fade_ms!r}: expected 0 .. 1000 ms "
-                                    "(0 = cut to zero at a watchdog trip)")
-        try:
-            fifo_s = float(fifo_s)
-        except (TypeError, ValueError):
-            raise DriverConfigError(f"fifo_s={fifo_s!r}: expected seconds") from None
-        if not (0.001 <= fifo_s <= 10.0):
-            raise DriverConfigError(f"fifo_s={fifo_s!r}: expected 0.001 .. 10 s of samples")
-        self.trip_fade_ms = fade
+        self.trip_fade_ms = config_number("trip_fade_ms", trip_fade_ms, float, 0.0, 1000.0,
+                                          "milliseconds",
+                                          "0 .. 1000 ms (0 = cut to zero at a watchdog trip)")
+        fifo_s = config_number("fifo_s", fifo_s, float, 0.001, 10.0, "seconds",
+                               "0.001 .. 10 s of samples")
         if isinstance(spin_us, bool) or not isinstance(spin_us, (int, float)) \
                 or not (0.0 <= float(spin_us) <= 1e4):
             raise DriverConfigError(f"spin_us={spin_us!r}: expected 0 .. 10000 µs")
@@ -155,7 +141,7 @@ class SimDriver(Driver):
         self._params = params
         self.plant = plant
         self._board = None
-        self._wd = P.BoardWatchdog(self._wd_us * 1e-6, fade * 1e-3, fs)
+        self._wd = P.BoardWatchdog(self._wd_us * 1e-6, self.trip_fade_ms * 1e-3, fs)
         self._t0 = 0.0
         self._samples_read = 0
 

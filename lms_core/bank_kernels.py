@@ -8,7 +8,7 @@ RT-safe: no allocation.
 
 May import: numba, :mod:`drivers.sample` (the sample layout), :mod:`lms_core.bank_layout`,
 :mod:`lms_core.bank_axis`, :mod:`lms_core.bank_auto`, :mod:`lms_core.bank_shed`,
-:mod:`lms_core.bank_ahead`, :mod:`lms_core.tach`.
+:mod:`lms_core.bank_ahead`, :mod:`lms_core.tach`, :mod:`lms_core.kernels` (``_zero_fields``).
 """
 
 from __future__ import annotations
@@ -21,18 +21,17 @@ from drivers.sample import CONTROL, N_AXES, SAMPLE_LEN, SENSOR, TACH, TACH_EDGE_
 from lms_core.bank_ahead import _lead_table
 from lms_core.bank_auto import _auto_modes
 from lms_core.bank_axis import _axis_main, _axis_pre
-from lms_core.bank_layout import (_CLAMPFRAC, _FPOS, _LATCH, _LOCK_S, _M_AXLEN, _M_N, _M_OAX, _M_OG,
-                                  _M_OIO, _M_OPATH, _M_OSET, _POS, _RPOS, _SET_OK, _SH_COUNT, _SH_K,
-                                  _SH_OVER, _SH_T, _UPOW, _UPOW_ALGO, _W0, _YHOLD, AHEAD, G_COS,
-                                  G_HORIZON, G_LEAD, G_LOOKAHEAD, G_RCOS, G_ROT, G_RSIN, G_SIN,
-                                  G_TAPS, G_TICKS, MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM,
-                                  SET_CLAMP_V, SET_CONVERGE_S, SET_DISP_LIMIT_V, SET_ERROR,
-                                  SET_ERROR_SCALE, SET_FADE_S, SET_GROWTH_LIMIT, SET_HARMONICS,
-                                  SET_LEAK, SET_MIMO, SET_MU, SET_MU_PER_REV, SET_NLMS_EPS,
-                                  SET_ORBIT_LIMIT_V, SET_PATH_MODEL, SET_REFERENCE, SET_SAT_FAULT_S,
-                                  SET_SLEW_V_PER_S, SET_WEIGHT_LIMIT, ST_FAULT, ST_SAT_S,
-                                  ST_WEIGHT_NORM)
+from lms_core.bank_layout import (_AXIS_RESET, _M_AXLEN, _M_N, _M_OAX, _M_OG, _M_OIO, _M_OPATH,
+                                  _M_OSET, _SET_OK, _W0, AHEAD, G_COS, G_HORIZON, G_LEAD,
+                                  G_LOOKAHEAD, G_RCOS, G_ROT, G_RSIN, G_SIN, G_TAPS, G_TICKS,
+                                  MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V,
+                                  SET_CONVERGE_S, SET_DISP_LIMIT_V, SET_ERROR, SET_ERROR_SCALE,
+                                  SET_FADE_S, SET_GROWTH_LIMIT, SET_HARMONICS, SET_LEAK, SET_MIMO,
+                                  SET_MU, SET_MU_PER_REV, SET_NLMS_EPS, SET_ORBIT_LIMIT_V,
+                                  SET_PATH_MODEL, SET_REFERENCE, SET_SAT_FAULT_S, SET_SLEW_V_PER_S,
+                                  SET_WEIGHT_LIMIT)
 from lms_core.bank_shed import _shed_tick
+from lms_core.kernels import _zero_fields
 from lms_core.tach import C_DT, TACH_LOCKED, TS_ANGLE, TS_OMEGA, TS_PULSE, TS_STATE, tach_tick
 
 
@@ -92,22 +91,7 @@ def _axis_reset(m, A, axl):
     """Zero the weights and reference histories, clear latched faults (RT-safe)."""
     for i in range(_W0, axl):
         m[A + i] = 0.0
-    m[A + _POS] = 0.0
-    m[A + _FPOS] = 0.0
-    m[A + _RPOS] = 0.0
-    m[A + _LATCH] = 0.0
-    m[A + ST_FAULT] = 0.0
-    m[A + ST_WEIGHT_NORM] = 0.0
-    m[A + _YHOLD] = 0.0
-    m[A + _CLAMPFRAC] = 0.0
-    m[A + ST_SAT_S] = 0.0
-    m[A + _LOCK_S] = 0.0
-    m[A + _UPOW] = 0.0
-    m[A + _UPOW_ALGO] = 0.0
-    m[A + _SH_OVER] = 0.0
-    m[A + _SH_K] = 0.0
-    m[A + _SH_T] = 0.0
-    m[A + _SH_COUNT] = 0.0
+    _zero_fields(m, A, _AXIS_RESET)
 
 
 @njit(cache=True, inline="always")

@@ -263,6 +263,9 @@ _SH_COUNT = AXIS.field("_SH_COUNT")      #   change is dropped, its two signals 
 _EAC = AXIS.field("_EAC")
 _SH_MODE = AXIS.field("_SH_MODE")
 _W0 = AXIS.size                          # the taps-long regions start here (ax_len, _w_* below)
+#: what an axis reset zeroes besides the weights and histories (``bank_kernels._axis_reset``)
+_AXIS_RESET = (_POS, _FPOS, _RPOS, _LATCH, ST_FAULT, ST_WEIGHT_NORM, _YHOLD, _CLAMPFRAC, ST_SAT_S,
+               _LOCK_S, _UPOW, _UPOW_ALGO, _SH_OVER, _SH_K, _SH_T, _SH_COUNT)
 
 RH_N = 64             # raw reference history for the filtered-x path filter
 

@@ -13,7 +13,7 @@ error path and cost a Python call).  The kernels are also valid plain Python, so
 ``NUMBA_DISABLE_JIT=1`` runs them unchanged (slowly).
 
 Owns: the FIR history, eq. 11-12, the filtered-x two-tap filter, the synchronous canceller's
-output and update, the output stage.  May import: numpy, numba (nothing of ours).
+output and update, the output stage, the zeroing of a reset's fields.  May import: numpy, numba (nothing of ours).
 
 Conventions
 -----------
@@ -236,6 +236,14 @@ def _fade_gain(gain, on, step):
         if gain < 0.0:
             gain = 0.0
     return gain
+
+
+@njit(cache=True, inline="always")
+def _zero_fields(m, base, fields):
+    """``m[base + f] = 0`` for every offset ``f`` in the tuple ``fields``: the state a reset
+    forgets (the tach's, an axis of the bank's).  RT-safe."""
+    for f in fields:
+        m[base + f] = 0.0
 
 
 @njit(cache=True)

@@ -43,6 +43,7 @@ import numpy as np
 from numba import njit
 
 from drivers.sample import TACH_THRESHOLD_V
+from lms_core.kernels import _zero_fields
 
 # --- tach state codes (TS_STATE) ---------------------------------------------------------
 TACH_NONE = 0          # no edge seen yet
@@ -87,6 +88,9 @@ _OFF_T0 = 33          # time of the first edge of that run
 _OFF_P0 = 34          # the period that ended at the run's latest edge
 _OFF_P1 = 35          # the one before it
 TACH_LEN = 40
+#: what :func:`tach_reset` zeroes besides the status (``_PREV_LEVEL``, ``_PREV_COUNT``: NaN)
+_RESET_ZERO = (_T, _LAST_ACC_T, _LAST_ANY_T, _NGOOD, _REJECT_RUN, _HAVE_EDGE, _ACCEL, _OFF_RUN,
+               _OFF_T0, _OFF_P0, _OFF_P1)
 MIN_EDGES = 8.0        # the loop memory spans at least this many revolutions
 OFF_EDGES = 3.0        # this many unpredicted edges in a row: the speed stepped, re-acquire
 #: a re-acquisition after such a run takes the acceleration the run's first and last periods
@@ -129,19 +133,9 @@ def tach_reset(g, base):
     """Forget speed, phase and history (keeps the configuration)."""
     for i in range(N_TACH_STATUS):
         g[base + i] = 0.0
-    g[base + _T] = 0.0
-    g[base + _LAST_ACC_T] = 0.0
-    g[base + _LAST_ANY_T] = 0.0
+    _zero_fields(g, base, _RESET_ZERO)
     g[base + _PREV_LEVEL] = math.nan
     g[base + _PREV_COUNT] = math.nan
-    g[base + _NGOOD] = 0.0
-    g[base + _REJECT_RUN] = 0.0
-    g[base + _HAVE_EDGE] = 0.0
-    g[base + _ACCEL] = 0.0
-    g[base + _OFF_RUN] = 0.0
-    g[base + _OFF_T0] = 0.0
-    g[base + _OFF_P0] = 0.0
-    g[base + _OFF_P1] = 0.0
 
 
 @njit(cache=True, inline="always")

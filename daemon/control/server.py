@@ -31,6 +31,7 @@ import socket
 import stat
 import threading
 import time
+from dataclasses import dataclass
 
 import structlog
 
@@ -43,21 +44,19 @@ from daemon.errors import ConfigError, ControlError
 _log = structlog.get_logger("ambd.control")
 
 
+@dataclass(slots=True, eq=False)          # eq=False: compared and hashed by identity
 class _Client:
-    __slots__ = ("peer", "writer", "sub", "sub_id", "sub_task", "sub_thread", "dropped",
-                 "events", "stalled_since", "closing")
-
-    def __init__(self, peer: dict, writer: asyncio.StreamWriter):
-        self.peer = peer
-        self.writer = writer
-        self.sub = None
-        self.sub_id = None
-        self.sub_task = None
-        self.sub_thread = None
-        self.dropped = 0
-        self.events = 0
-        self.stalled_since = None
-        self.closing = False
+    """One connection: its peer credentials, its writer and its subscription's state."""
+    peer: dict
+    writer: asyncio.StreamWriter
+    sub: object = None
+    sub_id: object = None
+    sub_task: object = None
+    sub_thread: object = None
+    dropped: int = 0
+    events: int = 0
+    stalled_since: float | None = None
+    closing: bool = False
 
 
 class ControlServer:
