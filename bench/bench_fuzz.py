@@ -43,7 +43,7 @@ the process's peak RSS before and after.  Hangs: each target runs under an inter
 
 ``python -m bench.bench_fuzz [--quick] [--n N] [--seed S]`` (exit 1 on any failure);
 in ``make bench`` through ``run(quick)``.  The small-budget versions of these fuzzers are the
-hypothesis tests in ``tests/unit/drivers/test_protocol.py`` and ``tests/unit/daemon/test_control.py``.
+hypothesis tests in ``tests/unit/drivers/test_protocol_stream.py`` and ``tests/unit/daemon/test_control_fuzz.py``.
 """
 
 from __future__ import annotations

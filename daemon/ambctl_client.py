@@ -7,7 +7,7 @@ and its two failures, :class:`CannotConnect` (the message names the socket path 
 
 Imports only the standard library: ``ambctl`` starts in a fraction of a second, and
 ``drivers`` (whose package pulls in numba through the protocol) would add more than a
-second to every command.  So :data:`AXES` is spelled here; tests/unit/daemon/test_ambctl.py checks that
+second to every command.  So :data:`AXES` is spelled here; tests/unit/daemon/test_ambctl_commands.py checks that
 it equals ``drivers.sample.AXES``.
 
 Not real-time code (a client process).

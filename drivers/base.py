@@ -82,7 +82,7 @@ class Driver:
 
     kind = "base"
     #: configuration key -> one line saying what it means (the generated docs/config.md); a
-    #: driver documents each of its :meth:`config_keys` here (tests/unit/drivers/test_drivers.py checks)
+    #: driver documents each of its :meth:`config_keys` here (tests/unit/daemon/test_config.py checks)
     config_doc: dict[str, str] = {}
 
     # --- configuration (class-level: no instance, nothing opened) --------------------------

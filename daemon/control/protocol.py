@@ -9,7 +9,7 @@ the client goes (or sends ``unsubscribe``).  The protocol and every command are 
 
 Owns: the command list, :func:`parse_request` (one line -> a validated :class:`Request`, or a
 :class:`RequestError` naming the field, the value and what was expected; fuzzed by
-tests/unit/daemon/test_control.py and bench/bench_fuzz.py) and the reply encoding (:func:`encode`,
+tests/unit/daemon/test_control_fuzz.py and bench/bench_fuzz.py) and the reply encoding (:func:`encode`,
 :func:`ok_reply`, :func:`error_reply`).  Imports only the standard library and
 ``drivers.sample`` (the axis names).  Not real-time code.
 """
@@ -34,7 +34,7 @@ MAX_SUBSCRIBE_HZ = 100_000.0
 
 
 # ------------------------------------------------------------------------------------------
-# request parsing (pure; fuzzed by tests/unit/daemon/test_control.py)
+# request parsing (pure; fuzzed by tests/unit/daemon/test_control_fuzz.py)
 
 class RequestError(Exception):
     """A request that cannot be served; ``id`` is the request's id when it could be read."""

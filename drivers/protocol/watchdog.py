@@ -2,7 +2,7 @@
 
 Owns :class:`BoardWatchdog`, the reference model of docs/protocol.md, "The board watchdog" and
 "Look-ahead", shared by the sim driver and the HIL bench's Python board (the firmware's
-``amb_board.c`` is the same state machine, checked call for call by tests/unit/firmware/test_firmware.py).
+``amb_board.c`` is the same state machine, checked call for call by tests/unit/firmware/test_firmware_sequences.py).
 Pure Python on preallocated lists: RT-safe after construction.  Imports ``drivers.sample``
 and ``drivers.protocol.layout``.
 """

@@ -2,7 +2,7 @@
  * index, the 1x continuation, the trip fade, ARM/DISARM, and the sample FIFO
  * (docs/protocol.md "The board watchdog", "Look-ahead").  The reference model is
  * drivers.protocol.BoardWatchdog; this is the same state machine in float32, call for call
- * (tests/unit/firmware/test_firmware.py runs both on the same sequences).  No heap: every table is inside
+ * (tests/unit/firmware/test_firmware_sequences.py runs both on the same sequences).  No heap: every table is inside
  * the structs, sized at compile time. */
 #ifndef AMB_BOARD_H
 #define AMB_BOARD_H

@@ -2,7 +2,7 @@
  *
  * Frames are little-endian and fixed size; this file packs and unpacks them byte by byte (no
  * struct overlay, no unaligned access), so it is endian- and alignment-independent.  The
- * executable reference is drivers/protocol/ (codec.py, stream.py); tests/unit/firmware/test_firmware.py checks that both agree.
+ * executable reference is drivers/protocol/ (codec.py, stream.py); tests/unit/firmware/test_firmware_codec.py checks that both agree.
  * No heap, no OS, no floating point beyond float32 (the decoded record for the host is double).
  */
 #ifndef AMB_WIRE_H

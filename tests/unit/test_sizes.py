@@ -1,6 +1,7 @@
 """Issue 13's size limits, checked on the code itself: no module of the packages over 600 lines,
 no function over 120 (a jitted kernel may exceed it only when a comment gives the reason: the
-exceptions below name it).  A newcomer should be able to read one module as one concern."""
+exceptions below name it), and no test module (``tests/``: the test files and their shared
+helpers) over 600 lines either.  A newcomer should be able to read one module as one concern."""
 
 from __future__ import annotations
 
@@ -26,6 +27,13 @@ def _sizes():
                 if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                     functions.append((rel, node.name, node.end_lineno - node.lineno + 1))
     return modules, functions
+
+
+def test_no_test_module_over_600_lines():
+    tests = [(p.relative_to(ROOT).as_posix(), p.read_text().count("\n"))
+             for p in sorted((ROOT / "tests").rglob("*.py"))]
+    assert len(tests) > 50
+    assert [t for t in tests if t[1] > MODULE_MAX] == []
 
 
 def test_no_module_over_600_lines():
