@@ -270,6 +270,10 @@ _TD_S = AXIS.field("_TD_S")              #   touchdown hold left (s; state TOUCH
 _TD_COUNT = AXIS.field("_TD_COUNT")      #   since construction or reset (Bank.touchdown_count),
 _SH_TDN = AXIS.field("_SH_TDN")          #   the open block's touchdown ticks
 _W0 = AXIS.size                          # the taps-long regions start here (ax_len, _w_* below)
+#: what an axis reset zeroes besides the weights and histories (``bank_kernels._axis_reset``)
+_AXIS_RESET = (_POS, _FPOS, _RPOS, _LATCH, ST_FAULT, ST_WEIGHT_NORM, _YHOLD, _CLAMPFRAC, ST_SAT_S,
+               _LOCK_S, _UPOW, _UPOW_ALGO, _SH_OVER, _SH_K, _SH_T, _SH_COUNT, _SH_AGE, _TD_NOW,
+               _TD_S, _TD_COUNT)
 
 RH_N = 64             # raw reference history for the filtered-x path filter
 

@@ -3,7 +3,8 @@
 Two layers, in the manner of stumpy: each kernel is a private ``@njit(cache=True)`` function
 (``_push``, ``_fir_output`` ...) that works on caller-owned preallocated arrays, allocates
 nothing and checks nothing (real-time safe when called from jitted code: the bank's tick and
-:mod:`lms_core.offline`'s loops call these); each has a public wrapper of the same name without
+:mod:`lms_core.offline`'s loops call these, and the plant's input stage ``hil_sim.plant_kernels``
+calls :func:`_clamp`, guarded by :func:`lms_core.numba_cache.guard_frozen`); each has a public wrapper of the same name without
 the underscore (``push``, ``fir_output`` ...) for Python callers, which checks the arguments
 first — arrays 1-D float64 and long enough for the offsets given, indices integers in range,
 scalars finite — and raises ``ValueError`` naming the argument, its value and what was
@@ -12,7 +13,7 @@ error path and cost a Python call).  The kernels are also valid plain Python, so
 ``NUMBA_DISABLE_JIT=1`` runs them unchanged (slowly).
 
 Owns: the FIR history, eq. 11-12, the filtered-x two-tap filter, the synchronous canceller's
-output and update, the output stage.  May import: numpy, numba (nothing of ours).
+output and update, the output stage, the zeroing of a reset's fields.  May import: numpy, numba (nothing of ours).
 
 Conventions
 -----------
@@ -235,6 +236,14 @@ def _fade_gain(gain, on, step):
         if gain < 0.0:
             gain = 0.0
     return gain
+
+
+@njit(cache=True, inline="always")
+def _zero_fields(m, base, fields):
+    """``m[base + f] = 0`` for every offset ``f`` in the tuple ``fields``: the state a reset
+    forgets (the tach's, an axis of the bank's).  RT-safe."""
+    for f in fields:
+        m[base + f] = 0.0
 
 
 @njit(cache=True)
