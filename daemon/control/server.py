@@ -68,6 +68,9 @@ class ControlServer:
     RT-safe (nor needs to be: this never runs in the hard loop).
     """
 
+    #: how long a refused connection waits for the client's request before it closes (s)
+    REFUSE_LINGER_S = 1.0
+
     def __init__(self, api, path: str, mode: int = 0o660, group: int | str | None = None,
                  max_line: int = 65536, max_clients: int = 64, *, call_timeout: float = 300.0,
                  write_timeout: float = 10.0, stall_timeout: float = 30.0,
@@ -302,16 +305,12 @@ class ControlServer:
             if reason is not None:
                 self.stats["refused"] += 1
                 _log.warning("control connection refused", **peer)
-                self._write(client, error_reply(None, "permission denied: " + reason))
-                await self._drain_quietly(writer)
-                writer.close()
+                await self._refuse(client, reader, "permission denied: " + reason)
                 return
             if len(self._clients) >= self.max_clients:
                 self.stats["too_many"] += 1
-                self._write(client, error_reply(None, f"too many clients ({self.max_clients} "
-                                                      "connected); try again later"))
-                await self._drain_quietly(writer)
-                writer.close()
+                await self._refuse(client, reader, f"too many clients ({self.max_clients} "
+                                                   "connected); try again later")
                 return
             self._clients.add(client)
             await self._serve(client, reader)
@@ -325,11 +324,18 @@ class ControlServer:
                 self._close_client(client)
             self._tasks.discard(task)
 
-    async def _drain_quietly(self, writer) -> None:
+    async def _refuse(self, client: _Client, reader: asyncio.StreamReader, message: str) -> None:
+        """Tell a refused client why, then close -- after its first request has arrived (or
+        ``REFUSE_LINGER_S``): closed at once, a client whose request was still on its way got
+        EPIPE on its send (or its reply discarded by the reset), never the reason."""
+        self._write(client, error_reply(None, message))
         try:
-            await asyncio.wait_for(writer.drain(), 1.0)
+            await asyncio.wait_for(client.writer.drain(), self.REFUSE_LINGER_S)
+            client.writer.write_eof()
+            await asyncio.wait_for(reader.readline(), self.REFUSE_LINGER_S)
         except Exception:
             pass
+        client.writer.close()
 
     async def _serve(self, client: _Client, reader: asyncio.StreamReader) -> None:
         buf = bytearray()

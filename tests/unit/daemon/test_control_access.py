@@ -8,6 +8,7 @@ import json
 import os
 import socket
 import stat
+import time
 
 import pytest
 
@@ -42,8 +43,9 @@ def test_socket_mode_and_group(sock_dir):
     assert not os.path.exists(srv.path)          # removed on stop
 
 
-def _child_connect(path, uid, gid, groups=()):
-    """Fork; the child drops to uid/gid and tries the socket. Returns what it saw."""
+def _child_connect(path, uid, gid, groups=(), send_after_s=0.0):
+    """Fork; the child drops to uid/gid and tries the socket (sending its request
+    ``send_after_s`` after the connect). Returns what it saw."""
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:      # child
@@ -56,6 +58,7 @@ def _child_connect(path, uid, gid, groups=()):
                 s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
                 s.settimeout(30)
                 s.connect(path)
+                time.sleep(send_after_s)
                 s.sendall(b'{"id":1,"cmd":"version"}\n')
                 data = b""
                 while b"\n" not in data:
@@ -101,6 +104,17 @@ def test_peer_outside_mode_and_group_is_refused(sock_dir):
         os.chmod(srv.path, 0o666)
         r = _child_connect(srv.path, NOBODY, NOBODY)
         assert r["ok"] is False and "permission denied" in r["error"] and "uid 65534" in r["error"]
+        assert srv.stats["refused"] == 1
+
+
+def test_a_refused_client_that_sends_late_still_reads_the_reason(sock_dir):
+    """The server waits for the refused client's request before it closes: closed at once,
+    a request sent 0.3 s after the connect met EPIPE, and the client never learnt why."""
+    os.chmod(sock_dir, 0o755)
+    with ControlServer(FakeAPI(), os.path.join(sock_dir, "c.sock"), mode=0o660, group=4242) as srv:
+        os.chmod(srv.path, 0o666)
+        r = _child_connect(srv.path, NOBODY, NOBODY, send_after_s=0.3)
+        assert r.get("ok") is False and "permission denied" in r["error"], r
         assert srv.stats["refused"] == 1
 
 
