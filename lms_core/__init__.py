@@ -20,13 +20,28 @@ from pathlib import Path
 _HERE = Path(__file__).resolve().parent
 
 
+def _numba_subdir(root: Path) -> Path:
+    """The directory numba's ``NUMBA_CACHE_DIR`` locator gives this package's kernels: the
+    source directory's name plus the sha1 of its absolute path ("lms_core_<sha1>"; numba
+    ``_CacheLocator.get_suitable_cache_subpath``, from the module's ``__file__``)."""
+    src = os.path.dirname(os.path.abspath(__file__))
+    return root / f"{os.path.basename(src)}_{hashlib.sha1(src.encode()).hexdigest()}"
+
+
 def _cache_dirs() -> list[Path]:
     dirs = [_HERE / "__pycache__"]
     env = os.environ.get("NUMBA_CACHE_DIR")
     if env:
         # numba keeps one directory per source directory below NUMBA_CACHE_DIR, named after
-        # the directory plus a hash of its full path ("lms_core_<sha1>")
+        # the directory plus a hash of its full path ("lms_core_<sha1>"); this checkout's is
+        # made now, so that its stamp is there before the first kernel is saved: created later
+        # by numba, stamp-less, the next process to import lms_core took the fresh entries for
+        # stale ones and removed them (a clean clone compiled every kernel twice)
         root = Path(env)
+        try:
+            _numba_subdir(root).mkdir(parents=True, exist_ok=True)
+        except OSError:
+            pass
         dirs.extend(p for p in root.glob("lms_core_*") if p.is_dir())
     return dirs
 
@@ -52,7 +67,11 @@ def _check_numba_cache() -> None:
                 except OSError:
                     pass
             try:
-                stamp.write_text(digest + "\n")
+                # whole or not at all: a process that read half a stamp would remove the
+                # entries another one just saved
+                tmp = stamp.with_name(f"{stamp.name}.{os.getpid()}.tmp")
+                tmp.write_text(digest + "\n")
+                os.replace(tmp, stamp)
             except OSError:
                 pass
     except OSError:  # a read-only install: numba falls back to its own behaviour
