@@ -4,9 +4,12 @@
 
 #include <string.h>
 
-/* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor (check 0x29B1). */
+/* CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final xor (check 0x29B1).
+ * The table from the polynomial at compile time; each shift names its operand twice (the
+ * conditional form named it three times: 3^8 copies per entry, 111 MB after the preprocessor
+ * and ~15 s of every compile of this file; 2^8 now). */
 static const uint16_t crc_table[256] = {
-#define C1(c) ((uint16_t)(((c) & 0x8000u) ? (((c) << 1) ^ 0x1021u) : ((c) << 1)))
+#define C1(c) ((uint16_t)((((c) << 1) ^ ((((c) >> 15) & 1u) * 0x1021u)) & 0xFFFFu))
 #define C2(c) C1(C1(c) & 0xFFFFu)
 #define C4(c) C2(C2(c) & 0xFFFFu)
 #define C8(c) ((uint16_t)(C4(C4(c) & 0xFFFFu) & 0xFFFFu))
