@@ -20,18 +20,27 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m daemon.demo
 
+# two parts: the tests not marked realtime over TEST_WORKERS xdist workers (CPU-bound, no wall
+# clock: the 2 cores in parallel), then the realtime ones (wall-clock 2 kHz beside a busy
+# process per core, pty/CAN, QEMU) in one process, one at a time; both run whatever the first
+# gave, each prints its slowest 30 (pyproject addopts), the exit status is the worse of the two
+TEST_WORKERS ?= 2
 test: $(STAMP) firmware-host firmware-tools
-	$(BIN)/python -m pytest -q
+	@rc=0; \
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not realtime" || rc=$$?; \
+	$(BIN)/python -m pytest -q -p no:xdist -m realtime || { r=$$?; [ $$rc -ne 0 ] || rc=$$r; }; \
+	exit $$rc
 
 # while developing: the suite without the tests marked realtime (wall-clock 2 kHz, pty/CAN,
 # QEMU) or slow (closed-loop runs of seconds); the markers are declared in pyproject.toml
 test-fast: $(STAMP) firmware-host firmware-tools
-	$(BIN)/python -m pytest -q -m "not realtime and not slow"
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not realtime and not slow"
 
 # --- firmware/ (docs/firmware.md) ----------------------------------------------------------------
-# the C core as a shared library for amb-hil serve --board c and the conformance tests (system cc)
+# the C core as a shared library for amb-hil serve --board c and the conformance tests (system cc),
+# and the fuzz harness (ASan/UBSan) its tests run: built here once, not by two xdist workers at once
 firmware-host:
-	$(MAKE) -s -C firmware host
+	$(MAKE) -s -C firmware host fuzz
 
 # the cross toolchain and QEMU from the OS packages (CI: a fresh Debian machine, as root);
 # nothing is installed when both are already there

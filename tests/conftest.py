@@ -12,6 +12,11 @@ Set ``AMB_TEST_NOISE=0`` to run without them (e.g. to compare).  Before the firs
 starts, ``numba_warm`` (once per session) runs ``ambd --sim --lockstep`` for a second so that
 the numba cache holds the plant, bank and loop kernels: a cold compile beside the busy
 processes takes minutes, and the tests are about real time, not about compiling.
+
+``make test`` runs the suite in two parts: ``-m "not realtime"`` over two xdist workers, then
+``-m realtime`` in one process, one test at a time.  Collection fails on a test that asks for
+the noise without the ``realtime`` marker, and on realtime tests selected in a run split over
+more than one xdist worker.
 """
 
 from __future__ import annotations
@@ -33,13 +38,33 @@ def pytest_configure(config):
                                        "(conftest.py)")
 
 
+NOISE_FIXTURES = ("cpu_noise", "cpu_noise_module")
+
+
 def pytest_collection_modifyitems(config, items):
+    # a run beside the self-made noise is a real-time run: marked so, it never runs in the
+    # parallel part of `make test` (the busy processes would load the other worker's tests)
+    unmarked = [i.nodeid for i in items if set(NOISE_FIXTURES) & set(getattr(i, "fixturenames", ()))
+                and i.get_closest_marker("realtime") is None]
+    if unmarked:
+        raise pytest.UsageError(f"tests using {' or '.join(NOISE_FIXTURES)} must be marked "
+                                f"realtime (pyproject.toml): {unmarked}")
     if not JIT_OFF:
         return
     skip = pytest.mark.skip(reason=NEEDS_JIT_REASON)
     for item in items:
         if item.get_closest_marker("needs_jit") is not None:
             item.add_marker(skip)
+
+
+def pytest_collection_finish(session):
+    # the real-time tests one at a time (issue 10): never in a run split over xdist workers
+    # (`make test` runs them in a second, serial pytest; `-m "not realtime"` in parallel)
+    workers = getattr(session.config, "workerinput", {}).get("workercount", 1)
+    rt = [i.nodeid for i in session.items if i.get_closest_marker("realtime") is not None]
+    if workers > 1 and rt:
+        raise pytest.UsageError(f"{len(rt)} realtime test(s) selected in a run over {workers} "
+                                f"xdist workers; run them without -n (-m realtime): {rt[:5]}")
 
 
 @pytest.fixture(scope="session")

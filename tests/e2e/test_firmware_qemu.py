@@ -24,7 +24,10 @@ from bench._procs import AmbdProc
 
 from hil_sim import cboard as C
 
-pytestmark = [pytest.mark.realtime, pytest.mark.timeout(600)]
+#: the armed/trip run is a real-time one (``realtime``: never beside another); the cost count is
+#: QEMU's instruction count (``-icount``), the same on a busy machine, so it runs in the
+#: parallel part of ``make test``
+pytestmark = [pytest.mark.timeout(600)]
 QEMU = "qemu-system-arm"
 # The sample rate of the smoke test.  QEMU's PL011 model receives at most its 16-byte FIFO per
 # turn of QEMU's event loop: about 24 kB/s on this shared machine, not the 132 kB/s of commands
@@ -110,6 +113,7 @@ ATTEMPTS = 3
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_qemu_board_armed_by_ambd_then_trips_and_fades_when_ambd_dies(tmp_path):
     """Repeated (at most ATTEMPTS) only when another process had the board's pty open: then the
     board's counters are not ambd's alone."""

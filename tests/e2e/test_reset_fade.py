@@ -18,7 +18,9 @@ from daemon.ambctl_client import Client
 from lms_core.measure import sync_amplitude
 from recfile import read_record
 
-pytestmark = [pytest.mark.needs_jit, pytest.mark.slow, pytest.mark.timeout(600)]
+#: ``realtime``: ambd in real time, its record asserted complete (no missing tick): never
+#: beside another test (``make test`` runs these one at a time)
+pytestmark = [pytest.mark.needs_jit, pytest.mark.slow, pytest.mark.realtime, pytest.mark.timeout(600)]
 
 FS = 2000.0
 FADE_S = 0.05          # the bank's default fade_s (lms_core.bank DEFAULT_SETTINGS)

@@ -37,8 +37,8 @@ pytestmark = [pytest.mark.realtime, pytest.mark.needs_jit, pytest.mark.slow, pyt
 T20_SLACK_S = 0.1
 
 
-#: one case in the suite (each run is ~50 s of board time, the shed at 45 s: a minute of the
-#: suite's ~10): the natural imbalance with both changes at once; the bench table
+#: one case in the suite (each run is ~30 s of board time, the shed at 25 s: bench/_shed_rt.py
+#: T_SHED): the natural imbalance with both changes at once; the bench table
 #: (``bench/bench_envelope.py`` ``_shed_rt_section``) runs all six
 @pytest.mark.parametrize("imbalance,factor,phase_deg", [("natural", 0.3, 90.0)])
 def test_mass_shed_through_the_daemon_in_real_time(tmp_path, cpu_noise, imbalance, factor, phase_deg):
