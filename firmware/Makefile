@@ -56,19 +56,28 @@ $(QEMU_ELF): $(QEMU_SRC) $(CORE_H) cortexm/cm4.h cortexm/uart_ring.h qemu/lm3s69
 	$(ARM_CC) $(ARM_FLAGS) -DAMB_FS=$(QEMU_FS)u -Tqemu/lm3s6965.ld -o $@ $(QEMU_SRC) $(ARM_LD)
 
 # instructions per sample on the emulated M4F: the self-test image (a PC inside the firmware)
-# under qemu -icount shift=0 (1 ns of virtual time per instruction; SysTick counts 12 MHz)
-QEMU_COST_S ?= 6
+# under qemu -icount shift=0 (1 ns of virtual time per instruction; SysTick counts 12 MHz).
+# QEMU runs until its health log has a complete line with at least QEMU_COST_N samples (past
+# the self-test's first stall and re-arm at 5,000), at most QEMU_COST_S s: the same figures on
+# a quiet or a busy machine (a fixed 6 s reached 5,000 samples at 20 kHz on a busy one, and
+# the log's last line could be cut mid-number); the line read is never the log's last one
+QEMU_COST_S ?= 120
+QEMU_COST_N ?= 6000
 qemu-cost: | $(BUILD)
 	@for fs in 2000 20000; do \
 	  $(ARM_CC) $(ARM_FLAGS) -DAMB_FS=$${fs}u -DAMB_SELFTEST=1 -Tqemu/lm3s6965.ld \
 	    -o $(BUILD)/ambalance-qemu-cost-$$fs.elf $(QEMU_SRC) -nostdlib -Wl,--gc-sections -Lcortexm -lgcc || exit 1; \
-	  rm -f $(BUILD)/cost-$$fs.log; \
-	  timeout -k 1 $(QEMU_COST_S) qemu-system-arm -M lm3s6965evb -cpu cortex-m4 -icount shift=0 -nographic \
+	  log=$(BUILD)/cost-$$fs.log; rm -f $$log; \
+	  qemu-system-arm -M lm3s6965evb -cpu cortex-m4 -icount shift=0 -nographic \
 	    -monitor none -kernel $(BUILD)/ambalance-qemu-cost-$$fs.elf -serial null \
-	    -serial file:$(BUILD)/cost-$$fs.log >/dev/null 2>&1; \
-	  tail -n 1 $(BUILD)/cost-$$fs.log | tr ' ' '\n' | awk -F= -v fs=$$fs ' \
+	    -serial file:$$log >/dev/null 2>&1 & pid=$$!; n=0; \
+	  until sed '$$d' $$log 2>/dev/null | awk -F'isr_n=' -v m=$(QEMU_COST_N) 'NF > 1 && $$2 + 0 >= m { f = 1 } END { exit !f }'; do \
+	    if [ $$n -ge $$(( $(QEMU_COST_S) * 10 )) ] || ! kill -0 $$pid 2>/dev/null; then break; fi; \
+	    sleep 0.1; n=$$((n + 1)); done; \
+	  kill $$pid 2>/dev/null; wait $$pid 2>/dev/null; \
+	  sed '$$d' $$log | grep 'isr_n=' | tail -n 1 | tr ' ' '\n' | awk -F= -v fs=$$fs -v m=$(QEMU_COST_N) -v s=$(QEMU_COST_S) ' \
 	    {v[$$1]=$$2} END { k=1e9/12e6; \
-	      if (v["isr_n"] == 0 || v["cmd_n"] == 0) { print "qemu-cost: no samples or no commands at " fs " Hz"; exit 1 } \
+	      if (v["isr_n"] < m || v["cmd_n"] == 0) { printf "qemu-cost: %d samples, %d commands at %d Hz within %d s; expected at least %d samples and a command\n", v["isr_n"], v["cmd_n"], fs, s, m; exit 1 } \
 	      printf "qemu-cost %d Hz: sample interrupt %.0f instructions mean, %.0f max (%d samples); command %.0f mean, %.0f max (%d commands); budget at 170 MHz %d cycles\n", \
 	        fs, v["isr_ct_sum"]*k/v["isr_n"], v["isr_ct_max"]*k, v["isr_n"], v["cmd_ct_sum"]*k/v["cmd_n"], v["cmd_ct_max"]*k, v["cmd_n"], 170e6/fs }' || exit 1; \
 	done

@@ -25,8 +25,8 @@ from bench._procs import AmbdProc
 from hil_sim import cboard as C
 
 #: the armed/trip run is a real-time one (``realtime``: never beside another); the cost count is
-#: QEMU's instruction count (``-icount``), the same on a busy machine, so it runs in the
-#: parallel part of ``make test``
+#: QEMU's instruction count (``-icount``, run to a sample count: firmware/Makefile qemu-cost),
+#: the same on a busy machine, so it runs in the parallel part of ``make test``
 pytestmark = [pytest.mark.timeout(600)]
 QEMU = "qemu-system-arm"
 # The sample rate of the smoke test.  QEMU's PL011 model receives at most its 16-byte FIFO per
