@@ -444,7 +444,9 @@ def test_injected_death_is_seen_as_loss(tmp_path, bench):
         n = 0
         while True:
             drv.write(cmd)
-            if not drv.read(sample, 0.02):
+            # a lockstep bench answers at once; the timeout only has to outlast a bench held
+            # off the CPU (20 ms did not always, beside another test): the death is in ticks
+            if not drv.read(sample, 0.5):
                 break
             n += 1
     assert proc.wait(5) == -signal.SIGKILL
