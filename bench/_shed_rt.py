@@ -39,10 +39,8 @@ CONVERGE_S = 0.2
 #: board time of the shed: ambd must be up, the tach locked, BASELINE_S recorded and the LMS on
 #: ARMED_BEFORE_S before it (run_shed fails naming the start-up time otherwise).  Measured on the
 #: shared 2-core machine, warm numba cache, one busy process per core: ambd up with a locked
-#: tach 6.4-33.1 s after the bench's ready line (a CI run and other helpers on the same 2 cores).
-#: 25 s leaves 23.7 s for that (45 s was 20 s of the suite's time spent waiting); a later start
-#: raises LateStart, and the test runs again with the shed later (the same figures)
-T_SHED = 25.0
+#: tach 6.4-33.1 s after the bench's ready line (a CI run and other helpers on the same 2 cores)
+T_SHED = 45.0
 AFTER_S = 1.2           # record this long after the shed
 BASELINE_S = 0.3        # uncontrolled rows before the enable
 #: the runout windows, every STEP_S: 0.2 s (the daemon summary's runout window), not

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from bench._shed_rt import AXES, T_SHED, TARGET_S, LateStart, run_shed, shed_figures
+from bench._shed_rt import AXES, TARGET_S, LateStart, run_shed, shed_figures
 
 pytestmark = [pytest.mark.realtime, pytest.mark.needs_jit, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -37,17 +37,23 @@ pytestmark = [pytest.mark.realtime, pytest.mark.needs_jit, pytest.mark.slow, pyt
 T20_SLACK_S = 0.1
 
 
-#: one case in the suite (each run is ~30 s of board time, the shed at 25 s: bench/_shed_rt.py
-#: T_SHED): the natural imbalance with both changes at once; the bench table
+#: the shed in the suite's run: 25 s of board time, not the bench table's T_SHED (45 s, where
+#: a late start fails its row): ambd up with a locked tach 6.4-33.1 s after the bench's ready
+#: line on the shared machine, 58 s once (docs/lms.md); a later start raises LateStart and the
+#: run goes again with the shed later (the same figures).  45 s was 20 s of waiting every run.
+T_SHED_SUITE = 25.0
+
+
+#: one case in the suite (each run is ~30 s of board time): the natural imbalance with both changes at once; the bench table
 #: (``bench/bench_envelope.py`` ``_shed_rt_section``) runs all six
 @pytest.mark.parametrize("imbalance,factor,phase_deg", [("natural", 0.3, 90.0)])
 def test_mass_shed_through_the_daemon_in_real_time(tmp_path, cpu_noise, imbalance, factor, phase_deg):
     try:
-        run = run_shed(tmp_path / "a", imbalance, factor, phase_deg)
+        run = run_shed(tmp_path / "a", imbalance, factor, phase_deg, t_shed=T_SHED_SUITE)
     except LateStart as late:
         # ambd came up after the bench's scheduled shed (a loaded host: 99.8 s to a locked tach
         # once, 6-33 s usually): a timing bound, widened once -- the shed later, same figures
-        later = max(2 * T_SHED, late.up_s + 30.0)
+        later = max(2 * T_SHED_SUITE, late.up_s + 30.0)
         print(f"{late}; again with the shed at {later:g} s")
         run = run_shed(tmp_path / "b", imbalance, factor, phase_deg, t_shed=later)
     # the run is usable: the daemon's record is complete (a supervisor that fell behind loses
