@@ -138,6 +138,7 @@ READY_TIMEOUT_S = 240.0    # a cold numba cache on a busy 2-core machine
 
 
 @pytest.mark.slow
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_ambd_ready_watchdog_reload_and_stop_under_a_service_manager(manager):
     """READY=1 only after the loop is ticking; WATCHDOG=1 at the half period; SIGHUP with a
     bad file → RELOADING=1, refused, READY=1 again and still running; SIGTERM → STOPPING=1 and
@@ -183,6 +184,7 @@ def test_ambd_ready_watchdog_reload_and_stop_under_a_service_manager(manager):
 
 
 @pytest.mark.slow
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_watchdog_pings_stop_when_the_loop_dies(manager):
     """Kill the hard-loop process: the supervisor must stop feeding the watchdog at once (so
     systemd would act even if the supervisor hung afterwards) and exit non-zero, which is what

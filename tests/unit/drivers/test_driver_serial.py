@@ -238,6 +238,7 @@ def test_write_lead_int_or_array_and_bad_values():
 
 
 # --- serial over a real pty (in process: the test plays the board) ----------------------------
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_serial_pty_round_trip_and_timeout(tmp_path):
     import tty
     master, slave = os.openpty()
@@ -322,6 +323,7 @@ def test_serial_hot_path_keeps_no_allocations(tmp_path):
         os.close(slave)
 
 
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_serial_socket_url_and_exclusive_pty(tmp_path):
     """socket:// goes through pyserial's generic read path; a pty opened twice with exclusive
     access fails with a clear error naming the URL."""
@@ -364,6 +366,7 @@ def test_serial_socket_url_and_exclusive_pty(tmp_path):
         os.close(slave)
 
 
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_garbage_flood_cannot_outlast_the_timeout():
     """A continuous stream of junk and duplicates: each read still ends by its deadline."""
     import threading

@@ -266,6 +266,7 @@ def test_sim_real_plant_pc_silent_for_good_fade_vs_cut():
     assert dev_cut >= 2.0 * dev_fade            # the cut's kick, the fade's none
 
 
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_sim_realtime_paces_and_keeps_every_sample_for_a_late_reader():
     """Samples come at their due instants t0 + k/fs: never faster than the board makes them;
     a late reader finds every sample it missed waiting in the board's FIFO, in order, at once
