@@ -156,8 +156,6 @@ class _HardLoop:
         self.arm_pending = False  # the next command written goes with the ARM flag
         self.trip_run = 0         # tripped samples in a row (the board's trip fade position)
         self.trip_fade_n = max(1.0, round(P.TRIP_FADE_DEFAULT_S * fs))
-        self.ramp = 1.0           # the ceiling on the bank's fade gain after a trip (rises to 1)
-        self.ramp_step = 1.0 / max(1.0, self.REARM_FADE_S * fs)
         self.fs = float(fs)
         self.reset_gain = np.full(N_AXES, -1.0)   # an axis' reset fading out (< 0: none)
         self.reset_step = np.zeros(N_AXES)
@@ -344,17 +342,6 @@ class _HardLoop:
                     bank.status[:, self.ST_FADE] = 0.0
                     self.rearm_at = 0
         self.last_bseq = bseq
-        if self.ramp < 1.0:
-            # back in after a trip, slower than the bank's own fade: the board's 20 ms trip
-            # fade set the rotor ringing in its rigid-body modes (45-70 Hz), and a 50 ms ramp
-            # straight back up on top of that swing (a stall that ended mid-fade) reached the
-            # 145 um guard (CAN, 50 ms stalls: displacement_limit); the ceiling rises over
-            # REARM_FADE_S, and the bank does not adapt until it is at full gain
-            self.ramp = min(1.0, self.ramp + self.ramp_step)
-            fade = bank.status
-            for a in range(N_AXES):
-                if fade[a, self.ST_FADE] > self.ramp:
-                    fade[a, self.ST_FADE] = self.ramp
         if self.resetting:
             self._resetting()
         if holding:
@@ -392,12 +379,15 @@ class _HardLoop:
                 if ahead > 0.0:
                     k += ahead * self.fs
             g = max(0.0, 1.0 - k / self.trip_fade_n)
-        fade = self.bank.status
-        for a in range(N_AXES):
-            if fade[a, self.ST_FADE] > g:
-                fade[a, self.ST_FADE] = g
-        if g < self.ramp:
-            self.ramp = g
+        # back in from there over REARM_FADE_S, slower than the bank's own fade: the board's
+        # 20 ms trip fade set the rotor ringing in its rigid-body modes (45-70 Hz), and a 50 ms
+        # ramp straight back up on top of that swing (a stall that ended mid-fade) reached the
+        # 145 um guard (CAN, 50 ms stalls: displacement_limit).  The cap is the bank's, so the
+        # predictions follow it: a board that plays a far row (its commands still late while
+        # the loop works through the backlog) gets the capped gain, not the bank's own 50 ms
+        # rise (+0.38 at a lead of 38: 0 -> 45 % of the correction at once, a kick past the
+        # guard over CAN when the bench stalled 50 ms)
+        self.bank.cap_fade(g, self.REARM_FADE_S)
         self.arm_pending = True
 
     def _ident_step(self) -> None:

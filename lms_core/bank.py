@@ -103,8 +103,8 @@ from lms_core.bank_layout import *  # noqa: F401,F403 - the public columns and c
 from lms_core.bank_layout import (_M_AXLEN, _M_HDR, _M_N, _M_OAX, _M_OG, _M_OIO, _M_OPATH, _M_OSET,
                                   _M_PLEN, _SH_COUNT, _TD_COUNT, AHEAD, ALGO_FXLMS, ALGO_PAPER, ALGO_SYNC,
                                   DEFAULT_SETTINGS, ERR_AUTO, ERR_DISPLACEMENT, ERR_FORCE,
-                                  FAULT_NAMES, G_AHEAD, G_HOLD, G_HORIZON, G_LEAD, G_LEN,
-                                  G_LOOKAHEAD, G_PATHVER, G_ROT, G_TAPS, MAX_HORIZON,
+                                  FAULT_NAMES, G_AHEAD, G_FADE_CAP, G_FADE_CAP_STEP, G_HOLD,
+                                  G_HORIZON, G_LEAD, G_LEN, G_LOOKAHEAD, G_PATHVER, G_ROT, G_TAPS, MAX_HORIZON,
                                   MAX_PATH_FREQS, N_SETTINGS, N_STATUS, PATH_FIR, PATH_GAIN,
                                   REF_PULSE, REF_PULSE_ZERO_MEAN, REF_SINE, SET_ALGORITHM,
                                   SET_ENABLE, SET_ERROR, SET_HARMONICS, SET_MIMO, SET_MU,
@@ -192,6 +192,7 @@ class Bank:
         #: command (protocol v3 ``lead``).  Read-only by convention.
         self.lead = self._g[G_LEAD:G_LEAD + 1]
         self._g[G_HORIZON] = AHEAD
+        self._g[G_FADE_CAP] = 1.0
         #: float64[1] view: cos(ω·dt), the 1× tone's rotation over one period, while the tach is
         #: locked (NaN otherwise or with the look-ahead off).  Sent with the command (``rot``)
         #: so the board can continue the correction past the look-ahead and fade it out along
@@ -280,6 +281,25 @@ class Bank:
         over ``fade_s`` as on a fault, but no fault code; clearing it fades back in with the
         weights kept.  The daemon holds while the link is degraded."""
         self._g[G_HOLD] = 1.0 if on else 0.0
+
+    def cap_fade(self, gain: float, seconds: float) -> None:
+        """RT-safe: cap every axis's fade gain at ``gain`` (0..1; a lower cap than the one in
+        force replaces it, a higher one does not), the cap rising back to 1 over ``seconds``.
+        An axis fading in rises at the slower of its own ``fade_s`` and the cap, and adapts
+        only at full gain.  The predictions (:attr:`ahead`) follow the cap as it will be in
+        their periods: a board that plays a far row while the cap rises gets the gain the
+        bank will have then, not the faster rise of ``fade_s``.  The daemon caps after a
+        board watchdog trip, at the board's fade position (``daemon.hardloop``)."""
+        g = self._g
+        gain = min(max(float(gain), 0.0), 1.0)
+        if gain < g[G_FADE_CAP]:
+            g[G_FADE_CAP] = gain
+        g[G_FADE_CAP_STEP] = 1.0 / max(1.0, float(seconds) * self.fs)
+
+    @property
+    def fade_cap(self) -> float:
+        """The fade cap in force this tick (1: none; :meth:`cap_fade`)."""
+        return float(self._g[G_FADE_CAP])
 
     @property
     def holding(self) -> bool:
@@ -392,6 +412,7 @@ class Bank:
         self.sample[:] = new_sample()
         self.out[:] = 0.0
         self.set_hold(False)
+        self._g[G_FADE_CAP] = 1.0
         self._g[G_HORIZON] = horizon
         self.set_lookahead(lookahead)
         self.apply(saved)

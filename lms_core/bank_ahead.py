@@ -240,31 +240,47 @@ def _fir_near(m, S, A, G, hmask, taps, omega, dt):
 
 
 @njit(cache=True, inline="always")
-def _stage_rows(m, base, y0, y1, y2, y3, lead, on, gain, fade_step, clamp_v, slew_step, o):
+def _next_gain(g, on, fade_step, cap):
+    """The fade gain one period on: one step of the fade, never above that period's cap."""
+    g = K._fade_gain(g, on, fade_step)
+    return cap if g > cap else g
+
+
+@njit(cache=True, inline="always")
+def _stage_rows(m, base, y0, y1, y2, y3, lead, on, gain, fade_step, cap, cap_step, clamp_v,
+                slew_step, o):
     """The output stage over the four rows: the fade L steps on (a ramp in progress; at 0 or 1
-    it stays), the first row's slew over L periods from this tick's output ``o``, each next row
-    one period's slew from the row before."""
-    g = K._fade_gain(gain, on, fade_step)
+    it stays), under the fade cap as it rises ``cap_step`` per period (Bank.cap_fade: the
+    board plays the row in a later period, when the cap is higher but not yet 1), the first
+    row's slew over L periods from this tick's output ``o``, each next row one period's slew
+    from the row before."""
+    cap += cap_step
+    g = _next_gain(gain, on, fade_step, cap)
     if lead > 1:
         for _ in range(lead - 1):
             if (on and g >= 1.0) or (not on and g <= 0.0):
                 break
-            g = K._fade_gain(g, on, fade_step)
+            cap += cap_step
+            g = _next_gain(g, on, fade_step, cap)
     p = K._output_stage(y0, o, g, clamp_v, lead * slew_step) if math.isfinite(y0) else math.nan
     m[base] = p
-    g = K._fade_gain(g, on, fade_step)
+    cap += cap_step
+    g = _next_gain(g, on, fade_step, cap)
     p = K._output_stage(y1, p, g, clamp_v, slew_step) if math.isfinite(y1) else math.nan
     m[base + N_AXES] = p
-    g = K._fade_gain(g, on, fade_step)
+    cap += cap_step
+    g = _next_gain(g, on, fade_step, cap)
     p = K._output_stage(y2, p, g, clamp_v, slew_step) if math.isfinite(y2) else math.nan
     m[base + 2 * N_AXES] = p
-    g = K._fade_gain(g, on, fade_step)
+    cap += cap_step
+    g = _next_gain(g, on, fade_step, cap)
     p = K._output_stage(y3, p, g, clamp_v, slew_step) if math.isfinite(y3) else math.nan
     m[base + 3 * N_AXES] = p
 
 
 @njit(cache=True)
-def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_step, o, omega, dt):
+def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, cap, cap_step, clamp_v, slew_step,
+           o, omega, dt):
     """Predict this axis's output for the AHEAD (= 4) periods n+L .. n+L+3 (L = the lead,
     ``m[G + G_LEAD]``) into ``m[G + G_AHEAD + j*4 + a]``, j = 0..3 (RT-safe).
 
@@ -274,7 +290,9 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
     pulse train from where the angle wraps (pulse references).  FIR modes sum the history where
     the tap reaches back to sample n or before and the predicted reference after it.  The fade
     continues as it is going (``on``) for L+j steps, then clamp and slew as in the output stage
-    (the first row may move L·slew from this tick's output, each next row one slew).  Exact for a
+    under the fade cap as it rises (``cap``, ``cap_step``: Bank.cap_fade), then clamp and slew
+    as in the output stage (the first row may move L·slew from this tick's output, each next
+    row one slew).  Exact for a
     constant speed and unchanged weights — what the board needs for a period whose command is
     late (docs/protocol.md, "Look-ahead").  L = 1 is the unrolled four-row form.
     """
@@ -292,4 +310,5 @@ def _ahead(m, a, S, A, G, algo, hmask, taps, on, gain, fade_step, clamp_v, slew_
         y0, y1, y2, y3 = _fir_far(m, S, A, G, hmask, taps, lead, omega, dt)
     else:
         y0, y1, y2, y3 = _fir_near(m, S, A, G, hmask, taps, omega, dt)
-    _stage_rows(m, base, y0, y1, y2, y3, lead, on, gain, fade_step, clamp_v, slew_step, o)
+    _stage_rows(m, base, y0, y1, y2, y3, lead, on, gain, fade_step, cap, cap_step, clamp_v,
+                slew_step, o)

@@ -35,7 +35,8 @@ from lms_core.bank_layout import (_ASLOW, _BASE_OK, _CLAMPFRAC, _DC0, _DCF, _DCS
                                   FAULT_NONFINITE_INPUT, FAULT_NONFINITE_STATE,
                                   FAULT_SATURATION_TIMEOUT, FAULT_SENSOR_STUCK,
                                   FAULT_TACH_IMPLAUSIBLE, FAULT_TACH_LOST, FAULT_WEIGHT_LIMIT,
-                                  G_HOLD, G_LOOKAHEAD, G_PATHVER, G_SIN, MAX_HARMONICS, MODE_LIMIT,
+                                  G_FADE_CAP, G_FADE_CAP_STEP, G_HOLD, G_LOOKAHEAD, G_PATHVER,
+                                  G_SIN, MAX_HARMONICS, MODE_LIMIT,
                                   PATH_FIR, REF_PULSE, REF_PULSE_ZERO_MEAN, RH_N, SET_ALGORITHM,
                                   SET_CLAMP_V, SET_CONVERGE_S, SET_DISP_LIMIT_V, SET_ENABLE,
                                   SET_ERROR, SET_ERROR_SCALE, SET_FADE_S, SET_GROWTH_LIMIT,
@@ -446,6 +447,9 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
 
     running = en and m[A + _LATCH] == 0.0 and fault_now == 0 and tach_ok and m[G + G_HOLD] == 0.0
     gain = K._fade_gain(m[A + ST_FADE], running, fade_step)
+    cap = m[G + G_FADE_CAP]
+    if gain > cap:            # the daemon's cap after a board watchdog trip (Bank.cap_fade)
+        gain = cap
     m[A + ST_FADE] = gain
     adapting = running and gain >= 1.0 and math.isfinite(e) and m[A + _SH_K] == 0.0
 
@@ -474,6 +478,6 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     m[A + ST_CORRECTION_V] = o
     if m[G + G_LOOKAHEAD] != 0.0:
         _ahead(m, a, S, A, G, algo, hmask, taps, running and m[A + _LATCH] == 0.0, gain, fade_step,
-               clamp_v, slew_step, o, omega, dt)
+               cap, m[G + G_FADE_CAP_STEP], clamp_v, slew_step, o, omega, dt)
     _axis_state(m, A, en, fault_now, adapting, saturated, dt)
     return o

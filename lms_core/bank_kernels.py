@@ -24,9 +24,10 @@ from lms_core.bank_axis import _axis_main, _axis_pre
 from lms_core.bank_layout import (_CLAMPFRAC, _FPOS, _LATCH, _LOCK_S, _M_AXLEN, _M_N, _M_OAX, _M_OG,
                                   _M_OIO, _M_OPATH, _M_OSET, _POS, _RPOS, _SET_OK, _SH_AGE, _SH_COUNT,
                                   _SH_K, _SH_OVER, _SH_T, _TD_COUNT, _TD_NOW, _TD_S, _UPOW,
-                                  _UPOW_ALGO, _W0, _YHOLD, AHEAD, G_COS,
-                                  G_HORIZON, G_LEAD, G_LOOKAHEAD, G_RCOS, G_ROT, G_RSIN, G_SIN,
-                                  G_TAPS, G_TICKS, MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM,
+                                  _UPOW_ALGO, _W0, _YHOLD, AHEAD, G_COS, G_FADE_CAP,
+                                  G_FADE_CAP_STEP, G_HORIZON, G_LEAD, G_LOOKAHEAD, G_RCOS, G_ROT,
+                                  G_RSIN, G_SIN, G_TAPS, G_TICKS, MAX_HARMONICS, N_SETTINGS,
+                                  SET_ALGORITHM,
                                   SET_CLAMP_V, SET_CONVERGE_S, SET_DISP_LIMIT_V, SET_ERROR,
                                   SET_ERROR_SCALE, SET_FADE_S, SET_GROWTH_LIMIT, SET_HARMONICS,
                                   SET_LEAK, SET_MIMO, SET_MU, SET_MU_PER_REV, SET_NLMS_EPS,
@@ -187,6 +188,10 @@ def _bank_tick(m, sample, out):
                             O_A + p * axl, P, G, taps, tstate, omega, pulse, dt)
     m[G + G_ROT] = r1 if (tach_ok and m[G + G_LOOKAHEAD] != 0.0) else math.nan
     m[G + G_TICKS] += 1.0
+    cap = m[G + G_FADE_CAP]
+    if cap < 1.0:             # Bank.cap_fade: the cap rises back to 1
+        cap += m[G + G_FADE_CAP_STEP]
+        m[G + G_FADE_CAP] = cap if cap < 1.0 else 1.0
 
 
 @njit(cache=True)
