@@ -64,7 +64,10 @@ class BoardWatchdog:
     ``fade_n = round(fade_s * fs)`` periods (period k = 1, 2, ... of the fade gets
     ``(fade_n - k) / fade_n``, so period ``fade_n`` and everything after it is exactly zero).
     ``fade_s = 0``: zero at once.  A command without ARM does not bring the outputs back; an
-    ARM ends the fade (outputs = its corr); a DISARM zeroes at once.
+    ARM ends the fade (outputs = its corr), and the continuation, where a later period needs
+    it, goes on from the level the fade had reached (the history it extrapolates is scaled by
+    that period's fade gain, ``(fade_n - k) / fade_n``), not from the full correction the fade
+    started from; a DISARM zeroes at once.
 
     Call :meth:`output_for` once per period of the board's sample clock (``n`` + 1 each call).
     A call for the same ``n`` again re-evaluates that period (a real board does on a command
@@ -152,6 +155,16 @@ class BoardWatchdog:
             self._pflags = 0
             return False
         if flags & CMD_ARM:
+            if self.fading:
+                # re-armed mid-fade: the continuation goes on from the level the fade reached
+                # (its history scaled by the fade gain), not from the full correction the fade
+                # started from -- a late first command would step the rotor back up to it
+                g = (self.fade_n - self._fade_k) / self.fade_n
+                for h in (self._v, self._v1, self._v2):
+                    h[0] *= g
+                    h[1] *= g
+                    h[2] *= g
+                    h[3] *= g
             self.armed = True
             self.tripped = False
             self.fading = False

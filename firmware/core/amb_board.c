@@ -49,6 +49,14 @@ void amb_wd_command(amb_wd_t *wd, const amb_cmd_t *cmd, int64_t now_ns)
         return;
     }
     if (cmd->flags & AMB_CMD_ARM) {
+        if (wd->fading) {   /* re-armed mid-fade: continue from the level the fade reached */
+            float g = (float)(wd->fade_n - wd->fade_k) / (float)wd->fade_n;
+            for (int a = 0; a < AMB_N_AXES; a++) {
+                wd->v[a] *= g;
+                wd->v1[a] *= g;
+                wd->v2[a] *= g;
+            }
+        }
         wd->armed = 1;
         wd->tripped = wd->fading = 0;
         wd->timeout_ns = cmd->wd_us ? (int64_t)cmd->wd_us * 1000 : wd->default_timeout_ns;
