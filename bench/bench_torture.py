@@ -54,6 +54,8 @@ ENABLE_AT = 0.5
 QUIET_S = 56.0           # the quiet runs: 60 s in all (issue 10: serial and CAN, 60 s at 2 kHz)
 RECOVERED_X = 100.0      # issue 10: back to >= 100x ...
 RECOVERY_S = 1.0         # ... within 1 s of a 100 ms stall
+SHORT_STALL_MS = 20      # issue 10: a loop stopped <= 20 ms once a second: >= 500x, no fault;
+                         # longer (the 50 ms watchdog and past it): the 100 ms stall's target
 TRANSPORTS = ("sim", "serial", "can")
 
 
@@ -200,8 +202,35 @@ def _run(tmp: Path, transport: str, case: str, stalls_ms, per_window: int,
         res.update(summary=summary, bench=b, figures=figures(summary, d.poller.obs, b),
                    windows=_window_rows(d.poller.obs, stopper, _fault_times(d)) if stopper else [],
                    stopper_warning=stopper.warning if stopper else None)
-        res["failures"] = failures(res["figures"])
+        # the runout-rise target is the quiet and busy runs' (60 s, nothing stalled on purpose);
+        # a run that stalls its loop or bench is judged per window by the stall targets
+        res["failures"] = failures(res["figures"], ("samples",) if plan else TARGETS)
+        res["failures"] += [f"{w['ms']} ms stalls: {m}" for w in res["windows"]
+                            for m in _window_misses(w)]
         return res
+
+
+def _window_misses(w: dict) -> list[str]:
+    """The issue 10 stall target a window misses (``w`` a row of :func:`_window_rows`): stalls
+    of at most SHORT_STALL_MS: >= TARGET_ATTENUATION at the window's end and no fault; longer
+    ones (at or past the board watchdog, 50 ms): back to >= RECOVERED_X within RECOVERY_S of
+    every stall and no fault (a displacement_limit latches until its auto-reset)."""
+    if "note" in w:
+        return [w["note"]]
+    out = []
+    if w["ms"] <= SHORT_STALL_MS:
+        if not (w["att"] is not None and w["att"] >= TARGET_ATTENUATION):
+            out.append(f"{_fmt(w['att'], '{:.0f}×')} at the end < {TARGET_ATTENUATION:g}×")
+    elif w["recovered_s"] is None:
+        out.append(f"not back to ≥ {RECOVERED_X:g}× within {RECOVERY_S:g} s")
+    if w["faults"]:
+        out.append(f"{w['faults']} fault{'s' if w['faults'] > 1 else ''}")
+    return out
+
+
+def _window_target(ms: int) -> str:
+    return (f"≥ {TARGET_ATTENUATION:g}×, no fault" if ms <= SHORT_STALL_MS
+            else f"≥ {RECOVERED_X:g}× in {RECOVERY_S:g} s, no fault")
 
 
 def _stop_all(stopper, d, bench) -> None:
@@ -220,8 +249,19 @@ def _fmt(v, spec="{:.0f}", none="—"):
     return none if v is None else spec.format(v)
 
 
-def _missed(fails: list[str], f: dict) -> str:
-    """The targets a run missed, short: which, and by how much."""
+def _missed(fails: list[str], f: dict, windows=()) -> str:
+    """The targets a run missed, short: which, and by how much (``windows``: a stalled run's,
+    judged by the stall targets instead of the end attenuation and the runout rise)."""
+    if windows:
+        bad = [f"{w['ms']} ms" for w in windows if _window_misses(w)]
+        out = [f"the stall target in the {', '.join(bad)} window{'s' if len(bad) > 1 else ''}"] \
+            if bad else []
+        if any(m.startswith("samples") for m in fails):
+            s = f["samples"]
+            out.append(f"processed {100.0 * s['processed'] / max(s['sent'], 1):.2f} % < "
+                       f"{PROCESSED_MIN * 100:g} %")
+        return ("misses: " + "; ".join(out)) if out else \
+            "meets the stall targets (the runout rise is the quiet runs' target)"
     if not fails:
         return "meets the targets"
     s = f["samples"]
@@ -244,18 +284,20 @@ def _run_rows(res: dict) -> list[str]:
     """Table rows of one run: its windows (cases a, c), then the end of the run."""
     t, case = res["transport"], res["case"]
     if "error" in res:
-        return [f"| {case} | {t} | — | FAILED: {res['error'][:200]} |||||||"]
+        return [f"| {case} | {t} | — | FAILED: {res['error'][:200]} ||||||||"]
     rows = []
     for w in res["windows"]:
         if "note" in w:
-            rows.append(f"| {case} | {t} | {w['ms']} | {w['note']} |||||||")
+            rows.append(f"| {case} | {t} | {w['ms']} | {w['note']} ||||||||")
             continue
         back = ("not within 1 s" if w.get("recovered_s") is None
                 else f"{w['recovered_s']:.2f} s")
+        miss = _window_misses(w)
+        verdict = ("misses: " + "; ".join(miss)) if miss else "meets"
         rows.append(f"| {case} | {t} | {w['ms']} ({_fmt(w['real_ms'], '{:.1f}')}) × {w['stalls']} | "
                     f"{_fmt(w['att'], '{:.0f}×')} | {_fmt(w.get('lowest_x'), '{:.0f}×')} | {back} | "
                     f"{w['worst_um']:.3f} | {_fmt(w['unbridged'])} | "
-                    f"{w['lost']} | {w['faults']} |")
+                    f"{w['lost']} | {w['faults']} | {_window_target(w['ms'])}: {verdict} |")
     f = res["figures"]
     s = f["samples"]
     label = {"a": "end of run", "c": "end of run", "b": "busy, whole run",
@@ -263,8 +305,8 @@ def _run_rows(res: dict) -> list[str]:
     att = "—" if any(v is None for v in f["attenuation"].values()) else f"{f['attenuation_min']:.0f}×"
     rows.append(f"| {case} | {t} | **{label}** | **{att}** | | | "
                 f"{_fmt(f['worst_runout_um'], '{:.3f}')} (×{_fmt(f['rise_max'], '{:.1f}')}) | "
-                f"{_fmt(s['periods_unbridged'])} | {s['lost']} of {s['sent']} | "
-                f"{_missed(res['failures'], f)} |")
+                f"{_fmt(s['periods_unbridged'])} | {s['lost']} of {s['sent']} | | "
+                f"{_missed(res['failures'], f, res['windows'])} |")
     return rows
 
 
@@ -315,15 +357,21 @@ def run(quick: bool = False) -> str:
         "axes), unbridged periods, samples lost, axis faults raised; *lowest* and *back to "
         f"≥ {RECOVERED_X:g}×*: over the second after each stall of the window, the lowest "
         "status attenuation and the longest time from a stall's end until it stays at or above "
-        f"{RECOVERED_X:g}× (the target for a 100 ms stall: within 1 s, no fault). Bold rows: the run's end "
+        f"{RECOVERED_X:g}×. Each window is judged by issue 10's target for its stall: at most "
+        f"{SHORT_STALL_MS} ms, ≥ {TARGET_ATTENUATION:g}× at the window's end and no fault; "
+        f"longer (at or past the board's 50 ms watchdog), a fade-out, back to ≥ {RECOVERED_X:g}× "
+        f"within {RECOVERY_S:g} s of every stall and no fault. Bold rows: the run's end "
         "(`--summary-json`: attenuation from the recorded volts, min over the axes; worst "
-        f"runout from {SETTLE_S:g} s after the enable, × its settled value; the targets of "
-        "bench/_figures.py). Stall column: asked ms (longest real ms) × stalls. "
+        f"runout from {SETTLE_S:g} s after the enable, × its settled value). The quiet and "
+        "busy runs are judged by the targets of bench/_figures.py (end attenuation, samples "
+        "processed, runout never above twice its settled value); a stalled run by its "
+        "windows and the samples processed (its runout rise is shown, not judged: it stalls "
+        "on purpose). Stall column: asked ms (longest real ms) × stalls. "
         "Reproduce: `python -m bench.run --only bench_torture [--quick]`.",
         "",
         "| case | transport | stall ms | attenuation at end | lowest | back to ≥ 100× "
-        "| worst runout µm | unbridged periods | samples lost | faults / targets |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| worst runout µm | unbridged periods | samples lost | faults | target: verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         lines += _run_rows(r)
