@@ -99,20 +99,55 @@ def _config(tmp: Path, fs: float) -> Path:
     return cfg
 
 
-def _ambd(cfg: Path, seconds: float, *args: str) -> dict:
-    res = subprocess.run(
-        [str(BIN / "ambd"), "--config", str(cfg), "--seconds", str(seconds), "--enable-at", "1",
-         "--priority", str(PRIORITY), "--no-control", "--summary-json", "--log-format", "json",
-         *args],
-        capture_output=True, text=True, timeout=seconds + 300, cwd=ROOT,
-    )
-    if res.returncode != 0:
-        tail = res.stderr.strip().splitlines()[-1][-300:] if res.stderr.strip() else ""
-        raise RuntimeError(f"ambd exited {res.returncode}: {tail}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+def _ambd(cfg: Path, seconds: float, *args: str, poll: bool = False) -> dict:
+    """One ``ambd --summary-json`` run; its summary.  ``poll``: with a control socket whose
+    ``status`` is polled every 20 ms (``bench._procs.Poller``), and the runout after settling
+    judged on those polls (``bench._figures.runout_after_settling``) put in the summary as
+    ``_runout`` (per axis ``settled_um``, ``worst_um``, ``rise``) and ``_rise_max``."""
+    cmd = [str(BIN / "ambd"), "--config", str(cfg), "--seconds", str(seconds), "--enable-at", "1",
+           "--priority", str(PRIORITY), "--summary-json", "--log-format", "json", *args]
+    if not poll:
+        res = subprocess.run(cmd + ["--no-control"], capture_output=True, text=True,
+                             timeout=seconds + 300, cwd=ROOT)
+        out, err, rc = res.stdout, res.stderr, res.returncode
+    else:
+        from bench._figures import runout_after_settling
+        from bench._procs import Poller, wait_control
+        sock = str(cfg.parent / f"ambd-{time.monotonic_ns() % 10**9}.sock")
+        proc = subprocess.Popen(cmd + ["--socket", sock], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        errs: list[str] = []
+        th = threading.Thread(target=lambda: errs.extend(proc.stderr), daemon=True)
+        th.start()
+        poller = None
+        try:
+            wait_control(proc, sock, 660.0, poll_s=0.05, error=RuntimeError,
+                         exited=lambda rc_: f"ambd exited {rc_}").close()
+            poller = Poller(sock, period_s=0.02)
+            poller.start()
+            out = proc.communicate(timeout=seconds + 300)[0]
+        finally:
+            if poller is not None:
+                poller.stop_evt.set()
+                poller.join(5)
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        th.join(5)
+        err, rc = "".join(errs), proc.returncode
+    if rc != 0:
+        tail = err.strip().splitlines()[-1][-300:] if err.strip() else ""
+        raise RuntimeError(f"ambd exited {rc}: {tail}")
+    s = json.loads(out.strip().splitlines()[-1])
+    if poll:
+        ro = runout_after_settling(poller.obs, s)
+        rises = [v["rise"] for v in ro.values() if v["rise"] is not None]
+        s["_runout"] = ro
+        s["_rise_max"] = max(rises) if rises else None
+    return s
 
 
-def _with_bench(cfg: Path, fs: float, seconds: float, transport: str) -> dict:
+def _with_bench(cfg: Path, fs: float, seconds: float, transport: str, poll: bool = False) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="ambbench-"))
     link = tmp / "board"
     chan = f"239.74.{os.getpid() % 200 + 20}.{int(fs) % 250 + 1}"
@@ -138,7 +173,7 @@ def _with_bench(cfg: Path, fs: float, seconds: float, transport: str) -> dict:
     try:
         if not ready.wait(180):
             raise RuntimeError(f"amb-hil serve did not come up: {''.join(err)[-300:]}")
-        s = _ambd(cfg, seconds, *drv)
+        s = _ambd(cfg, seconds, *drv, poll=poll)
     finally:
         bench.send_signal(signal.SIGTERM)
         try:
@@ -162,6 +197,24 @@ def _att(s: dict) -> tuple[float | None, str]:
     return min(vals), " / ".join(f"{v:.0f}" for v in vals)
 
 
+def _rise(s: dict) -> str:
+    """The runout-rise cell: the worst 1× runout after settling over its settled value (the
+    largest over the axes; issue 10's target <= RISE_MAX), with the axis and the two figures;
+    — where the run was not polled."""
+    from bench._figures import RISE_MAX
+    ro = s.get("_runout")
+    if ro is None:
+        return "—"
+    r = {a: v for a, v in ro.items() if v["rise"] is not None}
+    if not r:
+        return "no polls after settling"
+    a = max(r, key=lambda k: r[k]["rise"])
+    v = r[a]
+    ok = "meets" if v["rise"] <= RISE_MAX else "misses"
+    return (f"×{v['rise']:.2f} ({a}: {v['worst_um']:.3f} / {v['settled_um']:.3f} µm; "
+            f"≤ {RISE_MAX:g}: {ok})")
+
+
 def _row(fs, secs, what, s, cy) -> str:
     lp = s["loop"]
     w = lp["wake_latency_us"]
@@ -170,20 +223,26 @@ def _row(fs, secs, what, s, cy) -> str:
     dl = "—" if lp.get("deadline_misses") is None else str(lp["deadline_misses"])
     cys = f"{cy['p50']:.0f} / {cy['p99']:.0f} / {cy['p999']:.0f} / {cy['max']:.0f}" if cy else "—"
     return (f"| {fs:.0f} | {what} | {secs:.0f} | {'—' if mn is None else f'{mn:.0f}×'} | {all4} | "
+            f"{_rise(s)} | "
             f"{', '.join(faults) or 'none'} | {lp['samples_sent']} | {lp['samples_processed']} | "
             f"{lp['samples_lost']} | {lp['commands_late']} | {lp['periods_unbridged']} | {dl} | "
             f"{w['p50']:.0f} / {w['p99']:.0f} / {w['p999']:.0f} / {w['max']:.0f} | {cys} |")
 
 
-def run(quick: bool = False) -> str:
+def run(quick: bool = False, only_links: bool = False) -> str:
+    """The table (``only_links``: the 2 kHz serial and CAN rows alone, the ones that carry the
+    runout rise)."""
     exe = _ensure_cyclictest()
     long_s = 10.0 if quick else 60.0
     short_s = 5.0 if quick else 15.0
+    links = [("serial (pty)", long_s, "serial"), ("CAN (udp_multicast)", long_s, "can")]
     plan = [(2000.0, [("sim real time", short_s, ("--sim",)), ("sim lockstep", short_s, ("--sim", "--lockstep")),
-                      ("serial (pty)", long_s, "serial"), ("CAN (udp_multicast)", long_s, "can")]),
+                      *links]),
             (10000.0, [("sim real time", short_s, ("--sim",)), ("sim lockstep", short_s, ("--sim", "--lockstep")),
                        ("serial (pty)", short_s, "serial")]),
             (20000.0, [("sim real time", short_s, ("--sim",)), ("serial (pty)", short_s, "serial")])]
+    if only_links:
+        plan = [(2000.0, links)]
     lines = [
         "## Real time: the balancer on this host vs. lockstep and vs. cyclictest",
         "",
@@ -194,12 +253,18 @@ def run(quick: bool = False) -> str:
         "arrived); late = periods the board bridged with a prediction; unbridged = periods with "
         "neither a fresh command nor a prediction. Wake latency (µs): the loop's, against "
         f"`cyclictest -m -p{PRIORITY} --policy=fifo -i <period>` run for the same time right after "
-        "(lockstep has no deadline: —). Reproduce: `python -m bench.run --only bench_realtime`.",
+        "(lockstep has no deadline: —). Runout rise (the serial and CAN runs at 2 kHz, "
+        "issue 10's \"after settling, runout never above twice its settled value\"): the "
+        "worst 1× runout from 2 s after the enable to the stop over its settled value "
+        "(`status` polled every 20 ms; bench/_figures.py: the settled value is the median "
+        "of the first 0.5 s, never below runout before / 500), the largest over the axes. "
+        "Reproduce: `python -m bench.run --only bench_realtime` (the serial and CAN rows "
+        "alone: `python -m bench.bench_realtime --only-links`).",
         "",
-        "| fs | run | s | attenuation (min) | 1x / 1y / 2x / 2y | faults | sent | processed | lost "
-        "| late | unbridged | deadline misses | wake p50 / p99 / p99.9 / max | cyclictest p50 / p99 / "
-        "p99.9 / max |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| fs | run | s | attenuation (min) | 1x / 1y / 2x / 2y | runout rise | faults | sent "
+        "| processed | lost | late | unbridged | deadline misses | wake p50 / p99 / p99.9 / max "
+        "| cyclictest p50 / p99 / p99.9 / max |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     if exe is None:
         lines.insert(4, "cyclictest (rt-tests) is not available here: no OS reference column.\n")
@@ -210,7 +275,7 @@ def run(quick: bool = False) -> str:
             try:
                 cfg = _config(tmp, fs)
             except Exception as exc:  # noqa: BLE001
-                lines.append(f"| {fs:.0f} | identification FAILED: {str(exc)[:200]} |||||||||||||")
+                lines.append(f"| {fs:.0f} | identification FAILED: {str(exc)[:200]} ||||||||||||||")
                 continue
             period = int(round(1e6 / fs))
             got = {}
@@ -218,11 +283,11 @@ def run(quick: bool = False) -> str:
                 try:
                     if isinstance(how, tuple):
                         s = _ambd(cfg, secs, *how)
-                    else:
-                        s = _with_bench(cfg, fs, secs, how)
+                    else:       # the long runs at 2 kHz: the runout rise too
+                        s = _with_bench(cfg, fs, secs, how, poll=fs == 2000.0)
                 except Exception as exc:  # noqa: BLE001 - report, keep going
                     lines.append(f"| {fs:.0f} | {what} | {secs:.0f} | FAILED: "
-                                 f"{str(exc).splitlines()[0][:200]} |||||||||||")
+                                 f"{str(exc).splitlines()[0][:200]} ||||||||||||")
                     continue
                 cy = _cyclictest(exe, period, secs) if (exe and "lockstep" not in what) else None
                 lines.append(_row(fs, secs, what, s, cy))
@@ -237,4 +302,4 @@ def run(quick: bool = False) -> str:
 
 
 if __name__ == "__main__":
-    print(run(quick="--quick" in sys.argv))
+    print(run(quick="--quick" in sys.argv, only_links="--only-links" in sys.argv))
