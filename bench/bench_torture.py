@@ -40,8 +40,8 @@ from pathlib import Path
 
 from bench.bench_realtime import PRIORITY as REF_PRIO
 from bench.bench_realtime import _cyclictest, _ensure_cyclictest
-from bench._figures import (AXES, PROCESSED_MIN, RISE_MAX, SETTLE_S, TARGET_ATTENUATION, failures,
-                            figures, status_counts)
+from bench._figures import (AXES, PROCESSED_MIN, RISE_MAX, SETTLE_S, TARGET_ATTENUATION, TARGETS,
+                            failures, figures, status_counts)
 from bench._procs import AmbdProc, ServeProc, busy_cores, mcast_group, warm_numba_cache
 
 ROOT_USER = os.geteuid() == 0
