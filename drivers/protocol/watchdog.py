@@ -64,8 +64,9 @@ class BoardWatchdog:
     ``fade_n = round(fade_s * fs)`` periods (period k = 1, 2, ... of the fade gets
     ``(fade_n - k) / fade_n``, so period ``fade_n`` and everything after it is exactly zero).
     ``fade_s = 0``: zero at once.  A command without ARM does not bring the outputs back; an
-    ARM ends the fade (outputs = its corr), and the continuation, where a later period needs
-    it, goes on from the level the fade had reached (the history it extrapolates is scaled by
+    ARM ends the fade (outputs = its corr; an ARM whose ``rot`` is NaN keeps the ``rot`` the
+    board had), and the continuation, where a later period needs it, goes on from the level
+    the fade had reached (the history it extrapolates is scaled by
     that period's fade gain, ``(fade_n - k) / fade_n``), not from the full correction the fade
     started from; a DISARM zeroes at once.
 
@@ -182,7 +183,13 @@ class BoardWatchdog:
         c[3] = o[3] = c3
         self.cmd_seq = int(seq) & _M32 if seq >= 0 else -1
         r = float(rot)
-        self.rot = r if -ROT_LIMIT <= r <= ROT_LIMIT else math.nan
+        if -ROT_LIMIT <= r <= ROT_LIMIT:
+            self.rot = r
+        elif not flags & CMD_ARM:
+            self.rot = math.nan
+        # (an ARM without a rot -- Driver.arm(): zero, NaN -- leaves the rot as it was: landing
+        # in a period of its own, before the PC's command, a re-arm mid-fade would hold the
+        # faded value, and the continuation after it ran out of phase: 0.87 V over CAN)
         ld = lead
         self.lead = int(ld) if 1 <= ld <= MAX_LEAD and ld == int(ld) else 0
         return self.cmd_seq >= 0 and self.lead > 0

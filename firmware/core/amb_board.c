@@ -70,7 +70,10 @@ void amb_wd_command(amb_wd_t *wd, const amb_cmd_t *cmd, int64_t now_ns)
     copy4(wd->out, cmd->corr);
     wd->cmd_seq = cmd->seq;
     wd->seq_known = 1;
-    wd->rot = (cmd->rot >= -1.0f && cmd->rot <= 1.0f) ? cmd->rot : AMB_NANF;
+    if (cmd->rot >= -1.0f && cmd->rot <= 1.0f)
+        wd->rot = cmd->rot;
+    else if (!(cmd->flags & AMB_CMD_ARM))   /* an ARM without a rot keeps the board's */
+        wd->rot = AMB_NANF;
     wd->lead = (cmd->lead >= 1 && cmd->lead <= AMB_MAX_LEAD) ? cmd->lead : 0;
     if (!wd->lead)
         return;

@@ -86,3 +86,42 @@ def test_rearm_mid_fade_continues_from_the_faded_level_not_the_full_correction(f
             f"the faded level {g * full:.3f} V")
         if g > 0.2:                             # and it does continue (not a cut to zero)
             assert worst >= 0.8 * g * full, (type(wd).__name__, worst, g * full)
+
+
+def test_an_arm_that_lands_alone_in_a_period_keeps_the_rotation():
+    """Over CAN the daemon's ARM (``Driver.arm()``: zero correction, rot NaN) and the command
+    after it are two frames; a board period can fall between them.  The ARM must not take the
+    board's rot away: the period it lands in held the faded value (rot unknown), and the
+    continuation after it ran from two equal values -- out of phase with the rotor until the
+    PC's rows landed (0.87 V on the 1x sensor over CAN after a 50 ms stall, against 0.2 V)."""
+    fade_done = 17
+    for wd in _boards():
+        n = 0
+        wd.command(*_corr(0), P.CMD_ARM, 0, 0.0, seq=0, rot=ROT, lead=1)
+        for n in range(1, 200):
+            wd.command(*_corr(n), 0, 0, n / FS, seq=n, rot=ROT, lead=1)
+            wd.check(n / FS)
+            wd.output_for(n)
+        tripped_at = None
+        while tripped_at is None or n - tripped_at + 1 < fade_done:
+            n += 1
+            if wd.check(n / FS):
+                tripped_at = n
+            wd.output_for(n)
+        g = (round(0.02 * FS) - fade_done) / round(0.02 * FS)
+        # the ARM alone (seq: the newest sample the PC read, 8 periods back), one period, then
+        # the command (late: its rows past), then the board alone
+        wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 0, n / FS, seq=n - 8, rot=math.nan, lead=1)
+        n += 1
+        wd.check(n / FS)
+        wd.output_for(n)
+        seq = n - 9
+        wd.command(*_corr(seq, g), 0, 0, n / FS, seq=seq, rot=ROT, lead=1)
+        worst = 0.0
+        for k in range(1, 7):
+            wd.check((n + k) / FS)
+            o = np.array(wd.output_for(n + k))
+            worst = max(worst, float(np.abs(o - _corr(n + k, g)).max()))
+        assert worst < 0.02 * AMP.max(), (
+            f"{type(wd).__name__}: after an ARM alone in a period, the continuation is off the "
+            f"faded correction by {worst:.3f} V (the faded amplitude {g * AMP.max():.3f} V)")
