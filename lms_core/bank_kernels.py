@@ -22,14 +22,14 @@ from lms_core.bank_ahead import _lead_table
 from lms_core.bank_auto import _auto_modes
 from lms_core.bank_axis import _axis_main, _axis_pre
 from lms_core.bank_layout import (_AXIS_RESET, _M_AXLEN, _M_N, _M_OAX, _M_OG, _M_OIO, _M_OPATH,
-                                  _M_OSET, _SET_OK, _W0, AHEAD, G_COS, G_HORIZON, G_LEAD,
-                                  G_LOOKAHEAD, G_RCOS, G_ROT, G_RSIN, G_SIN, G_TAPS, G_TICKS,
-                                  MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V,
-                                  SET_CONVERGE_S, SET_DISP_LIMIT_V, SET_ERROR, SET_ERROR_SCALE,
-                                  SET_FADE_S, SET_GROWTH_LIMIT, SET_HARMONICS, SET_LEAK, SET_MIMO,
-                                  SET_MU, SET_MU_PER_REV, SET_NLMS_EPS, SET_ORBIT_LIMIT_V,
-                                  SET_PATH_MODEL, SET_REFERENCE, SET_SAT_FAULT_S, SET_SLEW_V_PER_S,
-                                  SET_WEIGHT_LIMIT)
+                                  _M_OSET, _SET_OK, _W0, AHEAD, G_COS, G_FADE_CAP, G_FADE_CAP_STEP,
+                                  G_HORIZON, G_LEAD, G_LOOKAHEAD, G_RCOS, G_ROT, G_RSIN, G_SIN,
+                                  G_TAPS, G_TICKS, MAX_HARMONICS, N_SETTINGS, SET_ALGORITHM,
+                                  SET_CLAMP_V, SET_CONVERGE_S, SET_DISP_LIMIT_V, SET_ERROR,
+                                  SET_ERROR_SCALE, SET_FADE_S, SET_GROWTH_LIMIT, SET_HARMONICS,
+                                  SET_LEAK, SET_MIMO, SET_MU, SET_MU_PER_REV, SET_NLMS_EPS,
+                                  SET_ORBIT_LIMIT_V, SET_PATH_MODEL, SET_REFERENCE, SET_SAT_FAULT_S,
+                                  SET_SLEW_V_PER_S, SET_WEIGHT_LIMIT)
 from lms_core.bank_shed import _shed_tick
 from lms_core.kernels import _zero_fields
 from lms_core.tach import C_DT, TACH_LOCKED, TS_ANGLE, TS_OMEGA, TS_PULSE, TS_STATE, tach_tick
@@ -166,6 +166,10 @@ def _bank_tick(m, sample, out):
                             O_A + p * axl, P, G, taps, tstate, omega, pulse, dt)
     m[G + G_ROT] = r1 if (tach_ok and m[G + G_LOOKAHEAD] != 0.0) else math.nan
     m[G + G_TICKS] += 1.0
+    cap = m[G + G_FADE_CAP]
+    if cap < 1.0:             # Bank.cap_fade: the cap rises back to 1
+        cap += m[G + G_FADE_CAP_STEP]
+        m[G + G_FADE_CAP] = cap if cap < 1.0 else 1.0
 
 
 @njit(cache=True)
