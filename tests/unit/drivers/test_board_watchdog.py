@@ -253,10 +253,15 @@ def test_arm_ends_the_fade_and_disarm_zeroes_at_once():
             wd.output_for(n)
             n += 1
         assert wd.fading and np.abs(wd.out).max() > 0.1 and wd.tripped
+        faded = np.abs(wd.out).max()            # the level the fade has reached
         if how == "arm":                        # Driver.arm(): zero corr, no look-ahead
             wd.command(0.0, 0.0, 0.0, 0.0, P.CMD_ARM, 5000, now=n / fs, seq=n)
             assert wd.out == [0.0] * 4 and wd.armed and not wd.tripped and not wd.fading
-            assert wd.output_for(n) == [0.0] * 4 and wd.output_for(n + 1) == [0.0] * 4
+            assert wd.output_for(n) == [0.0] * 4          # its own period: its corr
+            # the next, with no command for it: the continuation, going on from the level the
+            # fade had reached (docs/protocol.md: re-armed mid-fade), not the unfaded correction
+            lvl = np.abs(wd.output_for(n + 1)).max()
+            assert 0.0 < lvl <= faded * (1 + 1e-9), (lvl, faded)
             wd.command(0.3, 0.2, 0.1, 0.0, 0, 0, now=(n + 1) / fs, seq=n + 1)
             assert wd.output_for(n + 1) == [0.3, 0.2, 0.1, 0.0]   # armed again: corr applies
         else:

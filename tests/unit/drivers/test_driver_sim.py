@@ -131,6 +131,7 @@ def test_sim_lockstep_withheld_command_gets_the_prediction():
         assert drv.health()["lookahead_used"] == 3
 
 
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_sim_realtime_late_reader_steps_on_the_predictions():
     """Real time: the reader oversleeps several periods after a write; the plant did not wait,
     the periods it stepped meanwhile got the look-ahead rows, not the held corr, and the reader
@@ -304,6 +305,7 @@ def test_sim_realtime_paces_and_keeps_every_sample_for_a_late_reader():
         drv.close()
 
 
+@pytest.mark.realtime      # a wall-clock bound: never beside another worker
 def test_sim_realtime_fifo_overflow_is_loss_of_the_oldest():
     """A reader away for longer than the FIFO holds loses the oldest samples: the newest
     ``fifo_s`` of them are kept, contiguous up to now, and the sequence shows the gap."""
