@@ -5,7 +5,8 @@ Owns, in the supervisor process (never the hard loop):
 * the **drain** of the telemetry ring (``daemon/shm.py``): the last record (``status`` reads
   it), the runout history (:class:`History`, the last two seconds for the runout figures) and
   the count of records the ring lost; every drained block goes, oldest first, to the sinks the
-  supervisor connected (the attenuation references, the recorder);
+  supervisor connected (the attenuation references, the recorder), and only then becomes the
+  last record (what ``status`` shows is already in the recording);
 * the **faults** in the records: one log line per axis fault raised or cleared, the counts for
   ``status.safety``, the tick and code of the fault each axis now holds, and the entries into
   state ``reconverging`` and into state ``touchdown`` (the rotor on the backup bearing inside
@@ -252,8 +253,6 @@ class Monitor:
                 break
             total += n
             blk = self._buf[:n]
-            self.last = blk[-1].copy()       # one reference swap: readers never see a torn record
-            self.have_last = True
             self._log_faults(blk)
             self._count_reconverge(blk)
             h = np.empty((n, H_LEN))
@@ -267,6 +266,11 @@ class Monitor:
             self.hist.add(h)
             for sink in self._sinks:
                 sink(blk)
+            # published last: a client that saw this record's time in ``status`` finds its row
+            # in the recording it stops next (set before the sinks, a loaded supervisor's large
+            # block went to a recording already stopped: 1-2 s of record lost at its end)
+            self.last = blk[-1].copy()       # one reference swap: readers never see a torn record
+            self.have_last = True
             if n < len(self._buf):
                 break
         return total
