@@ -127,11 +127,37 @@ def run_shed(tmp, imbalance: str, factor: float, phase_deg: float, *, priority: 
             d.close()
     from recfile import read_record
     r = read_record(rec)
+    # the figures need the whole AFTER_S: a record that stops short is the run's failure, named
+    # (the daemon showed a board time in status before its recorder had the rows: 1-2 s of
+    # record lost after the shed in two bench runs, fixed in daemon/monitor.py's drain)
+    t_end = float(r.columns["t"][-1]) if len(r.columns["t"]) else math.nan
+    if not t_end >= t_shed + AFTER_S - 0.01:
+        raise error(f"the record ends at board time {t_end:.3f} s, {t_shed + AFTER_S - t_end:.3f} s "
+                    f"before the {AFTER_S:g} s after the shed at {t_shed:g} s that it must hold "
+                    f"(the last status showed {final.get('t')} s)")
     return {"imbalance": imbalance, "factor": factor, "phase_deg": phase_deg, "up_s": up_s,
             "t_shed": t_shed,
             "cols": r.columns, "side": r.sidecar, "final": final, "summary": summary,
             "enable_reply": enable_reply, "t_enable": t_enable, "events": d.events(),
             "bench": bench_summary, "obs": d.poller.obs}
+
+
+def run_shed_in_time(tmp, imbalance: str, factor: float, phase_deg: float,
+                     t_shed: float = T_SHED, **kw) -> dict:
+    """:func:`run_shed`, and once more with a later shed if ambd came up too late for the first
+    (:class:`LateStart`: a loaded host; the shed then at ``max(2 t_shed, up_s + 30)``, the
+    same figures).  The run's ``late_up_s`` is the first attempt's start-up time (None if it
+    was in time).  The e2e test and the bench table both run the cases this way."""
+    tmp = Path(tmp)
+    try:
+        run = run_shed(tmp / "a", imbalance, factor, phase_deg, t_shed=t_shed, **kw)
+        run["late_up_s"] = None
+    except LateStart as late:
+        later = max(2 * t_shed, late.up_s + 30.0)
+        print(f"{late}; again with the shed at {later:g} s", flush=True)
+        run = run_shed(tmp / "b", imbalance, factor, phase_deg, t_shed=later, **kw)
+        run["late_up_s"] = late.up_s
+    return run
 
 
 def _runout_um(cols, rows):
@@ -160,7 +186,8 @@ def _track(c, t0: float, t1: float, t_shed: float):
 def shed_figures(run: dict) -> dict:
     """The balance figures of one :func:`run_shed` (module docstring).  ``t20`` is seconds after
     the shed from which every axis stays at or below 20 dB under the new uncontrolled runout
-    (window ends, as ``closed_loop.time_to``; ``inf`` if never within the record)."""
+    (window ends, as ``closed_loop.time_to``; ``inf`` if never within the record, ``nan`` if
+    the record holds no full window after the shed: not measured, never "never")."""
     import numpy as np
     from lms_core import bank as B
 
@@ -176,10 +203,13 @@ def shed_figures(run: dict) -> dict:
     t_on = float(t[on[0]]) if on.size else math.nan
     new = before * run["factor"]
     lim = new * 10.0 ** (-TARGET_DB / 20.0)
-    ends, vals = _track(c, t_shed, float(t[-1]), t_shed)
+    t_last = float(t[-1]) if t.size else math.nan
+    ends, vals = _track(c, t_shed, t_last, t_shed)
     _, floor = _track(c, t_shed - 1.0, t_shed, t_shed)          # converged, before the shed
     ok = np.all(vals <= lim, axis=1)
-    if ok.size == 0 or not ok[-1]:
+    if ok.size == 0:
+        t20 = math.nan          # not measured: no full window after the shed in the record
+    elif not ok[-1]:
         t20 = math.inf
     else:
         bad = np.flatnonzero(~ok)
@@ -202,6 +232,8 @@ def shed_figures(run: dict) -> dict:
     return {
         "before_um": before.round(3).tolist(), "new_um": new.round(3).tolist(),
         "t_on": t_on, "on_before_shed_s": t_shed - t_on, "t20": t20,
+        # how far the record reaches past the shed, and the runout windows measured in it
+        "record_after_s": round(t_last - t_shed, 4), "windows_after": len(ends),
         "lim_um": lim.round(3).tolist(),
         "floor_um": floor.max(axis=0).round(3).tolist() if floor.size else None,
         # the window that ends at the shed: converged when it came
@@ -227,7 +259,8 @@ def shed_figures(run: dict) -> dict:
         # unbridged or held safe (flags 32, 1): a late chain's kick, not an imbalance change
         "other_events": [(x, int(np.sum((flags[(t >= t_shed + x - 0.2) & (t < t_shed + x)] & 33) != 0)))
                          for x in ev_t if not 0.0 <= x <= 0.01],
-        "unbridged_after_s": unbr / 2000.0, "up_s": run["up_s"],
+        "unbridged_after_s": unbr / 2000.0, "up_s": run["up_s"], "t_shed": t_shed,
+        "late_up_s": run.get("late_up_s"),
         "missing_ticks": meta.get("missing_ticks"), "missed_samples": meta.get("missed_samples"),
         "seq_restarts": meta.get("seq_restarts"),
         "samples_lost": run["summary"]["loop"].get("samples_lost"),

@@ -146,7 +146,8 @@ def _shed_rt_section(quick: bool) -> list[str]:
     import tempfile
 
     from bench._procs import busy_cores, warm_numba_cache
-    from bench._shed_rt import CASES, WINDOW_S, LateStart, change_label, run_shed, shed_figures
+    from bench._shed_rt import (CASES, T_SHED, WINDOW_S, LateStart, change_label, run_shed_in_time,
+                                shed_figures)
 
     warm_numba_cache()
     cases = (CASES[0], CASES[4]) if quick else CASES
@@ -161,26 +162,33 @@ def _shed_rt_section(quick: bool) -> list[str]:
              "codes in any row from the enable on, the daemon's `reconverge_events`, the largest "
              "sensor excursion after the shed, the samples the loop lost, and the time the periods "
              "after the shed were *unbridged* (no fresh command and no prediction at the board: "
-             "the loaded chain held the correction).", "",
+             "the loaded chain held the correction).  *ambd up*: seconds from the bench's ready "
+             "line to a locked tach; a daemon up too late for the shed at "
+             f"{T_SHED:g} s ran once more with a later shed (both times shown).", "",
              "| imbalance | change | 20 dB limit (1x,1y,2x,2y) | floor | time to 20 dB | faults | "
-             "events | peak after (sensor) | samples lost | unbridged after |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "events | peak after (sensor) | samples lost | unbridged after | ambd up |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for imb, f, d in cases:
         with tempfile.TemporaryDirectory(prefix="shed_rt_") as tmp, busy_cores():
             try:
-                r = shed_figures(run_shed(tmp, imb, f, d, error=RuntimeError))
-            except (RuntimeError, LateStart) as e:     # a late start on a loaded machine: this row only
-                lines.append(f"| {imb} | {change_label(f, d)} | run failed: {str(e)[:200]} ||||||||")
+                r = shed_figures(run_shed_in_time(tmp, imb, f, d, error=RuntimeError))
+            except (RuntimeError, LateStart) as e:     # late twice on a loaded machine: this row only
+                lines.append(f"| {imb} | {change_label(f, d)} | run failed: {str(e)[:200]} |||||||||")
                 continue
         print(f"bench_envelope: real-time shed {imb} {change_label(f, d)}: "
               f"{ {k: v for k, v in r.items() if k != 'axis_faults'} }", file=sys.stderr)
-        t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
+        if math.isnan(r["t20"]):        # run_shed refuses a short record; kept as a guard
+            t = f"not measured (the record ends {r['record_after_s']:.2f} s after the shed)"
+        else:
+            t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
+        up = (f"{r['late_up_s']:.1f} s, then {r['up_s']:.1f} s (shed at {r['t_shed']:g} s)"
+              if r["late_up_s"] is not None else f"{r['up_s']:.1f} s")
         fl = ", ".join(r["fault_codes"]) or "none"
         lim = ", ".join(f"{x:.2f}" for x in r["lim_um"])
         floor = ", ".join(f"{x:.2f}" for x in r["floor_um"] or ())
         lines.append(f"| {imb} | {change_label(f, d)} | {lim} µm | {floor} µm | {t} | {fl} | "
                      f"{r['reconverge_events']} | {r['peak_um']:.0f} µm | {r['samples_lost']} | "
-                     f"{r['unbridged_after_s']:.2f} s |")
+                     f"{r['unbridged_after_s']:.2f} s | {up} |")
     lines.append("")
     return lines
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from bench._shed_rt import AXES, TARGET_S, LateStart, run_shed, shed_figures
+from bench._shed_rt import AXES, TARGET_S, run_shed_in_time, shed_figures
 
 pytestmark = [pytest.mark.realtime, pytest.mark.needs_jit, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -48,14 +48,9 @@ T_SHED_SUITE = 25.0
 #: (``bench/bench_envelope.py`` ``_shed_rt_section``) runs all six
 @pytest.mark.parametrize("imbalance,factor,phase_deg", [("natural", 0.3, 90.0)])
 def test_mass_shed_through_the_daemon_in_real_time(tmp_path, cpu_noise, imbalance, factor, phase_deg):
-    try:
-        run = run_shed(tmp_path / "a", imbalance, factor, phase_deg, t_shed=T_SHED_SUITE)
-    except LateStart as late:
-        # ambd came up after the bench's scheduled shed (a loaded host: 99.8 s to a locked tach
-        # once, 6-33 s usually): a timing bound, widened once -- the shed later, same figures
-        later = max(2 * T_SHED_SUITE, late.up_s + 30.0)
-        print(f"{late}; again with the shed at {later:g} s")
-        run = run_shed(tmp_path / "b", imbalance, factor, phase_deg, t_shed=later)
+    # ambd may come up after the bench's scheduled shed (a loaded host: 99.8 s to a locked tach
+    # once, 6-33 s usually): a timing bound, widened once -- the shed later, same figures
+    run = run_shed_in_time(tmp_path, imbalance, factor, phase_deg, t_shed=T_SHED_SUITE)
     # the run is usable: the daemon's record is complete (a supervisor that fell behind loses
     # telemetry: 36,457 records in one run on the shared machine; the figures need every row)
     lost = run["final"].get("loop", {}).get("telemetry_lost")
