@@ -35,6 +35,7 @@ from bench._procs import AmbdProc, ServeProc, _failed
 from drivers.sample import AXES
 
 RPM = 12000.0
+FS = 2000.0             # the daemon's loop rate: one record row per tick
 CONVERGE_S = 0.2
 #: board time of the shed: ambd must be up, the tach locked, BASELINE_S recorded and the LMS on
 #: ARMED_BEFORE_S before it (run_shed fails naming the start-up time otherwise).  Measured on the
@@ -102,7 +103,7 @@ def run_shed(tmp, imbalance: str, factor: float, phase_deg: float, *, priority: 
             rec = str(tmp / "shed.csv")
             ctl.call("record", action="start", path=rec)
             t0 = time.monotonic()
-            while ctl.call("record", action="status")["rows"] < BASELINE_S * 2000.0 + 20:
+            while ctl.call("record", action="status")["rows"] < BASELINE_S * FS + 20:
                 if time.monotonic() - t0 > 60:
                     raise error("the record holds no baseline after 60 s")
                 time.sleep(0.02)
@@ -130,11 +131,17 @@ def run_shed(tmp, imbalance: str, factor: float, phase_deg: float, *, priority: 
     # the figures need the whole AFTER_S: a record that stops short is the run's failure, named
     # (the daemon showed a board time in status before its recorder had the rows: 1-2 s of
     # record lost after the shed in two bench runs, fixed in daemon/monitor.py's drain)
-    t_end = float(r.columns["t"][-1]) if len(r.columns["t"]) else math.nan
-    if not t_end >= t_shed + AFTER_S - 0.01:
-        raise error(f"the record ends at board time {t_end:.3f} s, {t_shed + AFTER_S - t_end:.3f} s "
-                    f"before the {AFTER_S:g} s after the shed at {t_shed:g} s that it must hold "
-                    f"(the last status showed {final.get('t')} s)")
+    import numpy as np
+    t = np.asarray(r.columns["t"], dtype=float)
+    t_end = float(t[-1]) if t.size else math.nan
+    n_after = int(np.count_nonzero((t >= t_shed) & (t < t_shed + AFTER_S)))
+    if not t_end >= t_shed + AFTER_S - 0.01 or n_after < 0.95 * AFTER_S * FS:
+        meta = (r.sidecar or {}).get("metadata", {})
+        raise error(f"the record holds {n_after} of the {AFTER_S * FS:.0f} rows of the "
+                    f"{AFTER_S:g} s after the shed at {t_shed:g} s and ends at board time "
+                    f"{t_end:.3f} s (the last status showed {final.get('t')} s; missing ticks "
+                    f"{meta.get('missing_ticks')}, telemetry lost "
+                    f"{final.get('loop', {}).get('telemetry_lost')})")
     return {"imbalance": imbalance, "factor": factor, "phase_deg": phase_deg, "up_s": up_s,
             "t_shed": t_shed,
             "cols": r.columns, "side": r.sidecar, "final": final, "summary": summary,
@@ -176,7 +183,7 @@ def _track(c, t0: float, t1: float, t_shed: float):
     while t0 + k * STEP_S + WINDOW_S <= t1 + 1e-9:
         ts = t0 + k * STEP_S
         rows = np.flatnonzero((t >= ts) & (t < ts + WINDOW_S))
-        if rows.size >= 0.8 * WINDOW_S * 2000.0:
+        if rows.size >= 0.8 * WINDOW_S * FS:
             ends.append(ts + WINDOW_S - t_shed)
             vals.append(_runout_um(c, rows))
         k += 1
@@ -259,7 +266,7 @@ def shed_figures(run: dict) -> dict:
         # unbridged or held safe (flags 32, 1): a late chain's kick, not an imbalance change
         "other_events": [(x, int(np.sum((flags[(t >= t_shed + x - 0.2) & (t < t_shed + x)] & 33) != 0)))
                          for x in ev_t if not 0.0 <= x <= 0.01],
-        "unbridged_after_s": unbr / 2000.0, "up_s": run["up_s"], "t_shed": t_shed,
+        "unbridged_after_s": unbr / FS, "up_s": run["up_s"], "t_shed": t_shed,
         "late_up_s": run.get("late_up_s"),
         "missing_ticks": meta.get("missing_ticks"), "missed_samples": meta.get("missed_samples"),
         "seq_restarts": meta.get("seq_restarts"),
