@@ -253,6 +253,11 @@ def shed_figures(run: dict) -> dict:
         "faults_final": {a: fin["axes"][a]["fault"] for a in AXES},
         "reconverge_events": [fin["axes"][a]["reconverge_events"] for a in AXES],
         "reconverging_rows": int(np.sum(st[after] == B.STATE_RECONVERGING)),
+        "touchdown_rows": int(np.sum(st[after] == B.STATE_TOUCHDOWN)),
+        # (axis, fault, seconds after the shed) of each fault the log names
+        "faults_logged": [(e.get("axis"), e.get("fault"), round(e["t"] - t_shed, 4))
+                          for e in run["events"] if e.get("event") == "axis_fault"
+                          and e.get("t") is not None],
         "peak_um": peak,
         "axis_faults": [e for e in run["events"] if e.get("event") == "axis_fault"],
         # board times (relative to the shed) of the faults and re-convergence events, from the log

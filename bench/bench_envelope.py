@@ -160,13 +160,15 @@ def _shed_rt_section(quick: bool) -> list[str]:
              "under shorter ones; *floor*: the largest window in the converged second before the "
              "shed), time back to 20 dB of the new uncontrolled runout (window ends), the fault "
              "codes in any row from the enable on, the daemon's `reconverge_events`, the largest "
-             "sensor excursion after the shed, the samples the loop lost, and the time the periods "
+             "sensor excursion after the shed, the samples the loop lost (and the telemetry records "
+             "the supervisor lost: the record's missing ticks; the run needs 95 % of the rows "
+             "after the shed), and the time the periods "
              "after the shed were *unbridged* (no fresh command and no prediction at the board: "
              "the loaded chain held the correction).  *ambd up*: seconds from the bench's ready "
              "line to a locked tach; a daemon up too late for the shed at "
              f"{T_SHED:g} s ran once more with a later shed (both times shown).", "",
              "| imbalance | change | 20 dB limit (1x,1y,2x,2y) | floor | time to 20 dB | faults | "
-             "events | peak after (sensor) | samples lost | unbridged after | ambd up |",
+             "events | peak after (sensor) | samples lost (telemetry lost) | unbridged after | ambd up |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for imb, f, d in cases:
         with tempfile.TemporaryDirectory(prefix="shed_rt_") as tmp, busy_cores():
@@ -187,7 +189,7 @@ def _shed_rt_section(quick: bool) -> list[str]:
         lim = ", ".join(f"{x:.2f}" for x in r["lim_um"])
         floor = ", ".join(f"{x:.2f}" for x in r["floor_um"] or ())
         lines.append(f"| {imb} | {change_label(f, d)} | {lim} µm | {floor} µm | {t} | {fl} | "
-                     f"{r['reconverge_events']} | {r['peak_um']:.0f} µm | {r['samples_lost']} | "
+                     f"{r['reconverge_events']} | {r['peak_um']:.0f} µm | {r['samples_lost']} ({r['telemetry_lost']}) | "
                      f"{r['unbridged_after_s']:.2f} s | {up} |")
     lines.append("")
     return lines

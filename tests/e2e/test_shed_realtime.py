@@ -14,11 +14,10 @@ the new runout, held to the end of the record) is asserted as is.
 
 Case here: the natural imbalance with × 0.3 and a 90° step at once (the suite's time: a run is a
 minute); the bench table also runs × 0.3 and 90° alone, and the paper imbalance.  Not met, the
-bench table reports them: the paper 90° step (in ``amb-hil simulate`` it touches
-down 2 ms after the change whatever the balancer does; docs/lms.md, "After a mass shed"), and
-the paper × 0.3 and 90° step, which ``amb-hil simulate`` solves but the daemon in real time did
-not in 2 of 3 runs: ``error_growth`` on 2y 33 ms after the shed in one, ``error_growth`` and
-``displacement_limit`` in the bench run (the target not met; docs/lms.md).
+bench table reports it: the paper 90° step through the daemon (measured on branch shedrt2:
+``displacement_limit`` 0.139 s after the shed, auto-reset, back to 20 dB at 0.43 s; ``amb-hil
+simulate`` lifts off and is back at 0.32 s without a fault, docs/lms.md).  A daemon that comes
+up too late for the bench's shed runs once more with a later one (``run_shed_in_time``).
 """
 
 from __future__ import annotations
