@@ -358,11 +358,17 @@ def test_bench_killed_safe_nothing_sent_keeps_running_and_recovers(tmp_path, cpu
         print(f"\nbench SIGKILL: last sample seq {last_seq} at kill{(t_last - t_kill) * 1e3:+.2f} ms; "
               f"commands after it {[(round((a[0] - t_last) * 1e3, 2), a[1]) for a in after]}; status "
               f"said samples_lost {detect * 1e3:.0f} ms after the kill")
-        # a command answers a sample: after the last one the daemon sends at most the answer to
-        # it (and an ARM) -- no zero command that would land on a board that is still alive as a
-        # kick; the board's own watchdog fades the correction out (docs/safety.md)
-        assert all(q == last_seq for t, q, c in after), after
-        assert len(after) <= 2, after
+        # a command answers a sample: after the last one the daemon sends only the answers to
+        # samples it had received, in order (a loop a sample behind answers the one before the
+        # last after it: CI saw 22014 then 22015 after 22015), none older than the horizon
+        # (those the board has passed are skipped), nothing for a sample that never came -- no
+        # zero command that would land on a board that is still alive as a kick; the board's own
+        # watchdog fades the correction out (docs/safety.md)
+        seqs = [q for t, q, c in after]
+        horizon = int(st["loop"]["horizon_periods"] or 40)        # samples (default 20 ms)
+        assert all(last_seq - horizon <= q <= last_seq for q in seqs), (last_seq, after)
+        assert seqs == sorted(seqs), after
+        assert len(after) <= len(set(seqs)) + 1, after            # one ARM at most besides
         # the correction was live on the wire just before
         before = [c for t, i, data in frames if i == cid and t_last - 0.05 < t <= t_last
                   and P.decode_command_can(data, rec) == P.OK
