@@ -155,6 +155,7 @@ class _HardLoop:
         self.rearm_at = 0         # monotonic ns before which no new ARM is sent
         self.arm_pending = False  # the next command written goes with the ARM flag
         self.trip_run = 0         # tripped samples in a row (the board's trip fade position)
+        self.arm_gain = 0.0       # the fade gain the last ARM picks the correction up at
         self.trip_fade_n = max(1.0, round(P.TRIP_FADE_DEFAULT_S * fs))
         self.fs = float(fs)
         self.reset_gain = np.full(N_AXES, -1.0)   # an axis' reset fading out (< 0: none)
@@ -312,6 +313,16 @@ class _HardLoop:
             if f & S.FLAG_WATCHDOG_TRIPPED or not f & S.FLAG_WATCHDOG_ARMED:
                 if time.monotonic_ns() >= self.rearm_at:     # no ARM of ours in flight
                     self._tripped(f)
+                else:
+                    # made before our ARM landed (a backlog after a long stall, the wire): the
+                    # board's output in this period was still its own, so the bank's fade stays
+                    # where the ARM set it and rises only from the first sample that shows the
+                    # board armed.  Else a backlog longer than REARM_FADE_S (a 350 ms freeze of
+                    # the whole host: 700 tripped samples worked through well within REARM_NS)
+                    # took the bank to full gain on samples of a faded-out board: it adapted
+                    # on the uncorrected runout, wound up to the 1.5 V clamp, and the ARM's
+                    # command kicked the rotor past the 145 um guard (displacement_limit)
+                    self.bank.cap_fade(self.arm_gain, self.REARM_FADE_S)
             else:
                 self.trip_run = 0
         bseq = int(sample[S.SEQ])
@@ -379,6 +390,7 @@ class _HardLoop:
                 if ahead > 0.0:
                     k += ahead * self.fs
             g = max(0.0, 1.0 - k / self.trip_fade_n)
+        self.arm_gain = g
         # back in from there over REARM_FADE_S, slower than the bank's own fade: the board's
         # 20 ms trip fade set the rotor ringing in its rigid-body modes (45-70 Hz), and a 50 ms
         # ramp straight back up on top of that swing (a stall that ended mid-fade) reached the

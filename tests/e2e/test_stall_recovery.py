@@ -7,8 +7,14 @@ hard-loop process is SIGSTOPped for 100 ms (twice the 50 ms watchdog: the board'
 and continuation run out, it trips and fades to zero), and for 50 ms (the stall ends as the
 board trips, mid-fade).  Judged on issue 10's target for the 100 ms stall -- back to >= 100x
 within 1 s, no latched fault -- and, for the 50 ms one, no fault either (re-arming mid-fade at
-zero or at full output kicked the rotor past the 145 um guard).  With one busy process per core
-beside it (conftest ``cpu_noise``).
+zero or at full output kicked the rotor past the 145 um guard), and once for 400 ms: a freeze of
+the whole host, such as a VM's vCPU descheduled (seen here: a 344 ms wake latency of the
+SCHED_FIFO loop and a 125 ms late bench in the same second).  On the embedded rig that is the
+same thing: the board catches up every period it owed at once.  The loop wakes to ~800 samples
+that show the board tripped, with its one ARM in flight for all of them; before the fix the bank
+faded back in and adapted on them, wound up to the clamp and kicked the rotor past the guard
+(``displacement_limit`` on all four axes; tests/unit/daemon/test_rearm_backlog.py).  The same
+targets.  With one busy process per core beside it (conftest ``cpu_noise``).
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import pytest
 from bench._figures import AXES
 from bench._procs import AmbdProc
 
-STALLS_MS = (100, 100, 50, 50)
+STALLS_MS = (100, 100, 50, 50, 400)
 SETTLE_S = 2.5              # after the enable, before the first stall
 GAP_S = 1.2                 # between stalls (recovery is judged within 1 s of each)
 RECOVERED = 100.0           # the target: >= 100x within 1 s of a 100 ms stall
@@ -46,7 +52,8 @@ def _stall(pid: int, ms: float) -> tuple[float, float]:
 @pytest.mark.realtime
 @pytest.mark.needs_jit
 def test_a_stall_past_the_watchdog_fades_out_and_comes_back_without_a_fault(tmp_path, cpu_noise):
-    seconds = 0.5 + SETTLE_S + len(STALLS_MS) * GAP_S + 0.5
+    # the stalls come out of the run's time: each is followed by a whole second of polls
+    seconds = 0.5 + SETTLE_S + len(STALLS_MS) * GAP_S + sum(STALLS_MS) * 1e-3 + 0.5
     d = AmbdProc(tmp_path, "ambd", "sim", seconds=seconds, enable_at=0.5)
     try:
         d.wait_ready(poll_period_s=0.02)
@@ -78,4 +85,4 @@ def test_a_stall_past_the_watchdog_fades_out_and_comes_back_without_a_fault(tmp_
                                  f"(lowest {low}); all stalls (ms, recovered after s, lowest x): "
                                  f"{report}")
     # the board really did trip on the 100 ms stalls (else this test proves nothing)
-    assert summary["loop"]["board_rearms"] >= 3, summary["loop"]   # the first ARM, and one per 100 ms stall
+    assert summary["loop"]["board_rearms"] >= 4, summary["loop"]   # the first ARM, one per 100 / 400 ms stall
