@@ -215,6 +215,16 @@ def _rise(s: dict) -> str:
             f"≤ {RISE_MAX:g}: {ok})")
 
 
+def _trips(s: dict) -> str:
+    """The board's watchdog trips in the run (``amb-hil serve``'s summary, or the embedded
+    rig's ``driver.watchdog_trips``): each is a silence of the PC past the board's watchdog (by
+    design: the correction fades out); a bench's count includes the one at the end of the run,
+    when ambd has stopped and the bench runs on."""
+    wd = (s.get("bench") or {}).get("watchdog")
+    n = wd.get("trips") if wd else s.get("driver", {}).get("watchdog_trips")
+    return "—" if n is None else str(n)
+
+
 def _row(fs, secs, what, s, cy) -> str:
     lp = s["loop"]
     w = lp["wake_latency_us"]
@@ -223,7 +233,7 @@ def _row(fs, secs, what, s, cy) -> str:
     dl = "—" if lp.get("deadline_misses") is None else str(lp["deadline_misses"])
     cys = f"{cy['p50']:.0f} / {cy['p99']:.0f} / {cy['p999']:.0f} / {cy['max']:.0f}" if cy else "—"
     return (f"| {fs:.0f} | {what} | {secs:.0f} | {'—' if mn is None else f'{mn:.0f}×'} | {all4} | "
-            f"{_rise(s)} | "
+            f"{_rise(s)} | {_trips(s)} | "
             f"{', '.join(faults) or 'none'} | {lp['samples_sent']} | {lp['samples_processed']} | "
             f"{lp['samples_lost']} | {lp['commands_late']} | {lp['periods_unbridged']} | {dl} | "
             f"{w['p50']:.0f} / {w['p99']:.0f} / {w['p999']:.0f} / {w['max']:.0f} | {cys} |")
@@ -258,13 +268,17 @@ def run(quick: bool = False, only_links: bool = False) -> str:
         "worst 1× runout from 2 s after the enable to the stop over its settled value "
         "(`status` polled every 20 ms; bench/_figures.py: the settled value is the median "
         "of the first 0.5 s, never below runout before / 500), the largest over the axes. "
+        "Board trips: the board's watchdog trips in the run, each a silence of the PC past the "
+        "board's 50 ms watchdog (the host frozen that long: the correction fades out by design, "
+        "docs/safety.md, and the runout rises until it is back); a bench run counts one more, "
+        "at its end, after ambd stopped. "
         "Reproduce: `python -m bench.run --only bench_realtime` (the serial and CAN rows "
         "alone: `python -m bench.bench_realtime --only-links`).",
         "",
-        "| fs | run | s | attenuation (min) | 1x / 1y / 2x / 2y | runout rise | faults | sent "
+        "| fs | run | s | attenuation (min) | 1x / 1y / 2x / 2y | runout rise | board trips | faults | sent "
         "| processed | lost | late | unbridged | deadline misses | wake p50 / p99 / p99.9 / max "
         "| cyclictest p50 / p99 / p99.9 / max |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     if exe is None:
         lines.insert(4, "cyclictest (rt-tests) is not available here: no OS reference column.\n")
@@ -275,7 +289,7 @@ def run(quick: bool = False, only_links: bool = False) -> str:
             try:
                 cfg = _config(tmp, fs)
             except Exception as exc:  # noqa: BLE001
-                lines.append(f"| {fs:.0f} | identification FAILED: {str(exc)[:200]} ||||||||||||||")
+                lines.append(f"| {fs:.0f} | identification FAILED: {str(exc)[:200]} |||||||||||||||")
                 continue
             period = int(round(1e6 / fs))
             got = {}
@@ -287,7 +301,7 @@ def run(quick: bool = False, only_links: bool = False) -> str:
                         s = _with_bench(cfg, fs, secs, how, poll=fs == 2000.0)
                 except Exception as exc:  # noqa: BLE001 - report, keep going
                     lines.append(f"| {fs:.0f} | {what} | {secs:.0f} | FAILED: "
-                                 f"{str(exc).splitlines()[0][:200]} ||||||||||||")
+                                 f"{str(exc).splitlines()[0][:200]} |||||||||||||")
                     continue
                 cy = _cyclictest(exe, period, secs) if (exe and "lockstep" not in what) else None
                 lines.append(_row(fs, secs, what, s, cy))
