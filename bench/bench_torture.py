@@ -10,7 +10,12 @@ against ``amb-hil serve --transport serial``) and CAN FD (python-can udp_multica
 * **(b) busy cores**: one busy process per core at normal priority beside the whole run
   (``bench/_procs.busy_cores``, the tests' ``cpu_noise``);
 * **(c) bench stalled**: the ``amb-hil serve`` process stopped the same way as (a) (not for the
-  sim: its plant lives in the loop process).
+  sim: its plant lives in the loop process);
+* **(d) host frozen**: the loop and the bench stopped together for 100, 200 and 400 ms, once a
+  second, as a VM's vCPU being descheduled freezes both (this 2-core VM showed a 344 ms wake
+  latency of the loop and a 125 ms late bench in the same second; hypervisor steal time in
+  ``/proc/stat``).  The board trips at its watchdog; the loop wakes to a backlog of tripped
+  samples (serial and CAN only: for the sim, (a) is the same thing).
 
 The stalls come from a thread at SCHED_FIFO 90 where permitted (above the loop's 85), which
 also measures each stall's real length (the table gives the longest of the window).  Figures
@@ -49,6 +54,7 @@ LOOP_PRIO = "85" if ROOT_USER else "0"       # as the end-to-end tests (tests/te
 BENCH_PRIO = "84" if ROOT_USER else "0"
 STOPPER_PRIO = 90
 STALLS_MS = (1, 2, 5, 10, 20, 50, 100)
+FREEZE_MS = (100, 200, 400)     # case (d): loop and bench stopped together
 QUICK_STALLS_MS = (1, 5, 20, 100)
 ENABLE_AT = 0.5
 QUIET_S = 56.0           # the quiet runs: 60 s in all (issue 10: serial and CAN, 60 s at 2 kHz)
@@ -60,13 +66,14 @@ TRANSPORTS = ("sim", "serial", "can")
 
 
 class Stopper(threading.Thread):
-    """SIGSTOP ``pid``, SIGCONT it ``ms`` later, once a second per ``plan`` (a list of
-    (ms, count)); keeps (monotonic stop time, real stall s, ms) per stall.  Always leaves the
-    process running."""
+    """SIGSTOP ``pids`` (one pid or a list, stopped together), SIGCONT them ``ms`` later, once a
+    second per ``plan`` (a list of (ms, count)); keeps (monotonic stop time, real stall s, ms)
+    per stall.  Always leaves the processes running."""
 
-    def __init__(self, pid: int, plan):
+    def __init__(self, pids, plan):
         super().__init__(daemon=True)
-        self.pid, self.plan = pid, plan
+        self.pids = [pids] if isinstance(pids, int) else list(pids)
+        self.plan = plan
         self.stalls: list[tuple[float, float, int]] = []
         self.windows: list[tuple[int, float, float]] = []   # (ms, t_start, t_end)
         self.stop_evt = threading.Event()
@@ -83,18 +90,24 @@ class Stopper(threading.Thread):
                     if self.stop_evt.wait(max(0.0, t + 0.5 - time.monotonic())):
                         return
                     try:
-                        os.kill(self.pid, signal.SIGSTOP)
+                        for pid in self.pids:
+                            os.kill(pid, signal.SIGSTOP)
                     except ProcessLookupError:
+                        self._cont()
                         return
                     a = time.monotonic()
                     time.sleep(max(0.0, a + ms / 1e3 - time.monotonic()))
-                    os.kill(self.pid, signal.SIGCONT)
+                    self._cont()
                     self.stalls.append((a, time.monotonic() - a, ms))
                     t += 1.0
                 self.windows.append((ms, t0, t))
         finally:
+            self._cont()
+
+    def _cont(self):
+        for pid in reversed(self.pids):
             try:
-                os.kill(self.pid, signal.SIGCONT)
+                os.kill(pid, signal.SIGCONT)
             except ProcessLookupError:
                 pass
 
@@ -168,9 +181,12 @@ def _run(tmp: Path, transport: str, case: str, stalls_ms, per_window: int,
     """One daemon run of ``case`` ("a", "b", "c" or "none") over ``transport``."""
     group = mcast_group() if transport == "can" else None
     link = str(tmp / "board") if transport == "serial" else None
-    plan = [(ms, per_window) for ms in stalls_ms] if case in ("a", "c") else []
+    if case == "d":
+        stalls_ms = FREEZE_MS
+    plan = [(ms, per_window) for ms in stalls_ms] if case in ("a", "c", "d") else []
     settle = ENABLE_AT + SETTLE_S + 1.0
-    seconds = settle + (sum(n for _, n in plan) if plan else busy_s) + 0.5
+    # the stalls come out of the run's time: each is followed by a second of polls
+    seconds = settle + (sum(n * (1.0 + ms / 1e3) for ms, n in plan) if plan else busy_s) + 0.5
     bench = None
     d = None
     stopper = None
@@ -188,8 +204,9 @@ def _run(tmp: Path, transport: str, case: str, stalls_ms, per_window: int,
         d.wait_ready(poll_period_s=0.02)
         t_ready = time.monotonic()
         if plan:
-            pid = d.loop_pid() if case == "a" else bench.proc.pid
-            if pid is None:
+            pid = {"a": d.loop_pid, "c": lambda: bench.proc.pid,
+                   "d": lambda: [d.loop_pid(), bench.proc.pid]}[case]()
+            if pid is None or (case == "d" and None in pid):
                 raise RuntimeError("the loop's pid is neither in status nor in the log")
             time.sleep(max(0.0, t_ready + settle - 0.5 - time.monotonic()))
             stopper = Stopper(pid, plan)
@@ -300,14 +317,26 @@ def _run_rows(res: dict) -> list[str]:
                     f"{w['lost']} | {w['faults']} | {_window_target(w['ms'])}: {verdict} |")
     f = res["figures"]
     s = f["samples"]
-    label = {"a": "end of run", "c": "end of run", "b": "busy, whole run",
+    label = {"a": "end of run", "c": "end of run", "d": "end of run", "b": "busy, whole run",
              "none": "quiet, whole run"}[case]
     att = "—" if any(v is None for v in f["attenuation"].values()) else f"{f['attenuation_min']:.0f}×"
     rows.append(f"| {case} | {t} | **{label}** | **{att}** | | | "
                 f"{_fmt(f['worst_runout_um'], '{:.3f}')} (×{_fmt(f['rise_max'], '{:.1f}')}) | "
                 f"{_fmt(s['periods_unbridged'])} | {s['lost']} of {s['sent']} | | "
-                f"{_missed(res['failures'], f, res['windows'])} |")
+                f"{_missed(res['failures'], f, res['windows'])}{_host_note(res)} |")
     return rows
+
+
+def _host_note(res: dict) -> str:
+    """``; board trips N, loop wake max M ms``: the board's watchdog trips in the run (the bench's
+    count includes the one after ambd stopped) and the loop's longest wake-up, so a host frozen
+    past the 50 ms watchdog (by design a fade-out, docs/safety.md) shows beside the runout rise
+    it causes."""
+    from bench.bench_realtime import _trips
+    summ = res.get("summary") or {}
+    s = dict(summ, bench=res.get("bench") or {})
+    mx = summ.get("loop", {}).get("wake_latency_us", {}).get("max")
+    return f"; board trips {_trips(s)}, loop wake max {_fmt(None if mx is None else mx / 1e3, '{:.0f}')} ms"
 
 
 def run(quick: bool = False) -> str:
@@ -315,7 +344,7 @@ def run(quick: bool = False) -> str:
     per_window = 2 if quick else 3
     busy_s = 5.0 if quick else 8.0
     cases = [("a", t) for t in TRANSPORTS] + [("b", t) for t in TRANSPORTS] + \
-        [("c", t) for t in TRANSPORTS if t != "sim"]
+        [("c", t) for t in TRANSPORTS if t != "sim"] + [("d", t) for t in TRANSPORTS if t != "sim"]
     if not quick:
         cases = [("none", t) for t in TRANSPORTS] + cases
     results = []
@@ -350,8 +379,11 @@ def run(quick: bool = False) -> str:
         f"`amb-hil serve` (SCHED_FIFO {BENCH_PRIO}). Case (a): the loop process SIGSTOPped for "
         "the stall, once a second, each length for a window of "
         f"{per_window} stalls in one run; (b): one busy process per core at normal priority "
-        "beside the whole run; (c): the bench process stopped as in (a); none: a quiet run for "
-        f"comparison. Torture starts {SETTLE_S + 1.0:g} s after the enable. Per window: the "
+        "beside the whole run; (c): the bench process stopped as in (a); (d): the host frozen, "
+        f"loop and bench stopped together for {', '.join(map(str, FREEZE_MS))} ms (a VM's vCPU "
+        "descheduled; judged as the long stalls); none: a quiet run for "
+        f"comparison. Bold rows also give the board's watchdog trips (a bench's count includes "
+        "the one after ambd stopped) and the loop's longest wake-up. Torture starts {SETTLE_S + 1.0:g} s after the enable. Per window: the "
         "attenuation at its end (status, the loop's 1× demodulator against each axis's "
         "uncontrolled baseline, min over the axes), the worst runout in it (max over the "
         "axes), unbridged periods, samples lost, axis faults raised; *lowest* and *back to "
