@@ -50,7 +50,7 @@ from bench._figures import (AXES, PROCESSED_MIN, RISE_MAX, SETTLE_S, TARGET_ATTE
 from bench._procs import AmbdProc, ServeProc, busy_cores, mcast_group, warm_numba_cache
 
 ROOT_USER = os.geteuid() == 0
-LOOP_PRIO = "85" if ROOT_USER else "0"       # as the end-to-end tests (tests/test_e2e_transports)
+LOOP_PRIO = "85" if ROOT_USER else "0"       # as the end-to-end tests (tests/e2e/test_e2e_transports)
 BENCH_PRIO = "84" if ROOT_USER else "0"
 STOPPER_PRIO = 90
 STALLS_MS = (1, 2, 5, 10, 20, 50, 100)

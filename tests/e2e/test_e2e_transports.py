@@ -29,6 +29,7 @@ machine (override: AMB_E2E_LOOP_PRIO / AMB_E2E_BENCH_PRIO).
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import threading
@@ -126,6 +127,33 @@ def _first_20db(obs, t_from, axes=AXES) -> dict:
     return out
 
 
+def _gates(obs, t_from, t20) -> dict:
+    """What stood between the polls and ``_first_20db`` from ``t_from`` to the last axis's 20 dB
+    (or the end): the longest gap between two status polls (s), the time in the daemon's safe
+    state (s, and its reasons), the first poll with an attenuation reference on every axis (s
+    after ``t_from``) and the axes that showed a fault.  A slow run explains itself by these: a
+    board or LMS that converges slower shows none of them and different times per bearing."""
+    until = math.inf if None in t20.values() else t_from + max(t20.values())
+    gap, safe, reasons, ref_at, faults, last = 0.0, 0.0, set(), None, set(), None
+    for t, st in obs:
+        if t < t_from or t > until:
+            continue
+        if last is not None:
+            gap = max(gap, t - last[0])
+            if last[1].get("safety", {}).get("reason") is not None:
+                safe += t - last[0]
+        last = (t, st)
+        r = st.get("safety", {}).get("reason")
+        if r is not None:
+            reasons.add(r)
+        axes = st.get("axes", {})
+        if ref_at is None and axes and all(axes[a].get("attenuation_db") is not None for a in AXES):
+            ref_at = round(t - t_from, 3)
+        faults.update(a for a in AXES if axes.get(a, {}).get("fault") is not None)
+    return {"poll_gap_s": round(gap, 3), "safe_s": round(safe, 3), "safe_reasons": sorted(reasons),
+            "reference_at_s": ref_at, "fault_axes": sorted(faults)}
+
+
 def _record(ctl, path, seconds):
     return ctl.call("record", action="start", path=str(path), seconds=seconds)
 
@@ -159,18 +187,25 @@ def _first_fault(rec_path, axes=AXES, window_s=0.05, kinds=None) -> dict | None:
             "missing_before": int(np.sum(d)), "longest_gap_before": int(d.max())}
 
 
-# (transport, board): every transport against the Python board model, and CAN FD against the
-# firmware's C core (amb-hil serve --board c: its watchdog, queue, continuation, fade and
-# codecs).  The C core on serial: tests/test_firmware_e2e.py (1x to 20 dB, the trip when the
-# daemon is killed; the watchdog there is the same C code).  Not every transport x board: on
-# the loaded 2-core development machine the two C-board runs per test (serial and CAN) cost
-# 211 s (converged) and 127 s (daemon killed) more, measured; CI is to stay near 10 min.
-RUNS = [("serial", "py"), ("can", "py")]
-# ("can", "c") runs and passed (bench/_procs, --board c), but beside busy cores on this
-# machine it missed the 4 s to 20 dB (5.6 s) in 1 of 3 runs and costs ~70 s of CI: until its
-# timing is understood it is run by hand: ``AMB_E2E_C_BOARD=1 pytest tests/test_e2e_transports.py``
-if os.environ.get("AMB_E2E_C_BOARD") == "1":
-    RUNS.append(("can", "c"))
+# (transport, board): one convergence run per transport, and each board in one of them -- serial
+# against the Python board model, CAN FD against the firmware's C core (amb-hil serve --board c:
+# its CAN FD decoder, sample encoder, watchdog, queue, continuation and fade), so that every
+# transport and every board is run end to end by default at the cost of two runs.  The other
+# pairs are covered elsewhere: the Python board over CAN FD in real time by
+# test_bench_killed_safe_nothing_sent_keeps_running_and_recovers (1x to 20 dB on two benches) and
+# test_daemon_killed_board_watchdog_zeroes_the_correction[can] (its watchdog trip and fade); the C
+# core over serial by tests/e2e/test_firmware_e2e.py (1x to 20 dB, the trip when the daemon is
+# killed).  That the two boards drive the plant alike under a late PC is
+# tests/unit/firmware/test_firmware_closed_loop.py (the same periods, sensors within 1e-5 V): the
+# one slow C-board run seen here (20 dB after 5.6 s, on all four axes at the same poll, at load
+# ~9 on 2 cores) was then not the board: the two bearings converge at different times, so one
+# poll for all four is a gate on the way to the figure (the daemon's safe state, its attenuation
+# reference, a stall of the test's own status polls), printed as ``gates``.  Every transport x
+# board (two runs more, ~60-70 s each on the loaded 2-core machine):
+# ``AMB_E2E_FULL_MATRIX=1 pytest -p no:xdist tests/e2e/test_e2e_transports.py``
+RUNS = [("serial", "py"), ("can", "c")]
+if os.environ.get("AMB_E2E_FULL_MATRIX") == "1":
+    RUNS += [("serial", "c"), ("can", "py")]
 
 
 @pytest.fixture(scope="module", params=RUNS, ids=[f"{t}-{b}" for t, b in RUNS])
@@ -199,15 +234,16 @@ def converged(request, tmp_path_factory, cpu_noise_module):
                "t20": _first_20db(d.poller.obs, t_on), "fault": _first_fault(tmp / "run.csv"),
                "latched": _first_fault(tmp / "run.csv", kinds=LATCHED),
                "events": d.events(), "noise_pids": cpu_noise_module}
+        res["gates"] = _gates(d.poller.obs, t_on, res["t20"])
         s = summary
         print(f"\n{transport}, board {board}: attenuation {fig['attenuation']}; runout after settling "
               f"{ {a: (round(r['worst_um'] or 0, 3), round(r['settled_um'], 3)) for a, r in fig['runout'].items()} } "
               f"(worst, settled um); samples {fig['samples']}; 20 dB after {res['t20']} s; "
               f"loop ticks {s['loop']['ticks']} overruns {s['loop']['overruns']} wake "
               f"{s['loop']['wake_latency_us']}; driver {s['driver']}; bench frames_out "
-              f"{b['frames_out']} overruns {b['overruns']} commands {b['commands']} lookahead "
-              f"{b['lookahead']} watchdog trips {b['watchdog']['trips']}; first fault {res['fault']}, "
-              f"first latched fault {res['latched']}; "
+              f"{b['frames_out']} late {b['bench_late']} periods {b['periods']} commands "
+              f"{b['commands']} lookahead {b['lookahead']} watchdog trips {b['watchdog']['trips']}; first fault {res['fault']}, "
+              f"first latched fault {res['latched']}; gates {res['gates']}; "
               f"busy processes {cpu_noise_module}")
         return res
     finally:
@@ -242,7 +278,8 @@ def test_lms_converges_through_the_real_bytes(converged):
         assert ax["attenuation"] == pytest.approx(ax["runout_um_before"] / ax["runout_um"],
                                                   rel=2e-2), (a, ax)
     late = {a: t for a, t in r["t20"].items() if t is None or t > CONVERGE_S}
-    assert not late, f"axes not at {ATT_DB} dB within {CONVERGE_S} s of the enable: {late}"
+    assert not late, (f"axes not at {ATT_DB} dB within {CONVERGE_S} s of the enable: {late}; "
+                      f"gates {r['gates']}; bench late {r['bench']['bench_late']}")
     fig = r["figures"]
     bad = failures(fig, ("attenuation", "samples"))
     assert not bad, bad
@@ -409,7 +446,7 @@ def test_bench_killed_safe_nothing_sent_keeps_running_and_recovers(tmp_path, cpu
 def test_daemon_killed_board_watchdog_zeroes_the_correction(tmp_path, transport, cpu_noise):
     """SIGKILL the daemon's main process: its hard loop dies with it (PR_SET_PDEATHSIG) and the
     bench's board watchdog trips within its timeout (+ one bench tick), outputs zero (the C
-    core's watchdog: tests/test_firmware_e2e.py)."""
+    core's watchdog: tests/e2e/test_firmware_e2e.py)."""
     group = mcast_group() if transport == "can" else None
     link = str(tmp_path / "board") if transport == "serial" else None
     bench = Bench(tmp_path, "bench", transport, link=link, group=group)

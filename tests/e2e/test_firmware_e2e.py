@@ -1,6 +1,6 @@
 """End to end with the firmware's C core as the board: ``amb-hil serve --board c`` on a pty,
 ``ambd --driver serial`` against it, in real time at 12,000 rpm (the harness of
-tests/test_e2e_transports.py).
+tests/e2e/test_e2e_transports.py).
 
 The bench's board logic is then firmware/core (the command stream parser, the prediction queue,
 the continuation, the watchdog and the fade) through hil_sim/cboard.py.  Asserted: the LMS on 1x
