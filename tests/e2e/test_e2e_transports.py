@@ -201,7 +201,7 @@ def _first_fault(rec_path, axes=AXES, window_s=0.05, kinds=None) -> dict | None:
 # ~9 on 2 cores) was then not the board: the two bearings converge at different times, so one
 # poll for all four is a gate on the way to the figure (the daemon's safe state, its attenuation
 # reference, a stall of the test's own status polls), printed as ``gates``.  Every transport x
-# board (two runs more, ~60-70 s each on the loaded 2-core machine):
+# board (two runs more, 22 s and 26 s measured at load ~5 on the 2-core machine):
 # ``AMB_E2E_FULL_MATRIX=1 pytest -p no:xdist tests/e2e/test_e2e_transports.py``
 RUNS = [("serial", "py"), ("can", "c")]
 if os.environ.get("AMB_E2E_FULL_MATRIX") == "1":
