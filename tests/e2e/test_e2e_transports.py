@@ -351,7 +351,9 @@ def test_bench_killed_safe_nothing_sent_keeps_running_and_recovers(tmp_path, cpu
     d = None
     try:
         bench.wait_ready()
-        d = Daemon(tmp_path, "ambd", "can", group=group, seconds=40.0)
+        # the test stops it itself (SIGTERM below): --seconds is only a backstop, long enough for
+        # a second bench's start at load ~8 (40 s ran out once before bench B was up)
+        d = Daemon(tmp_path, "ambd", "can", group=group, seconds=120.0)
         d.wait_ready()
         # 1x adapting, a live correction on the wire
         d.poller.wait_for(lambda s: s["axes"]["1x"]["enabled"] and s["axes"]["1x"]["state"] in
