@@ -17,8 +17,9 @@ import math
 from numba import njit
 
 from lms_core.bank_auto import _force_error
-from lms_core.bank_layout import (_DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE, _SH_COUNT, _SH_EI,
-                                  _SH_ER, _SH_K, _SH_MODE, _SH_N, _SH_OVER, _SH_T, _SH_TDN, _TD_COUNT,
+from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE, _SH_COUNT, _SH_EI,
+                                  _SH_ER, _SH_K, _SH_MODE, _SH_N, _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN,
+                                  _TD_COUNT,
                                   _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
                                   N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
                                   SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
@@ -42,7 +43,8 @@ def _shed_armed(m, S, A, G, tach_ok):
 @njit(cache=True)
 def _shed_step(m, A, taps, clamp_v, dr, di):
     """Add ``dr + j·di`` to the 1× sync weight of the axis at ``A``, then project the weights
-    into the clamp (Σ|W_k| ≤ clamp_v) as the saturation rule does (RT-safe)."""
+    into the clamp (Σ|W_k| ≤ clamp_v) as the saturation rule does; a step that fits clears the
+    clamp history (``_CLAMPFRAC``: state ``saturated``) (RT-safe)."""
     if not (math.isfinite(dr) and math.isfinite(di)):
         return
     so = A + _w_sync(taps)
@@ -55,6 +57,10 @@ def _shed_step(m, A, taps, clamp_v, dr, di):
         sc = clamp_v / amp
         for i in range(2 * MAX_HARMONICS):
             m[so + i] *= sc
+    else:
+        # the step measured the need and it fits: the ticks the weights spent at the clamp
+        # before it (frozen there while a block measured) say nothing of saturation now
+        m[A + _CLAMPFRAC] = 0.0
 
 
 @njit(cache=True, inline="always")
@@ -110,26 +116,75 @@ def _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt):
 
 
 @njit(cache=True, inline="always")
+def _block_ticks(omega, dt):
+    """A measuring block's length: the whole revolutions spanning SHED_BLOCK_S, in ticks."""
+    spr = 2.0 * math.pi / (omega * dt)           # samples per revolution
+    revs = math.ceil(SHED_BLOCK_S / (spr * dt))
+    return float(max(4, int(round(revs * spr))))
+
+
+@njit(cache=True, inline="always")
+def _open_block(m, S, A, nb):
+    """Open a measuring block of ``nb`` ticks on the axis at ``A`` (adaptation frozen)."""
+    m[A + _SH_K] = nb
+    m[A + _SH_N] = nb
+    m[A + _SH_ER] = 0.0
+    m[A + _SH_EI] = 0.0
+    m[A + _SH_TDN] = 0.0
+    m[A + _SH_RETRY] = 0.0
+    m[A + _SH_MODE] = 1.0 if _force_error(m, S, A) else 0.0
+
+
+@njit(cache=True, inline="always")
 def _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
     """An event on every armed axis at once: open a measurement block of whole revolutions
     spanning SHED_BLOCK_S (adaptation frozen), start the RECONVERGING timer, count it."""
-    spr = 2.0 * math.pi / (omega * dt)           # samples per revolution
-    revs = math.ceil(SHED_BLOCK_S / (spr * dt))
-    nb = float(max(4, int(round(revs * spr))))
+    nb = _block_ticks(omega, dt)
     for a in range(n):
         S = O_S + a * N_SETTINGS
         A = O_A + a * axl
         if _shed_armed(m, S, A, G, tach_ok) and m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
-            m[A + _SH_K] = nb
-            m[A + _SH_N] = nb
-            m[A + _SH_ER] = 0.0
-            m[A + _SH_EI] = 0.0
-            m[A + _SH_TDN] = 0.0
+            _open_block(m, S, A, nb)
             m[A + _SH_T] = SHED_EVENT_S
             m[A + _SH_AGE] = 0.0
             m[A + _SH_COUNT] += 1.0
             m[A + _SH_OVER] = 0.0
-            m[A + _SH_MODE] = 1.0 if _force_error(m, S, A) else 0.0
+
+
+@njit(cache=True, inline="always")
+def _shed_liftoff(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
+    """Measure again once the rotor is levitated: an axis whose event's block rode the backup
+    bearing (``_SH_RETRY``) opens a new block, in the same event, when no armed axis has had a
+    touchdown tick for a whole revolution (the pressed rotor meets the bearing once a
+    revolution, so a revolution clear is a lift-off) and the block can end before TD_MAX_S from
+    the detection; its Newton step then maps the levitated response, which Ĝ does.  The event
+    is held until that block ends."""
+    rev_s = 2.0 * math.pi / omega
+    nb = _block_ticks(omega, dt)
+    pending = False
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_RETRY] != 0.0:
+            if m[A + _SH_T] <= 0.0 or not _shed_armed(m, O_S + a * N_SETTINGS, A, G, tach_ok):
+                m[A + _SH_RETRY] = 0.0           # the event is over (or the axis is off): no block
+            else:
+                pending = True
+    if not pending:
+        return
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _TD_S] > 0.0 and TD_HOLD_S - m[A + _TD_S] < rev_s:
+            return                               # still touching somewhere: one rigid rotor
+    for a in range(n):
+        S = O_S + a * N_SETTINGS
+        A = O_A + a * axl
+        if m[A + _SH_RETRY] == 0.0:
+            continue
+        if m[A + _SH_AGE] + nb * dt >= TD_MAX_S:
+            m[A + _SH_RETRY] = 0.0               # too late in the event: the LMS goes on alone
+            continue
+        _open_block(m, S, A, nb)
+        m[A + _SH_T] = max(m[A + _SH_T], (nb + 1.0) * dt)
 
 
 @njit(cache=True, inline="always")
@@ -174,8 +229,9 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
             continue
         if contact:
             # measured on the backup bearing: not the levitated response Ĝ maps; no step (the
-            # LMS goes on in the contact path's direction until lift-off)
+            # LMS goes on in the contact path's direction until lift-off, then a new block)
             m[A + _SH_K] = -2.0
+            m[A + _SH_RETRY] = 1.0
             continue
         S = O_S + a * N_SETTINGS
         mode = int(m[A + _SH_MODE])              # the error the block measured (auto: its mode)
@@ -225,6 +281,8 @@ def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
     trigger = _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt)
     if trigger and omega > 0.0:
         _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
+    if omega > 0.0:
+        _shed_liftoff(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
     _shed_measure(m, n, O_S, O_A, axl, c, sn)
     _shed_newton(m, n, O_S, O_A, axl, P, taps, omega)
     for a in range(n):

@@ -199,11 +199,13 @@ def test_no_reconverge_event_without_a_change():
     assert [bank.fault_name(a) for a in range(4)] == [None] * 4
 
 
-def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0):
+def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
     """The bank on a quasi-static phasor plant built from the shipped table itself: sensor
     a = Re((D_a + Σ_b Ĝ_ab(f) W_b) e^{jθ}) + noise, W the bank's 1× weights after each tick, so a
-    Newton step with the right model cancels the new D exactly.  Returns (bank, per-tick
-    states, the residual |D + Ĝ W| per axis per tick)."""
+    Newton step with the right model cancels the new D exactly.  ``pressed`` ticks from the shed
+    on the rotor rides the backup bearing: the sensor reads its offset (1 V, past
+    ``disp_limit_v``) and a small 1× orbit (0.25·D) that the weights do not move.  Returns
+    (bank, per-tick states, the residual |D + Ĝ W| per axis per tick)."""
     from drivers.sample import SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_command, new_sample
     fs = 2000.0
     f = rpm / 60.0
@@ -225,7 +227,11 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0):
         d = d1 if k >= shed_at else d0
         theta = 2 * math.pi * f * k / fs
         e = d + G @ w
+        if shed_at <= k < shed_at + pressed:
+            e = 0.25 * d
         smp[SENSOR:SENSOR + 4] = (e * np.exp(1j * theta)).real + 2e-3 * rng.standard_normal(4)
+        if shed_at <= k < shed_at + pressed:
+            smp[SENSOR:SENSOR + 4] += 1.0
         frac = (theta / (2 * math.pi)) % 1.0
         smp[TACH] = 5.0 if frac < 0.5 else 0.0
         smp[TACH_EDGES] = math.floor(theta / (2 * math.pi)) % 65536
@@ -257,6 +263,33 @@ def test_reconverge_newton_step_on_a_phasor_plant():
     after = resid[shed + 60]
     assert np.all(after < 0.05 * change), (after, change)
     assert B.STATE_NAMES[B.STATE_RECONVERGING] == "reconverging"
+
+
+def test_touchdown_block_is_measured_again_after_lift_off():
+    """Unit level (runs without the JIT): the rotor rides the backup bearing for 60 ticks from the
+    change, so the event's measuring block (40 ticks from the detection) is all touchdown and
+    gives no step.  Once no axis has touched for a whole revolution (10 ticks at 12,000 rpm) a
+    new block measures the levitated error, in the same event, and its plane-inverse step
+    leaves a few % of the change; before (the LMS alone after lift-off) 30 ms later most of the
+    change was still there."""
+    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d1 = d0 * np.exp(1j * math.pi / 2)
+    shed, pressed = 1200, 60
+    bank, states, resid = _phasor_plant_run(shed, 1500, d0, d1, pressed=pressed)
+    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
+    assert [bank.touchdown_count(a) for a in range(4)] == [1] * 4
+    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+    assert np.all(states[shed + 5:shed + pressed] == B.STATE_TOUCHDOWN)
+    change = np.abs(d1 - d0)
+    lift = shed + pressed
+    assert np.all(resid[lift + 1] > 0.8 * change), (resid[lift + 1], change)   # no step yet
+    # frozen while the new block measures: from a clear revolution after the last touch on
+    # for 4 revolutions, the event still in progress
+    assert np.all(np.abs(resid[lift + 48] - resid[lift + 11]) < 1e-9)
+    assert np.all(np.isin(states[lift + 11:lift + 48], (B.STATE_TOUCHDOWN, B.STATE_RECONVERGING)))
+    after = resid[lift + 60]
+    assert np.all(after < 0.05 * change), (after, change)
+    assert np.all(resid[-1] < 0.05 * change)
 
 
 def test_mass_shed_inject_phase_and_simulate_option(capsys):
