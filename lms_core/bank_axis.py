@@ -27,7 +27,8 @@ from lms_core.bank_layout import (_ASLOW, _BASE_OK, _CLAMPFRAC, _DC0, _DCF, _DCS
                                   _EN_PREV, _FPOS, _FX_A, _FX_B, _FX_GI, _FX_GR, _FX_Q, _FX_WT,
                                   _GC_F, _GC_IM, _GC_MODE, _GC_RE, _GC_VER, _LATCH, _LOCK_S,
                                   _MODE_T, _OUT, _OVER, _PBASE, _PFAST, _POS, _PSLOW, _RPOS,
-                                  _SEEN_S, _SET_OK, _SH_AGE, _SH_K, _SH_OVER, _SH_RETRY, _SH_T, _STUCK,
+                                  _SEEN_S, _SET_OK, _SH_AGE, _SH_K, _SH_LIVE, _SH_OVER, _SH_RETRY, _SH_T,
+                                  _STUCK,
                                   _TD_NOW, _TD_S, _UPOW,
                                   _UPOW_ALGO, _UPOW_K, _VPREV, _VS, _W0, _YHOLD, _w_fxhist,
                                   _w_rawhist, _w_xhist, ALGO_FXLMS, ALGO_PAPER, ALGO_SYNC,
@@ -121,6 +122,7 @@ def _axis_pre(m, S, A, vs, vc, c, sn, tach_ok, dt):
         m[A + _SH_T] = 0.0
         m[A + _SH_AGE] = 0.0
         m[A + _SH_RETRY] = 0.0
+        m[A + _SH_LIVE] = 0.0
         m[A + _TD_NOW] = 0.0
         m[A + _TD_S] = 0.0
     m[A + _EN_PREV] = 1.0 if en else 0.0
@@ -452,7 +454,9 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     if gain > cap:            # the daemon's cap after a board watchdog trip (Bank.cap_fade)
         gain = cap
     m[A + ST_FADE] = gain
-    adapting = running and gain >= 1.0 and math.isfinite(e) and m[A + _SH_K] == 0.0
+    # frozen while a re-convergence block measures, except the one after lift-off (bank_shed)
+    adapting = running and gain >= 1.0 and math.isfinite(e) and \
+        (m[A + _SH_K] == 0.0 or m[A + _SH_LIVE] != 0.0)
 
     if algo != ALGO_SYNC:
         y, wn2, sat_now = _fir_pass(m, a, S, A, P, G, algo, mode, hmask, taps, pulse, omega, dt, k1,

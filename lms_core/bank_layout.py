@@ -269,12 +269,15 @@ _TD_NOW = AXIS.field("_TD_NOW")          #   1 on a tick with the sensor past di
 _TD_S = AXIS.field("_TD_S")              #   touchdown hold left (s; state TOUCHDOWN), touchdowns counted
 _TD_COUNT = AXIS.field("_TD_COUNT")      #   since construction or reset (Bank.touchdown_count),
 _SH_TDN = AXIS.field("_SH_TDN")          #   the open block's touchdown ticks,
-_SH_RETRY = AXIS.field("_SH_RETRY")      #   1 = the event's block rode the backup bearing: measure again at lift-off
+_SH_RETRY = AXIS.field("_SH_RETRY")      #   1 = the event's block rode the backup bearing: measure again at lift-off,
+_SH_LIVE = AXIS.field("_SH_LIVE")        #   1 = the open block adapts (after lift-off) and sums the 1× weight too:
+_SH_WR = AXIS.field("_SH_WR")            #   the Hann-weighted sum of W over the block (re, im)
+_SH_WI = AXIS.field("_SH_WI")
 _W0 = AXIS.size                          # the taps-long regions start here (ax_len, _w_* below)
 #: what an axis reset zeroes besides the weights and histories (``bank_kernels._axis_reset``)
 _AXIS_RESET = (_POS, _FPOS, _RPOS, _LATCH, ST_FAULT, ST_WEIGHT_NORM, _YHOLD, _CLAMPFRAC, ST_SAT_S,
                _LOCK_S, _UPOW, _UPOW_ALGO, _SH_OVER, _SH_K, _SH_T, _SH_COUNT, _SH_AGE, _TD_NOW,
-               _TD_S, _TD_COUNT, _SH_RETRY)
+               _TD_S, _TD_COUNT, _SH_RETRY, _SH_LIVE)
 
 RH_N = 64             # raw reference history for the filtered-x path filter
 

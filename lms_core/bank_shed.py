@@ -18,7 +18,8 @@ from numba import njit
 
 from lms_core.bank_auto import _force_error
 from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE, _SH_COUNT, _SH_EI,
-                                  _SH_ER, _SH_K, _SH_MODE, _SH_N, _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN,
+                                  _SH_ER, _SH_K, _SH_LIVE, _SH_MODE, _SH_N, _SH_OVER, _SH_RETRY, _SH_T,
+                                  _SH_TDN, _SH_WI, _SH_WR,
                                   _TD_COUNT,
                                   _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
                                   N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
@@ -112,6 +113,18 @@ def _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt):
                 m[A + _SH_OVER] = 0.0
             if m[A + _SH_OVER] >= SHED_TICKS:
                 trigger = True
+    # one rigid rotor: pressed at one bearing it swings at every sensor, so the event lasts on
+    # every axis in it while any axis is in touchdown (within TD_MAX_S of the detection)
+    hold = 0.0
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_AGE] < TD_MAX_S:
+            hold = max(hold, m[A + _TD_S])
+    if hold > 0.0:
+        for a in range(n):
+            A = O_A + a * axl
+            if m[A + _SH_T] > 0.0 and m[A + _SH_AGE] < TD_MAX_S:
+                m[A + _SH_T] = max(m[A + _SH_T], hold)
     return trigger
 
 
@@ -124,12 +137,16 @@ def _block_ticks(omega, dt):
 
 
 @njit(cache=True, inline="always")
-def _open_block(m, S, A, nb):
-    """Open a measuring block of ``nb`` ticks on the axis at ``A`` (adaptation frozen)."""
+def _open_block(m, S, A, nb, live):
+    """Open a measuring block of ``nb`` ticks on the axis at ``A``: adaptation frozen, or
+    (``live``) going on while the block also sums the weight it measures with."""
     m[A + _SH_K] = nb
     m[A + _SH_N] = nb
     m[A + _SH_ER] = 0.0
     m[A + _SH_EI] = 0.0
+    m[A + _SH_WR] = 0.0
+    m[A + _SH_WI] = 0.0
+    m[A + _SH_LIVE] = 1.0 if live else 0.0
     m[A + _SH_TDN] = 0.0
     m[A + _SH_RETRY] = 0.0
     m[A + _SH_MODE] = 1.0 if _force_error(m, S, A) else 0.0
@@ -144,7 +161,7 @@ def _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
         S = O_S + a * N_SETTINGS
         A = O_A + a * axl
         if _shed_armed(m, S, A, G, tach_ok) and m[A + _SH_K] == 0.0 and m[A + _SH_T] <= 0.0:
-            _open_block(m, S, A, nb)
+            _open_block(m, S, A, nb, False)
             m[A + _SH_T] = SHED_EVENT_S
             m[A + _SH_AGE] = 0.0
             m[A + _SH_COUNT] += 1.0
@@ -153,42 +170,50 @@ def _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
 
 @njit(cache=True, inline="always")
 def _shed_liftoff(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
-    """Measure again once the rotor is levitated: an axis whose event's block rode the backup
-    bearing (``_SH_RETRY``) opens a new block, in the same event, when no armed axis has had a
-    touchdown tick for a whole revolution (the pressed rotor meets the bearing once a
-    revolution, so a revolution clear is a lift-off) and the block can end before TD_MAX_S from
-    the detection; its Newton step then maps the levitated response, which Ĝ does.  The event
-    is held until that block ends."""
-    rev_s = 2.0 * math.pi / omega
-    nb = _block_ticks(omega, dt)
+    """Measure again once the rotor is levitated: when the event's block rode the backup bearing
+    (``_SH_RETRY``) and no axis has had a touchdown tick for a whole revolution (the pressed
+    rotor meets the bearing once a revolution, so a revolution clear is a lift-off), every axis
+    in the event opens a new block at once (one rigid rotor: all frozen together, as the first
+    block), held in the event until it ends; its Newton step then maps the levitated response,
+    which Ĝ does.  None if an axis of the event is no longer armed (a fault fades its
+    correction: the plant the block would measure is not steady) or the block could not end
+    before TD_MAX_S from the detection."""
     pending = False
     for a in range(n):
         A = O_A + a * axl
         if m[A + _SH_RETRY] != 0.0:
-            if m[A + _SH_T] <= 0.0 or not _shed_armed(m, O_S + a * N_SETTINGS, A, G, tach_ok):
-                m[A + _SH_RETRY] = 0.0           # the event is over (or the axis is off): no block
+            if m[A + _SH_T] <= 0.0:
+                m[A + _SH_RETRY] = 0.0           # the event is over: the LMS goes on alone
             else:
                 pending = True
     if not pending:
         return
+    rev_s = 2.0 * math.pi / omega
+    ok = True
     for a in range(n):
         A = O_A + a * axl
         if m[A + _TD_S] > 0.0 and TD_HOLD_S - m[A + _TD_S] < rev_s:
-            return                               # still touching somewhere: one rigid rotor
+            return                               # still touching somewhere
+    nb = _block_ticks(omega, dt)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_T] > 0.0 and (not _shed_armed(m, O_S + a * N_SETTINGS, A, G, tach_ok)
+                                   or m[A + _SH_AGE] + nb * dt >= TD_MAX_S):
+            ok = False
     for a in range(n):
         S = O_S + a * N_SETTINGS
         A = O_A + a * axl
-        if m[A + _SH_RETRY] == 0.0:
-            continue
-        if m[A + _SH_AGE] + nb * dt >= TD_MAX_S:
-            m[A + _SH_RETRY] = 0.0               # too late in the event: the LMS goes on alone
-            continue
-        _open_block(m, S, A, nb)
-        m[A + _SH_T] = max(m[A + _SH_T], (nb + 1.0) * dt)
+        m[A + _SH_RETRY] = 0.0
+        if ok and m[A + _SH_T] > 0.0:
+            _open_block(m, S, A, nb, True)
+            # held as an event from its detection is: SHED_EVENT_S (the step's swing is the
+            # event's, not a fault), within TD_MAX_S of the detection
+            hold = max((nb + 1.0) * dt, min(SHED_EVENT_S, TD_MAX_S - m[A + _SH_AGE]))
+            m[A + _SH_T] = max(m[A + _SH_T], hold)
 
 
 @njit(cache=True, inline="always")
-def _shed_measure(m, n, O_S, O_A, axl, c, sn):
+def _shed_measure(m, n, O_S, O_A, axl, taps, c, sn):
     """One tick of each open block: the Hann-windowed sum of 2e·e^{−jθ}; a block whose error
     signal changed (error = auto) is dropped; a block that ends is marked −1 (step due)."""
     for a in range(n):
@@ -205,6 +230,10 @@ def _shed_measure(m, n, O_S, O_A, axl, c, sn):
             m[A + _SH_ER] += 2.0 * e * c
             m[A + _SH_EI] -= 2.0 * e * sn
             m[A + _SH_TDN] += m[A + _TD_NOW]
+            if m[A + _SH_LIVE] != 0.0:
+                so = A + _w_sync(taps)               # the weight this error was measured with
+                m[A + _SH_WR] += w * m[so]
+                m[A + _SH_WI] += w * m[so + 1]
             m[A + _SH_K] -= 1.0
             if m[A + _SH_K] == 0.0:
                 m[A + _SH_K] = -1.0                  # measured this tick: step below
@@ -232,6 +261,7 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
             # LMS goes on in the contact path's direction until lift-off, then a new block)
             m[A + _SH_K] = -2.0
             m[A + _SH_RETRY] = 1.0
+            m[A + _SH_LIVE] = 0.0
             continue
         S = O_S + a * N_SETTINGS
         mode = int(m[A + _SH_MODE])              # the error the block measured (auto: its mode)
@@ -258,6 +288,14 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
         if not done and abs(gaa) > 1e-15:
             dw = -ea / gaa
         m[A + _SH_K] = -2.0                          # stepped (the partner reads E until the end)
+        if m[A + _SH_LIVE] != 0.0:
+            # the block adapted while it measured: E is the error of the weight's Hann-weighted
+            # mean W̄ over it (to first order; the path is linear), so the step lands at
+            # W̄ − Ĝ⁻¹E whatever the LMS did meanwhile (every axis of the plane likewise)
+            so = A + _w_sync(taps)
+            nb = m[A + _SH_N]
+            dw += complex(m[A + _SH_WR] / nb - m[so], m[A + _SH_WI] / nb - m[so + 1])
+            m[A + _SH_LIVE] = 0.0
         clamp_v = m[S + SET_CLAMP_V]
         _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
 
@@ -283,7 +321,7 @@ def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
         _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
     if omega > 0.0:
         _shed_liftoff(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
-    _shed_measure(m, n, O_S, O_A, axl, c, sn)
+    _shed_measure(m, n, O_S, O_A, axl, taps, c, sn)
     _shed_newton(m, n, O_S, O_A, axl, P, taps, omega)
     for a in range(n):
         A = O_A + a * axl

@@ -175,10 +175,12 @@ def test_mass_shed_touchdown_lifts_off_and_reconverges_without_a_fault():
     """The paper imbalance turned by 90° at 12,000 rpm touches down 2 ms after the change (before
     any measurement can end).  It is one event per axis, the state shows ``touchdown`` on every
     axis whose sensor went past ``disp_limit_v``, no guard latches a fault for the recognised
-    change, the LMS in the contact path's direction lifts the rotor off, and it is back to 20 dB
-    of the new runout before the run ends.  Before: 1,035 contact ticks to the end of the run,
-    ``error_growth`` on all four axes, never back (docs/lms.md, "After a mass shed"); measured
-    now: lift-off at +76 ms, 20 dB at +0.32 s (the 0.3 s target is missed by 0.02 s)."""
+    change, the LMS in the contact path's direction lifts the rotor off, a new block measures
+    the levitated error after lift-off and its Newton step takes it back to 20 dB of the new
+    runout within the 0.3 s target.  Before the touchdown rule: 1,035 contact ticks to the end of
+    the run, ``error_growth`` on all four axes, never back; with it but no block after lift-off
+    (the LMS alone): 20 dB at +0.32 s; measured now: lift-off at +75.5 ms, 20 dB at +0.17 s
+    (docs/lms.md, "After a mass shed")."""
     r = shed_case("paper", 1.0, 90.0)
     assert r["faults"] == [None] * 4, r
     assert r["events"] == [1] * 4, r
@@ -186,7 +188,7 @@ def test_mass_shed_touchdown_lifts_off_and_reconverges_without_a_fault():
     assert all(n >= 1 for n in r["touchdowns"]), r
     assert r["touchdown_shown"] == [n >= 1 for n in r["touchdowns"]], r
     assert 0.0 < r["lift_s"] <= 0.1, r
-    assert r["t20"] <= 0.4, r
+    assert r["t20"] <= 0.3, r
     assert B.STATE_NAMES[B.STATE_TOUCHDOWN] == "touchdown"
 
 
@@ -269,9 +271,10 @@ def test_touchdown_block_is_measured_again_after_lift_off():
     """Unit level (runs without the JIT): the rotor rides the backup bearing for 60 ticks from the
     change, so the event's measuring block (40 ticks from the detection) is all touchdown and
     gives no step.  Once no axis has touched for a whole revolution (10 ticks at 12,000 rpm) a
-    new block measures the levitated error, in the same event, and its plane-inverse step
-    leaves a few % of the change; before (the LMS alone after lift-off) 30 ms later most of the
-    change was still there."""
+    new block measures the levitated error on every axis, in the same event, while the LMS
+    goes on (the block also sums the weights it measured with), and its plane-inverse step from
+    their mean leaves 1-3 % of the change 30 ms after lift-off; before (no block after lift-off,
+    the LMS alone) 27-45 % was still there then."""
     d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
     d1 = d0 * np.exp(1j * math.pi / 2)
     shed, pressed = 1200, 60
@@ -283,10 +286,9 @@ def test_touchdown_block_is_measured_again_after_lift_off():
     change = np.abs(d1 - d0)
     lift = shed + pressed
     assert np.all(resid[lift + 1] > 0.8 * change), (resid[lift + 1], change)   # no step yet
-    # frozen while the new block measures: from a clear revolution after the last touch on
-    # for 4 revolutions, the event still in progress
-    assert np.all(np.abs(resid[lift + 48] - resid[lift + 11]) < 1e-9)
-    assert np.all(np.isin(states[lift + 11:lift + 48], (B.STATE_TOUCHDOWN, B.STATE_RECONVERGING)))
+    # the LMS is not frozen while the new block measures, and the event lasts through it
+    assert np.all(resid[lift + 48] < 0.9 * resid[lift + 11]), (resid[lift + 48], resid[lift + 11])
+    assert np.all(np.isin(states[lift:lift + 60], (B.STATE_TOUCHDOWN, B.STATE_RECONVERGING)))
     after = resid[lift + 60]
     assert np.all(after < 0.05 * change), (after, change)
     assert np.all(resid[-1] < 0.05 * change)
