@@ -268,10 +268,10 @@ _SH_AGE = AXIS.field("_SH_AGE")          # touchdown in an event (bank_shed): ti
 _TD_NOW = AXIS.field("_TD_NOW")          #   1 on a tick with the sensor past disp_limit_v in the event,
 _TD_S = AXIS.field("_TD_S")              #   touchdown hold left (s; state TOUCHDOWN), touchdowns counted
 _TD_COUNT = AXIS.field("_TD_COUNT")      #   since construction or reset (Bank.touchdown_count),
-_SH_TDN = AXIS.field("_SH_TDN")          #   the open block's touchdown ticks,
-_SH_RETRY = AXIS.field("_SH_RETRY")      #   1 = the event's block rode the backup bearing: measure again at lift-off,
-_SH_LIVE = AXIS.field("_SH_LIVE")        #   1 = the open block adapts (after lift-off) and sums the 1× weight too:
-_SH_WR = AXIS.field("_SH_WR")            #   the Hann-weighted sum of W over the block (re, im)
+_SH_TDN = AXIS.field("_SH_TDN")          #   the open block's touchdown ticks, 1 = the event's
+_SH_RETRY = AXIS.field("_SH_RETRY")      #   block rode the backup bearing (measure again at
+_SH_LIVE = AXIS.field("_SH_LIVE")        #   lift-off), 1 = the open block adapts (after lift-off)
+_SH_WR = AXIS.field("_SH_WR")            #   and sums the Hann-weighted 1× weight (re, im) too
 _SH_WI = AXIS.field("_SH_WI")
 _W0 = AXIS.size                          # the taps-long regions start here (ax_len, _w_* below)
 #: what an axis reset zeroes besides the weights and histories (``bank_kernels._axis_reset``)

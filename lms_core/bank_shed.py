@@ -1,6 +1,8 @@
 """Re-convergence after a sudden imbalance change (mass shed, tool change; docs/lms.md, "After
 a mass shed"): detect the step in the error, measure the new 1× error phasor over whole
-revolutions, take one full plane-inverse step of the 1× weights.
+revolutions, take one full plane-inverse step of the 1× weights; when the rotor touched down
+during that measurement, measure again once it has lifted off (the LMS going on meanwhile)
+and step from there.
 
 Owns: :func:`_shed_tick` (once per tick, between the first pass that forms the errors and the
 second that updates), the per-axis columns ``_SH_*`` and ``_EAC``'s use as the innovation,
@@ -17,10 +19,9 @@ import math
 from numba import njit
 
 from lms_core.bank_auto import _force_error
-from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE, _SH_COUNT, _SH_EI,
-                                  _SH_ER, _SH_K, _SH_LIVE, _SH_MODE, _SH_N, _SH_OVER, _SH_RETRY, _SH_T,
-                                  _SH_TDN, _SH_WI, _SH_WR,
-                                  _TD_COUNT,
+from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE,
+                                  _SH_COUNT, _SH_EI, _SH_ER, _SH_K, _SH_LIVE, _SH_MODE, _SH_N,
+                                  _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN, _SH_WI, _SH_WR, _TD_COUNT,
                                   _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
                                   N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
                                   SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
@@ -314,7 +315,9 @@ def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
     table where both axes of the plane measured, else −E/Ĝ_aa.  The LMS then goes on as before.
     With error = auto the block measures the error in use (its mode's table gives Ĝ); a block
     during which the mode changes (only the urgent force → limit change can: the others wait for
-    the block, :func:`lms_core.bank_auto._auto_modes`) is dropped without a step.
+    the block, :func:`lms_core.bank_auto._auto_modes`) is dropped without a step.  A block that
+    rode the backup bearing gives no step; the event then lasts on every axis while any touches
+    (:func:`_shed_detect`) and a new block opens after lift-off (:func:`_shed_liftoff`).
     """
     trigger = _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt)
     if trigger and omega > 0.0:

@@ -205,8 +205,9 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
     """The bank on a quasi-static phasor plant built from the shipped table itself: sensor
     a = Re((D_a + Σ_b Ĝ_ab(f) W_b) e^{jθ}) + noise, W the bank's 1× weights after each tick, so a
     Newton step with the right model cancels the new D exactly.  ``pressed`` ticks from the shed
-    on the rotor rides the backup bearing: the sensor reads its offset (1 V, past
-    ``disp_limit_v``) and a small 1× orbit (0.25·D) that the weights do not move.  Returns
+    on (one number, or one per axis) the rotor rides the backup bearing: the sensor reads its
+    offset (1 V, past ``disp_limit_v``) and a small 1× orbit (0.25·D) that the weights do not
+    move.  Returns
     (bank, per-tick states, the residual |D + Ĝ W| per axis per tick)."""
     from drivers.sample import SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_command, new_sample
     fs = 2000.0
@@ -229,11 +230,9 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
         d = d1 if k >= shed_at else d0
         theta = 2 * math.pi * f * k / fs
         e = d + G @ w
-        if shed_at <= k < shed_at + pressed:
-            e = 0.25 * d
-        smp[SENSOR:SENSOR + 4] = (e * np.exp(1j * theta)).real + 2e-3 * rng.standard_normal(4)
-        if shed_at <= k < shed_at + pressed:
-            smp[SENSOR:SENSOR + 4] += 1.0
+        on = (shed_at <= k) & (k < shed_at + np.broadcast_to(pressed, (4,)))
+        e = np.where(on, 0.25 * d, e)
+        smp[SENSOR:SENSOR + 4] = (e * np.exp(1j * theta)).real + 2e-3 * rng.standard_normal(4) + on
         frac = (theta / (2 * math.pi)) % 1.0
         smp[TACH] = 5.0 if frac < 0.5 else 0.0
         smp[TACH_EDGES] = math.floor(theta / (2 * math.pi)) % 65536
@@ -292,6 +291,27 @@ def test_touchdown_block_is_measured_again_after_lift_off():
     after = resid[lift + 60]
     assert np.all(after < 0.05 * change), (after, change)
     assert np.all(resid[-1] < 0.05 * change)
+
+
+def test_touchdown_at_one_bearing_holds_the_event_on_every_axis():
+    """One rigid rotor: 2y stays pressed 250 ticks, past the event's own 0.1 s (200 ticks), the
+    other three lift off at 60.  Their events last while 2y touches, and at 2y's lift-off all
+    four measure again and step together: 30 ms later 1-3 % of the change is left on every
+    axis.  Before (each axis's event its own), the three were back to plain LMS at +0.1 s and
+    2y measured and stepped alone."""
+    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d1 = d0 * np.exp(1j * math.pi / 2)
+    shed = 1200
+    pressed = np.array([60, 60, 60, 250])
+    bank, states, resid = _phasor_plant_run(shed, 1700, d0, d1, pressed=pressed)
+    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
+    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+    assert np.all(states[shed + 210:shed + 250, :3] == B.STATE_RECONVERGING)
+    assert np.all(states[shed + 210:shed + 250, 3] == B.STATE_TOUCHDOWN)
+    lift = shed + 250
+    change = np.abs(d1 - d0)
+    after = resid[lift + 60]
+    assert np.all(after < 0.05 * change), (after, change)
 
 
 def test_mass_shed_inject_phase_and_simulate_option(capsys):
