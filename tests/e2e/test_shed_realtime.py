@@ -13,12 +13,14 @@ chain allows (``T20_SLACK_S`` and the unbridged periods): the balance figure its
 the new runout, held to the end of the record) is asserted as is.
 
 Case here: the natural imbalance with × 0.3 and a 90° step at once (the suite's time: a run is a
-minute); the bench table also runs × 0.3 and 90° alone, and the paper imbalance.  Not met, the
-bench table reports it: the paper 90° step through the daemon (measured on branch shedrt2: from
-4f5ec85 ``displacement_limit`` 0.139 s after the shed, auto-reset, back to 20 dB at 0.43 s; from
-5cbc657 no fault but 1,028 touchdown rows and 87 µm left at 1x 1.2 s after it, never; ``amb-hil
-simulate`` lifts off and is back at 0.32 s without a fault, docs/lms.md).  A daemon that comes
-up too late for the bench's shed runs once more with a later one (``run_shed_in_time``).
+minute); the bench table also runs × 0.3 and 90° alone, and the paper imbalance. Not here: the
+paper 90° step through the daemon (before the block after lift-off, branch shedrt2: from 4f5ec85
+``displacement_limit`` 0.139 s after the shed, auto-reset, back to 20 dB at 0.43 s; from 5cbc657
+no fault but 1,028 touchdown rows, never; with it, branch shed90: 0.28 s and 0.30 s in two bench
+runs, no fault). How long its rotor stays pressed depends on the instant of the shed (offline
+0.26-0.63 s on the same 0.2 s windows, docs/lms.md), so it would make this bound a coin toss,
+and it is another ~50-60 s of wall time besides. A daemon that comes up too late for the bench's
+shed runs once more with a later one (``run_shed_in_time``).
 """
 
 from __future__ import annotations
