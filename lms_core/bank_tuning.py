@@ -85,7 +85,8 @@ SHED_DISP_FACTOR = 1.5
 #: with the sensor past disp_limit_v (0.8 V ≈ 145 µm of the 200 µm clearance) while an event
 #: lasts is a touchdown tick; the state shows TOUCHDOWN until TD_HOLD_S after the last one (the
 #: pressed rotor leaves and meets the backup bearing once a revolution: 5 ms at 12,000 rpm), and
-#: the event (its widened guards, its held growth test) lasts while the touchdown does, but at
+#: the event (its widened guards, its held growth test) lasts on every axis in it while the
+#: touchdown does on any (one rigid rotor), but at
 #: most TD_MAX_S from its detection: a rotor still pressed then is not the first swing of a
 #: recognised change, the normal guards come back and latch.  While in touchdown the
 #: displacement guard's limit is TD_DISP_FACTOR × disp_limit_v (2.0 V ≈ 287 µm: past the
@@ -94,7 +95,9 @@ SHED_DISP_FACTOR = 1.5
 #: a measuring block with more than TD_BLOCK_FRAC of its ticks in touchdown measured the rotor on the
 #: backup bearing, not the levitated response Ĝ maps: no Newton step from it (the LMS carries on
 #: in the contact path's direction); a touch on a tick or two (paper × 0.3 and 90°: 1 tick of
-#: 40) leaves the step valid
+#: 40) leaves the step valid.  After such a block, once no axis has touched for a revolution,
+#: every axis of the event measures again, adapting meanwhile, and steps from the weights'
+#: mean (bank_shed._shed_liftoff), the event held SHED_EVENT_S from then (within TD_MAX_S)
 TD_BLOCK_FRAC = 0.25
 TD_HOLD_S = 0.02
 TD_MAX_S = 0.5
