@@ -15,7 +15,9 @@ against ``amb-hil serve --transport serial``) and CAN FD (python-can udp_multica
   second, as a VM's vCPU being descheduled freezes both (this 2-core VM showed a 344 ms wake
   latency of the loop and a 125 ms late bench in the same second; hypervisor steal time in
   ``/proc/stat``).  The board trips at its watchdog; the loop wakes to a backlog of tripped
-  samples (serial and CAN only: for the sim, (a) is the same thing).
+  samples (serial and CAN only: for the sim, (a) is the same thing).  These stalls are
+  ``stall_period`` apart (1.4 and 1.6 s), not a second: each is followed by a whole second of
+  recovery before the next.
 
 The stalls come from a thread at SCHED_FIFO 90 where permitted (above the loop's 85), which
 also measures each stall's real length (the table gives the longest of the window).  Figures
@@ -65,6 +67,13 @@ SHORT_STALL_MS = 20      # issue 10: a loop stopped <= 20 ms once a second: >= 5
 TRANSPORTS = ("sim", "serial", "can")
 
 
+def stall_period(ms: int) -> float:
+    """Seconds from one stall of ``ms`` to the next: once a second, but a stall longer than
+    100 ms (case d) is followed by RECOVERY_S + 0.2 s before the next, so that the second in
+    which its recovery is judged holds no other stall."""
+    return 1.0 if ms <= 100 else ms / 1e3 + RECOVERY_S + 0.2
+
+
 class Stopper(threading.Thread):
     """SIGSTOP ``pids`` (one pid or a list, stopped together), SIGCONT them ``ms`` later, once a
     second per ``plan`` (a list of (ms, count)); keeps (monotonic stop time, real stall s, ms)
@@ -99,7 +108,7 @@ class Stopper(threading.Thread):
                     time.sleep(max(0.0, a + ms / 1e3 - time.monotonic()))
                     self._cont()
                     self.stalls.append((a, time.monotonic() - a, ms))
-                    t += 1.0
+                    t += stall_period(ms)
                 self.windows.append((ms, t0, t))
         finally:
             self._cont()
@@ -186,7 +195,8 @@ def _run(tmp: Path, transport: str, case: str, stalls_ms, per_window: int,
     plan = [(ms, per_window) for ms in stalls_ms] if case in ("a", "c", "d") else []
     settle = ENABLE_AT + SETTLE_S + 1.0
     # the stalls come out of the run's time: each is followed by a second of polls
-    seconds = settle + (sum(n * (1.0 + ms / 1e3) for ms, n in plan) if plan else busy_s) + 0.5
+    seconds = settle + (sum(n * (stall_period(ms) + ms / 1e3) for ms, n in plan) if plan
+                        else busy_s) + 0.5
     bench = None
     d = None
     stopper = None
@@ -381,7 +391,7 @@ def run(quick: bool = False) -> str:
         f"{per_window} stalls in one run; (b): one busy process per core at normal priority "
         "beside the whole run; (c): the bench process stopped as in (a); (d): the host frozen, "
         f"loop and bench stopped together for {', '.join(map(str, FREEZE_MS))} ms (a VM's vCPU "
-        "descheduled; judged as the long stalls); none: a quiet run for "
+        "descheduled; judged as the long stalls; the 200 and 400 ms ones 1.4 and 1.6 s apart, so a second of recovery follows each); none: a quiet run for "
         f"comparison. Bold rows also give the board's watchdog trips (a bench's count includes "
         "the one after ambd stopped) and the loop's longest wake-up. Torture starts {SETTLE_S + 1.0:g} s after the enable. Per window: the "
         "attenuation at its end (status, the loop's 1× demodulator against each axis's "
