@@ -19,16 +19,14 @@ converged, then a burst of tripped samples in which the plant sees the board's f
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 
-import _bank_stream as T
 from daemon.hardloop import _HardLoop
 from drivers import sample as S
 from lms_core import bank as B
-from test_rearm_predictions import FS, HORIZON, RPM, _loop
+from test_rearm_predictions import FS, _loop, toy_bank, toy_sample
 
 
 class _Driver:
@@ -48,40 +46,20 @@ class _Driver:
 def test_tripped_backlog_with_the_arm_in_flight_neither_adapts_nor_fades_in(monkeypatch):
     # the whole backlog inside one ARM's in-flight window, however fast this machine runs it
     monkeypatch.setattr(_HardLoop, "REARM_NS", 60_000_000_000)
-    bank = B.Bank(fs=FS, path=T.toy_path())
-    bank.set_horizon(HORIZON)
-    s = np.tile(B.DEFAULT_SETTINGS, (4, 1))
-    s[:, B.SET_ENABLE] = 1.0
-    s[:, B.SET_ALGORITHM] = B.ALGO_SYNC
-    s[:, B.SET_REFERENCE] = B.REF_SINE
-    s[:, B.SET_HARMONICS] = 1.0
-    s[:, B.SET_MU] = 0.01
-    bank.apply(s)
+    bank, _ = toy_bank()
     loop, segs = _loop(bank)
     drv = _Driver()
     loop.drv = drv
     try:
         trip_at, tripped_n, total = 1600, 700, 3600
-        f = RPM / 60.0
-        ph = np.array([0.0, 1.0, 2.0, 3.0])
         row = S.new_sample()
         prev = np.zeros((2, 4))
         outs = np.zeros((total, 4))
         sens = np.zeros((total, 4))
         wnorm = np.zeros((total, 4))
         for k in range(total):
-            theta = 2 * math.pi * f * k / FS + 0.3
-            v = 0.35 * np.cos(theta + ph) + T.H[0] * prev[0] + T.H[1] * prev[1]
-            row[S.SEQ] = k + 1
-            row[S.T] = (k + 1) / FS
-            row[S.SENSOR:S.SENSOR + 4] = v
-            row[S.CONTROL:S.CONTROL + 4] = T.KC * v + prev[0]
-            frac = (theta / (2 * math.pi)) % 1.0
-            row[S.TACH] = 5.0 if frac < 0.5 else 0.0
-            row[S.TACH_EDGES] = math.floor(theta / (2 * math.pi)) % 65536
-            row[S.TACH_EDGE_AGE] = frac / f
             tripped = trip_at <= k < trip_at + tripped_n
-            row[S.FLAGS] = S.FLAG_WATCHDOG_TRIPPED if tripped else S.FLAG_WATCHDOG_ARMED
+            v = toy_sample(row, k, prev, tripped)
             if k == trip_at:
                 # the loop wakes with the board already at the end of the backlog (its clock, as
                 # the loop reads it from the earliest arrival)

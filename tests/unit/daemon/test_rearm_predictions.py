@@ -56,7 +56,9 @@ def _loop(bank):
     return loop, (params, ring, status)
 
 
-def test_rows_after_a_trip_carry_the_gain_the_bank_really_has_in_their_period():
+def toy_bank():
+    """The bank on the toy path at the daemon's horizon: sync canceller, sine reference, 1×,
+    μ 0.01, all four axes on; returns it and its settings (to change and ``apply`` again)."""
     bank = B.Bank(fs=FS, path=T.toy_path())
     bank.set_horizon(HORIZON)
     s = np.tile(B.DEFAULT_SETTINGS, (4, 1))
@@ -66,11 +68,33 @@ def test_rows_after_a_trip_carry_the_gain_the_bank_really_has_in_their_period():
     s[:, B.SET_HARMONICS] = 1.0
     s[:, B.SET_MU] = 0.01
     bank.apply(s)
+    return bank, s
+
+
+def toy_sample(row, k: int, prev, tripped: bool) -> np.ndarray:
+    """Fill ``row`` with sample ``k`` of the toy plant (tests/_bank_stream: 0.35 V of 1× runout
+    at RPM on four axes, the two-tap path over ``prev``, the outputs the board applied in the two
+    periods before) and the board's watchdog flags; returns the sensor volts."""
+    f = RPM / 60.0
+    theta = 2 * math.pi * f * k / FS + 0.3
+    v = 0.35 * np.cos(theta + np.array([0.0, 1.0, 2.0, 3.0])) + T.H[0] * prev[0] + T.H[1] * prev[1]
+    row[S.SEQ] = k + 1
+    row[S.T] = (k + 1) / FS
+    row[S.SENSOR:S.SENSOR + 4] = v
+    row[S.CONTROL:S.CONTROL + 4] = T.KC * v + prev[0]
+    frac = (theta / (2 * math.pi)) % 1.0
+    row[S.TACH] = 5.0 if frac < 0.5 else 0.0
+    row[S.TACH_EDGES] = math.floor(theta / (2 * math.pi)) % 65536
+    row[S.TACH_EDGE_AGE] = frac / f
+    row[S.FLAGS] = S.FLAG_WATCHDOG_TRIPPED if tripped else S.FLAG_WATCHDOG_ARMED
+    return v
+
+
+def test_rows_after_a_trip_carry_the_gain_the_bank_really_has_in_their_period():
+    bank, s = toy_bank()
     loop, segs = _loop(bank)
     try:
         freeze, trip_at, tripped_n, total = 1200, 1400, 30, 2400
-        f = RPM / 60.0
-        ph = np.array([0.0, 1.0, 2.0, 3.0])
         row = S.new_sample()
         prev = np.zeros((2, 4))
         outs = np.zeros((total, 4))
@@ -80,18 +104,8 @@ def test_rows_after_a_trip_carry_the_gain_the_bank_really_has_in_their_period():
             if k == freeze:
                 s[:, B.SET_MU] = 0.0          # the weights exactly fixed from here on
                 bank.apply(s)
-            theta = 2 * math.pi * f * k / FS + 0.3
-            v = 0.35 * np.cos(theta + ph) + T.H[0] * prev[0] + T.H[1] * prev[1]
-            row[S.SEQ] = k + 1
-            row[S.T] = (k + 1) / FS
-            row[S.SENSOR:S.SENSOR + 4] = v
-            row[S.CONTROL:S.CONTROL + 4] = T.KC * v + prev[0]
-            frac = (theta / (2 * math.pi)) % 1.0
-            row[S.TACH] = 5.0 if frac < 0.5 else 0.0
-            row[S.TACH_EDGES] = math.floor(theta / (2 * math.pi)) % 65536
-            row[S.TACH_EDGE_AGE] = frac / f
             tripped = trip_at <= k < trip_at + tripped_n
-            row[S.FLAGS] = S.FLAG_WATCHDOG_TRIPPED if tripped else S.FLAG_WATCHDOG_ARMED
+            toy_sample(row, k, prev, tripped)
             loop.update(row)
             out = bank.out
             prev[1] = prev[0]
