@@ -1,8 +1,9 @@
 """Re-convergence after a sudden imbalance change (mass shed, tool change; docs/lms.md, "After
 a mass shed"): detect the step in the error, measure the new 1× error phasor over whole
 revolutions, take one full plane-inverse step of the 1× weights; when the rotor touched down
-during that measurement, measure again once it has lifted off (the LMS going on meanwhile)
-and step from there.
+during that measurement, that plane gives no step (the other, uncoupled, does, and the pressed
+plane takes its change of imbalance), and the event measures again once the rotor has lifted
+off (the LMS going on meanwhile) and steps from there.
 
 Owns: :func:`_shed_tick` (once per tick, between the first pass that forms the errors and the
 second that updates), the per-axis columns ``_SH_*`` and ``_EAC``'s use as the innovation,
@@ -26,7 +27,7 @@ from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_O
                                   N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
                                   SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
 from lms_core.bank_tuning import (SHED_ARM_S, SHED_BLOCK_S, SHED_EVENT_S, SHED_FLOOR_V, SHED_K,
-                                  SHED_TICKS, TD_BLOCK_FRAC, TD_HOLD_S, TD_MAX_S)
+                                  SHED_RATIO_MIN, SHED_TICKS, TD_BLOCK_FRAC, TD_HOLD_S, TD_MAX_S)
 from lms_core.kernels import _hyp
 from lms_core.path import gain_at
 
@@ -241,28 +242,41 @@ def _shed_measure(m, n, O_S, O_A, axl, taps, c, sn):
 
 
 @njit(cache=True, inline="always")
+def _plane_of(a):
+    """The plane of axis ``a`` (1x, 1y, 2x, 2y): 0 for x (1x, 2x), 1 for y (1y, 2y)."""
+    return a % 2
+
+
+@njit(cache=True, inline="always")
 def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
     """The step of each axis whose block ended this tick: ΔW = −Ĝ⁻¹E with the plane's 2×2
     inverse where the partner measured the same error signal too, else −E/Ĝ_aa (marked −2:
-    the partner still reads E this tick)."""
+    the partner still reads E this tick).  A plane whose block rode the backup bearing gives no
+    step; when the other plane's (frozen) block was levitated, the pressed plane's 1× weights
+    take that plane's change of imbalance, W ← r·W (:func:`_shed_ratio`)."""
     f1 = omega / (2.0 * math.pi)
-    # one rigid rotor: a touchdown at any bearing changes the response at every sensor, so a
-    # block that rode the backup bearing (more than TD_BLOCK_FRAC of its ticks) voids them all
-    contact = False
+    # a touchdown at one bearing changes the response at every sensor of its plane (one rigid
+    # rotor), so a block that rode the backup bearing (more than TD_BLOCK_FRAC of its ticks on
+    # any axis of the plane) voids the plane's steps; the x and y planes are uncoupled (no
+    # gyroscopics: the paper validated the axes as uncoupled), so the other plane's stand
+    pressed0 = False
+    pressed1 = False
     for a in range(n):
         A = O_A + a * axl
         if m[A + _SH_K] == -1.0 and m[A + _SH_TDN] > TD_BLOCK_FRAC * m[A + _SH_N]:
-            contact = True
+            if _plane_of(a) == 0:
+                pressed0 = True
+            else:
+                pressed1 = True
+    # the levitated plane's change of imbalance, r = Σ conj(W)·W_new / Σ |W|² over its axes
+    # whose frozen block stepped (least squares: the axes with the larger weights weigh more)
+    rnum = 0j
+    rden = 0.0
     for a in range(n):
         A = O_A + a * axl
         if m[A + _SH_K] != -1.0:
             continue
-        if contact:
-            # measured on the backup bearing: not the levitated response Ĝ maps; no step (the
-            # LMS goes on in the contact path's direction until lift-off, then a new block)
-            m[A + _SH_K] = -2.0
-            m[A + _SH_RETRY] = 1.0
-            m[A + _SH_LIVE] = 0.0
+        if (pressed0 if _plane_of(a) == 0 else pressed1):
             continue
         S = O_S + a * N_SETTINGS
         mode = int(m[A + _SH_MODE])              # the error the block measured (auto: its mode)
@@ -289,16 +303,53 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
         if not done and abs(gaa) > 1e-15:
             dw = -ea / gaa
         m[A + _SH_K] = -2.0                          # stepped (the partner reads E until the end)
+        so = A + _w_sync(taps)
         if m[A + _SH_LIVE] != 0.0:
             # the block adapted while it measured: E is the error of the weight's Hann-weighted
             # mean W̄ over it (to first order; the path is linear), so the step lands at
             # W̄ − Ĝ⁻¹E whatever the LMS did meanwhile (every axis of the plane likewise)
-            so = A + _w_sync(taps)
             nb = m[A + _SH_N]
             dw += complex(m[A + _SH_WR] / nb - m[so], m[A + _SH_WI] / nb - m[so + 1])
             m[A + _SH_LIVE] = 0.0
+        elif (pressed0 or pressed1) and math.isfinite(dw.real) and math.isfinite(dw.imag):
+            w = complex(m[so], m[so + 1])            # frozen: the weight the block measured with
+            rnum += w.conjugate() * (w + dw)
+            rden += w.real * w.real + w.imag * w.imag
         clamp_v = m[S + SET_CLAMP_V]
         _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] != -1.0:
+            continue
+        # measured on the backup bearing: not the levitated response Ĝ maps; no Newton step (the
+        # LMS goes on in the contact path's direction until lift-off, then a new block)
+        m[A + _SH_K] = -2.0
+        m[A + _SH_RETRY] = 1.0
+        if m[A + _SH_LIVE] == 0.0:
+            _shed_ratio(m, O_S + a * N_SETTINGS, A, taps, rnum, rden)
+        m[A + _SH_LIVE] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _shed_ratio(m, S, A, taps, rnum, rden):
+    """A pressed plane's axis takes the levitated plane's change of imbalance: W ← r·W with
+    r = rnum/rden (:func:`_shed_newton`).  One imbalance, one rotating vector: a change of it
+    multiplies the optimum 1× weight of every axis, x and y alike, by the same complex r = u_new
+    / u_old, whatever each plane's dynamics; the weights before the event were that optimum for
+    u_old.  Pressed, the rotor's response is not the levitated one Ĝ maps, so its own block
+    cannot give the step (docs/lms.md, "After a mass shed").  None when the levitated plane's
+    weights are below SHED_RATIO_MIN of the clamp (their phase is the converged LMS's jitter,
+    not the imbalance's) or r is not finite."""
+    clamp_v = m[S + SET_CLAMP_V]
+    if not (rden > (SHED_RATIO_MIN * clamp_v) ** 2):
+        return
+    r = rnum / rden
+    if not (math.isfinite(r.real) and math.isfinite(r.imag)):
+        return
+    so = A + _w_sync(taps)
+    w = complex(m[so], m[so + 1])
+    dw = (r - 1.0) * w
+    _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
 
 
 @njit(cache=True)
@@ -315,8 +366,10 @@ def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
     table where both axes of the plane measured, else −E/Ĝ_aa.  The LMS then goes on as before.
     With error = auto the block measures the error in use (its mode's table gives Ĝ); a block
     during which the mode changes (only the urgent force → limit change can: the others wait for
-    the block, :func:`lms_core.bank_auto._auto_modes`) is dropped without a step.  A block that
-    rode the backup bearing gives no step; the event then lasts on every axis while any touches
+    the block, :func:`lms_core.bank_auto._auto_modes`) is dropped without a step.  A plane whose
+    block rode the backup bearing gives no step (:func:`_shed_newton`; with the other plane
+    levitated it takes that plane's change of imbalance, :func:`_shed_ratio`); the event then
+    lasts on every axis while any touches
     (:func:`_shed_detect`) and a new block opens after lift-off (:func:`_shed_liftoff`).
     """
     trigger = _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt)

@@ -92,13 +92,21 @@ SHED_DISP_FACTOR = 1.5
 #: displacement guard's limit is TD_DISP_FACTOR × disp_limit_v (2.0 V ≈ 287 µm: past the
 #: clearance plus the backup bearing's compliance; the pressed orbit measured 246-253 µm), so a
 #: reading beyond it (a sensor spike) still trips
-#: a measuring block with more than TD_BLOCK_FRAC of its ticks in touchdown measured the rotor on the
-#: backup bearing, not the levitated response Ĝ maps: no Newton step from it (the LMS carries on
-#: in the contact path's direction); a touch on a tick or two (paper × 0.3 and 90°: 1 tick of
+#: a measuring block with more than TD_BLOCK_FRAC of its ticks in touchdown (on any axis of a plane)
+#: measured the rotor on the backup bearing, not the levitated response Ĝ maps: no Newton step
+#: from it on that plane (the LMS carries on in the contact path's direction; the other plane,
+#: uncoupled, steps, and the pressed one takes its change of imbalance, SHED_RATIO_MIN); a
+#: touch on a tick or two (paper × 0.3 and 90°: 1 tick of
 #: 40) leaves the step valid.  After such a block, once no axis has touched for a revolution,
 #: every axis of the event measures again, adapting meanwhile, and steps from the weights'
 #: mean (bank_shed._shed_liftoff), the event held SHED_EVENT_S from then (within TD_MAX_S)
 TD_BLOCK_FRAC = 0.25
+#: a plane whose block rode the backup bearing takes the other plane's change of imbalance
+#: (bank_shed._shed_ratio: W ← r·W, r from that plane's frozen block and Newton step) when that
+#: plane's 1× weights reach SHED_RATIO_MIN of the clamp (Σ|W|² > (SHED_RATIO_MIN·clamp_v)²):
+#: below it their phase is no measure of the imbalance (paper imbalance at 12,000 rpm,
+#: converged: |W| ≈ 0.96 V on 1x and 1y of a 1.5 V clamp, 0.002-0.01 V on 2x and 2y)
+SHED_RATIO_MIN = 0.05
 TD_HOLD_S = 0.02
 TD_MAX_S = 0.5
 TD_DISP_FACTOR = 2.5

@@ -314,6 +314,51 @@ def test_touchdown_at_one_bearing_holds_the_event_on_every_axis():
     assert np.all(after < 0.05 * change), (after, change)
 
 
+def test_one_plane_pressed_takes_the_other_planes_change_of_imbalance():
+    """Unit level (runs without the JIT): the x plane (1x, 2x) rides the backup bearing for 120
+    ticks from the change, the y plane stays levitated.  The planes are uncoupled, so the y
+    plane's block is valid and steps; one imbalance, one rotating vector: the x plane's weights
+    take the same complex change r = W_new/W_old, so its residual is small while it is still
+    pressed, where before (a contact anywhere voided every step) the x plane kept all of the
+    change until lift-off and the y plane most of it (frozen through the block)."""
+    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d1 = d0 * np.exp(1j * math.pi / 2)
+    shed = 1200
+    pressed = np.array([120, 0, 120, 0])
+    bank, states, resid = _phasor_plant_run(shed, 1500, d0, d1, pressed=pressed)
+    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
+    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+    assert np.all(states[shed + 5:shed + 100, [0, 2]] == B.STATE_TOUCHDOWN)
+    change = np.abs(d1 - d0)
+    # the first block ends 2 + 40 ticks after the change: both planes stepped, x still pressed
+    # (measured: 2 % of the change left on 1y and 2y, 6 % and 11 % on 1x and 2x, where the
+    # contact-direction LMS on the pressed sensors moves the weights r·W started from; before:
+    # 102 % and 103 % on 1x and 2x, 83 % and 78 % on 1y and 2y)
+    after = resid[shed + 60]
+    assert np.all(after[[1, 3]] < 0.05 * change[[1, 3]]), (after, change)
+    assert np.all(after[[0, 2]] < 0.2 * change[[0, 2]]), (after, change)
+    assert np.all(resid[-1] < 0.05 * change)
+
+
+@pytest.mark.needs_jit
+@pytest.mark.slow
+@pytest.mark.parametrize("k", [4, 17])
+def test_mass_shed_one_plane_pressed_lifts_off_in_time(k):
+    """The paper 90° step at 12,000 rpm, 2 and 8.5 ms later than the bench's instant: only one
+    plane stays pressed (x at k = 4, y at k = 17; the other touches in the first swing only).
+    Before, the pressed plane's block voided every step and the contact-direction LMS held the
+    pressed plane's weights at the clamp (1x and 2x at 1.5 V at k = 4, the optimum 0.96 V and
+    ~0): pressed 292 and 411 ms, 20 dB at 0.38 and 0.49 s.  Now the levitated plane steps and
+    the pressed plane takes its change of imbalance: lift-off at +28.5 and +29 ms, 20 dB at
+    0.08 and 0.09 s (docs/lms.md, "After a mass shed")."""
+    r = shed_case("paper", 1.0, 90.0, t_shed=1.5 + k / 2000.0)
+    assert r["faults"] == [None] * 4, r
+    assert r["events"] == [1] * 4, r
+    assert r["contact"] > 0, r
+    assert 0.0 < r["lift_s"] <= 0.1, r
+    assert r["t20"] <= 0.3, r
+
+
 def test_mass_shed_inject_phase_and_simulate_option(capsys):
     from hil_sim.cli import main
     from hil_sim.inject import InjectError, parse_spec
