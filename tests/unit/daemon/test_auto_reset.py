@@ -127,6 +127,10 @@ def _run_until(sup, t_end, wall_s=90.0, every=None):
 
 @pytest.mark.slow
 @pytest.mark.needs_jit
+# realtime: the lockstep loop runs as fast as it can while the supervisor decides on the wall
+# clock, so "reset within 0.2 s of loop time after after_s" holds only with a core to itself
+# (beside another xdist worker, CI saw the reset 1.78 s of loop time after the latch)
+@pytest.mark.realtime
 def test_displacement_fault_is_reset_automatically_then_the_budget_runs_out(monkeypatch):
     """Three 3 ms output drop-outs 6 s apart kick the balanced rotor past the displacement guard
     (a real latch, on bearing 1).  With max_resets 2: the first two latches are reset by the
