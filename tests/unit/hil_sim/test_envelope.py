@@ -201,6 +201,16 @@ def test_no_reconverge_event_without_a_change():
     assert [bank.fault_name(a) for a in range(4)] == [None] * 4
 
 
+#: the phasor plant's converged imbalance per axis (V at the sensor), for the shed tests
+D0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+
+
+def _one_event_no_fault(bank):
+    """One re-convergence event on every axis, and no axis faulted."""
+    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
+    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+
+
 def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
     """The bank on a quasi-static phasor plant built from the shipped table itself: sensor
     a = Re((D_a + Σ_b Ĝ_ab(f) W_b) e^{jθ}) + noise, W the bank's 1× weights after each tick, so a
@@ -249,12 +259,11 @@ def test_reconverge_newton_step_on_a_phasor_plant():
     the step of D, the state is ``reconverging``, and the plane-inverse step leaves a residual
     of a few % of the change right after the measuring block, where the LMS alone (frozen
     meanwhile) would still have all of it."""
-    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d0 = D0
     d1 = d0 * 0.3 * np.exp(1j * math.pi / 2)
     shed = 1200
     bank, states, resid = _phasor_plant_run(shed, 1320, d0, d1)
-    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
-    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+    _one_event_no_fault(bank)
     assert np.all(states[shed - 50:shed] != B.STATE_RECONVERGING)
     assert np.all(states[shed + 5:shed + 60] == B.STATE_RECONVERGING)
     assert np.all(resid[shed - 10] < 0.01)                 # converged before
@@ -274,7 +283,7 @@ def test_touchdown_block_is_measured_again_after_lift_off():
     goes on (the block also sums the weights it measured with), and its plane-inverse step from
     their mean leaves 1-3 % of the change 30 ms after lift-off; before (no block after lift-off,
     the LMS alone) 27-45 % was still there then."""
-    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d0 = D0
     d1 = d0 * np.exp(1j * math.pi / 2)
     shed, pressed = 1200, 60
     bank, states, resid = _phasor_plant_run(shed, 1500, d0, d1, pressed=pressed)
@@ -299,13 +308,12 @@ def test_touchdown_at_one_bearing_holds_the_event_on_every_axis():
     four measure again and step together: 30 ms later 1-3 % of the change is left on every
     axis.  Before (each axis's event its own), the three were back to plain LMS at +0.1 s and
     2y measured and stepped alone."""
-    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d0 = D0
     d1 = d0 * np.exp(1j * math.pi / 2)
     shed = 1200
     pressed = np.array([60, 60, 60, 250])
     bank, states, resid = _phasor_plant_run(shed, 1700, d0, d1, pressed=pressed)
-    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
-    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+    _one_event_no_fault(bank)
     assert np.all(states[shed + 210:shed + 250, :3] == B.STATE_RECONVERGING)
     assert np.all(states[shed + 210:shed + 250, 3] == B.STATE_TOUCHDOWN)
     lift = shed + 250
@@ -321,13 +329,12 @@ def test_one_plane_pressed_takes_the_other_planes_change_of_imbalance():
     take the same complex change r = W_new/W_old, so its residual is small while it is still
     pressed, where before (a contact anywhere voided every step) the x plane kept all of the
     change until lift-off and the y plane most of it (frozen through the block)."""
-    d0 = np.array([0.4, 0.4j, 0.27, 0.27j])
+    d0 = D0
     d1 = d0 * np.exp(1j * math.pi / 2)
     shed = 1200
     pressed = np.array([120, 0, 120, 0])
     bank, states, resid = _phasor_plant_run(shed, 1500, d0, d1, pressed=pressed)
-    assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
-    assert [bank.fault_name(a) for a in range(4)] == [None] * 4
+    _one_event_no_fault(bank)
     assert np.all(states[shed + 5:shed + 100, [0, 2]] == B.STATE_TOUCHDOWN)
     change = np.abs(d1 - d0)
     # the first block ends 2 + 40 ticks after the change: both planes stepped, x still pressed
