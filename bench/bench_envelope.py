@@ -132,11 +132,38 @@ def _shed_section(quick: bool) -> list[str]:
         after = (f"{r['t20'] - r['lift_s']:.2f} s" if math.isfinite(r["t20"]) else "never") if r["contact"] else "—"
         lines.append(f"| {imb} | {ch} | {SHED_BEFORE[(imb, f, d)]} | {t} | {fl} | {r['events']} | "
                      f"{r['peak_um']:.0f} µm | {r['contact']} | {lift} | {after} | {r['touchdowns']} |")
+    if not quick:
+        lines += [""] + _shed_spread_lines()
     lines += ["", "Lift-off: the end of the last contact tick after the change; 20 dB after lift-off: the "
               "time to 20 dB less that (its 0.05 s windows included).  Touchdowns: the bank's count of "
               "entries into state `touchdown` (in an event, the sensor past `disp_limit_v`; "
               "docs/lms.md, \"After a mass shed\").", ""]
     return lines
+
+
+#: the paper 90° shed at instants long after the enable (the daemon's comes tens of seconds
+#: after it): SPREAD_N instants uniform in SPREAD_T_S, this seed (docs/lms.md, "A shed long
+#: after the enable")
+SPREAD_N, SPREAD_T_S, SPREAD_SEED = 30, (1.5, 9.0), 7
+
+
+def _shed_spread_lines() -> list[str]:
+    import random
+
+    rng = random.Random(SPREAD_SEED)
+    ts = [rng.uniform(*SPREAD_T_S) for _ in range(SPREAD_N)]
+    rs = [shed_case("paper", 1.0, 90.0, t_shed=t, seconds=t + 0.8) for t in ts]
+    t20 = [r["t20"] for r in rs]
+    lift = [r["lift_s"] for r in rs if r["contact"]]
+    faults = sum(1 for r in rs if any(r["faults"]))
+    over = sum(1 for x in t20 if not x <= 0.3)
+    fin = [x for x in t20 if math.isfinite(x)]
+    rng_s = f"{min(fin):.2f}-{max(fin):.2f} s" if fin else "never"
+    lift_s = f"{min(lift) * 1e3:.1f}-{max(lift) * 1e3:.1f} ms" if lift else "no contact"
+    return [f"Paper 90° at {SPREAD_N} shed instants drawn uniformly from "
+            f"{SPREAD_T_S[0]:g}-{SPREAD_T_S[1]:g} s (the enable at 0.5 s; seed {SPREAD_SEED}): "
+            f"time to 20 dB {rng_s}, {over} of {SPREAD_N} over 0.3 s, lift-off after {lift_s}, "
+            f"{faults} with a fault."]
 
 
 def _shed_rt_section(quick: bool) -> list[str]:

@@ -273,6 +273,8 @@ _SH_RETRY = AXIS.field("_SH_RETRY")      #   block rode the backup bearing (meas
 _SH_LIVE = AXIS.field("_SH_LIVE")        #   lift-off), 1 = the open block adapts (after lift-off)
 _SH_WR = AXIS.field("_SH_WR")            #   and sums the Hann-weighted 1× weight (re, im) too
 _SH_WI = AXIS.field("_SH_WI")
+_SH_W0R = AXIS.field("_SH_W0R")          #   the 1× weight (re, im) at the event's detection: the old
+_SH_W0I = AXIS.field("_SH_W0I")          #   optimum a change of imbalance multiplies (bank_shed._shed_ratio)
 _W0 = AXIS.size                          # the taps-long regions start here (ax_len, _w_* below)
 #: what an axis reset zeroes besides the weights and histories (``bank_kernels._axis_reset``)
 _AXIS_RESET = (_POS, _FPOS, _RPOS, _LATCH, ST_FAULT, ST_WEIGHT_NORM, _YHOLD, _CLAMPFRAC, ST_SAT_S,

@@ -22,7 +22,8 @@ from numba import njit
 from lms_core.bank_auto import _force_error
 from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE,
                                   _SH_COUNT, _SH_EI, _SH_ER, _SH_K, _SH_LIVE, _SH_MODE, _SH_N,
-                                  _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN, _SH_WI, _SH_WR, _TD_COUNT,
+                                  _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN, _SH_W0I, _SH_W0R, _SH_WI, _SH_WR,
+                                  _TD_COUNT,
                                   _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
                                   N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
                                   SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
@@ -155,9 +156,10 @@ def _open_block(m, S, A, nb, live):
 
 
 @njit(cache=True, inline="always")
-def _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
+def _shed_start(m, n, O_S, O_A, axl, G, taps, tach_ok, omega, dt):
     """An event on every armed axis at once: open a measurement block of whole revolutions
-    spanning SHED_BLOCK_S (adaptation frozen), start the RECONVERGING timer, count it."""
+    spanning SHED_BLOCK_S (adaptation frozen), start the RECONVERGING timer, count it, keep the
+    1× weight the event found (the old optimum, :func:`_shed_ratio`)."""
     nb = _block_ticks(omega, dt)
     for a in range(n):
         S = O_S + a * N_SETTINGS
@@ -168,50 +170,93 @@ def _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
             m[A + _SH_AGE] = 0.0
             m[A + _SH_COUNT] += 1.0
             m[A + _SH_OVER] = 0.0
+            so = A + _w_sync(taps)
+            m[A + _SH_W0R] = m[so]
+            m[A + _SH_W0I] = m[so + 1]
+
+
+@njit(cache=True, inline="always")
+def _plane_clear(m, n, O_A, axl, q, rev_s):
+    """No axis of plane ``q`` (x: 1x, 2x; y: 1y, 2y) has had a touchdown tick for a whole
+    revolution (the pressed rotor meets the bearing once a revolution: a revolution clear is a
+    lift-off)."""
+    for a in range(q, n, 2):
+        A = O_A + a * axl
+        if m[A + _TD_S] > 0.0 and TD_HOLD_S - m[A + _TD_S] < rev_s:
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _plane_can_block(m, n, O_S, O_A, axl, G, tach_ok, q, nb, dt):
+    """Every axis of plane ``q`` in the event is still armed (a fault fades its correction: the
+    plant a block would measure is not steady) and a block of ``nb`` ticks ends before
+    TD_MAX_S from the detection."""
+    for a in range(q, n, 2):
+        A = O_A + a * axl
+        if m[A + _SH_T] > 0.0 and (not _shed_armed(m, O_S + a * N_SETTINGS, A, G, tach_ok)
+                                   or m[A + _SH_AGE] + nb * dt >= TD_MAX_S):
+            return False
+    return True
 
 
 @njit(cache=True, inline="always")
 def _shed_liftoff(m, n, O_S, O_A, axl, G, tach_ok, omega, dt):
-    """Measure again once the rotor is levitated: when the event's block rode the backup bearing
-    (``_SH_RETRY``) and no axis has had a touchdown tick for a whole revolution (the pressed
-    rotor meets the bearing once a revolution, so a revolution clear is a lift-off), every axis
-    in the event opens a new block at once (one rigid rotor: all frozen together, as the first
-    block), held in the event until it ends; its Newton step then maps the levitated response,
-    which Ĝ does.  None if an axis of the event is no longer armed (a fault fades its
-    correction: the plant the block would measure is not steady) or the block could not end
-    before TD_MAX_S from the detection."""
-    pending = False
-    for a in range(n):
-        A = O_A + a * axl
-        if m[A + _SH_RETRY] != 0.0:
-            if m[A + _SH_T] <= 0.0:
-                m[A + _SH_RETRY] = 0.0           # the event is over: the LMS goes on alone
-            else:
-                pending = True
-    if not pending:
-        return
+    """Measure again once a plane is levitated: when the event's block on a plane (x: 1x, 2x;
+    y: 1y, 2y) rode the backup bearing (``_SH_RETRY``) and that plane is clear
+    (:func:`_plane_clear`), every axis of the plane in the event opens a new block at once, and
+    so does every axis of the other plane if it is clear too and between blocks (its step, taken
+    in the swing of the first block, is measured again), held in the event until it ends; the
+    Newton step then maps the levitated response, which Ĝ does.  Per plane: the planes are
+    uncoupled (no gyroscopics, the backup bearing per axis), and one plane still pressed must
+    not keep the other from its step (the pressed one then takes the levitated one's change of
+    imbalance, :func:`_shed_newton`; measured: paper 90° at 12,000 rpm shed 2.5-6 s after the
+    enable, the x plane pressed at the clamp, 1x 1.5 V and 2x −1.5 V, for 0.22-0.45 s while the
+    y plane waited).  A plane whose axes cannot all block (:func:`_plane_can_block`) gives up
+    its retry."""
     rev_s = 2.0 * math.pi / omega
-    ok = True
-    for a in range(n):
-        A = O_A + a * axl
-        if m[A + _TD_S] > 0.0 and TD_HOLD_S - m[A + _TD_S] < rev_s:
-            return                               # still touching somewhere
     nb = _block_ticks(omega, dt)
-    for a in range(n):
-        A = O_A + a * axl
-        if m[A + _SH_T] > 0.0 and (not _shed_armed(m, O_S + a * N_SETTINGS, A, G, tach_ok)
-                                   or m[A + _SH_AGE] + nb * dt >= TD_MAX_S):
-            ok = False
-    for a in range(n):
-        S = O_S + a * N_SETTINGS
-        A = O_A + a * axl
-        m[A + _SH_RETRY] = 0.0
-        if ok and m[A + _SH_T] > 0.0:
-            _open_block(m, S, A, nb, True)
-            # held as an event from its detection is: SHED_EVENT_S (the step's swing is the
-            # event's, not a fault), within TD_MAX_S of the detection
-            hold = max((nb + 1.0) * dt, min(SHED_EVENT_S, TD_MAX_S - m[A + _SH_AGE]))
-            m[A + _SH_T] = max(m[A + _SH_T], hold)
+    go0 = False
+    go1 = False
+    for q in range(2):
+        pending = False
+        for a in range(q, n, 2):
+            A = O_A + a * axl
+            if m[A + _SH_RETRY] != 0.0:
+                if m[A + _SH_T] <= 0.0:
+                    m[A + _SH_RETRY] = 0.0       # the event is over: the LMS goes on alone
+                else:
+                    pending = True
+        if pending and _plane_clear(m, n, O_A, axl, q, rev_s):
+            if q == 0:
+                go0 = True
+            else:
+                go1 = True
+    if not (go0 or go1):
+        return
+    for q in range(2):
+        go = go0 if q == 0 else go1
+        if not go:
+            # the other plane measures again with it if it is levitated, in the event, stepped
+            # already (not waiting for its own lift-off) and no block is open
+            idle = _plane_clear(m, n, O_A, axl, q, rev_s)
+            for a in range(q, n, 2):
+                A = O_A + a * axl
+                if m[A + _SH_RETRY] != 0.0 or m[A + _SH_K] != 0.0:
+                    idle = False
+            if not idle:
+                continue
+        ok = _plane_can_block(m, n, O_S, O_A, axl, G, tach_ok, q, nb, dt)
+        for a in range(q, n, 2):
+            S = O_S + a * N_SETTINGS
+            A = O_A + a * axl
+            m[A + _SH_RETRY] = 0.0
+            if ok and m[A + _SH_T] > 0.0:
+                _open_block(m, S, A, nb, True)
+                # held as an event from its detection is: SHED_EVENT_S (the step's swing is the
+                # event's, not a fault), within TD_MAX_S of the detection
+                hold = max((nb + 1.0) * dt, min(SHED_EVENT_S, TD_MAX_S - m[A + _SH_AGE]))
+                m[A + _SH_T] = max(m[A + _SH_T], hold)
 
 
 @njit(cache=True, inline="always")
@@ -311,10 +356,12 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
             nb = m[A + _SH_N]
             dw += complex(m[A + _SH_WR] / nb - m[so], m[A + _SH_WI] / nb - m[so + 1])
             m[A + _SH_LIVE] = 0.0
-        elif (pressed0 or pressed1) and math.isfinite(dw.real) and math.isfinite(dw.imag):
-            w = complex(m[so], m[so + 1])            # frozen: the weight the block measured with
-            rnum += w.conjugate() * (w + dw)
-            rden += w.real * w.real + w.imag * w.imag
+        if math.isfinite(dw.real) and math.isfinite(dw.imag):
+            # the change of imbalance this plane measured: from the old optimum (the weight at
+            # the detection) to where the step lands
+            w0 = complex(m[A + _SH_W0R], m[A + _SH_W0I])
+            rnum += w0.conjugate() * (complex(m[so], m[so + 1]) + dw)
+            rden += w0.real * w0.real + w0.imag * w0.imag
         clamp_v = m[S + SET_CLAMP_V]
         _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
     for a in range(n):
@@ -328,15 +375,25 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
         if m[A + _SH_LIVE] == 0.0:
             _shed_ratio(m, O_S + a * N_SETTINGS, A, taps, rnum, rden)
         m[A + _SH_LIVE] = 0.0
+    if rden > 0.0:
+        # a plane still pressed since its first block, waiting for its lift-off, takes the change
+        # the other plane's block (after that one's lift-off) measured: its own weights are the
+        # contact path's LMS's, which pressed it on (measured: paper 90° at 12,000 rpm, 2.5-4 s
+        # after the enable, the x plane at the clamp, 1x 1.5 V and 2x −1.5 V, for 0.2-0.45 s)
+        for a in range(n):
+            A = O_A + a * axl
+            if m[A + _SH_RETRY] != 0.0 and m[A + _SH_K] == 0.0 and m[A + _SH_T] > 0.0:
+                _shed_ratio(m, O_S + a * N_SETTINGS, A, taps, rnum, rden)
 
 
 @njit(cache=True, inline="always")
 def _shed_ratio(m, S, A, taps, rnum, rden):
-    """A pressed plane's axis takes the levitated plane's change of imbalance: W ← r·W with
-    r = rnum/rden (:func:`_shed_newton`).  One imbalance, one rotating vector: a change of it
-    multiplies the optimum 1× weight of every axis, x and y alike, by the same complex r = u_new
-    / u_old, whatever each plane's dynamics; the weights before the event were that optimum for
-    u_old.  Pressed, the rotor's response is not the levitated one Ĝ maps, so its own block
+    """A pressed plane's axis takes the levitated plane's change of imbalance: W ← r·W₀ with
+    r = rnum/rden (:func:`_shed_newton`) and W₀ the axis's 1× weight at the detection.  One
+    imbalance, one rotating vector: a change of it multiplies the optimum 1× weight of every
+    axis, x and y alike, by the same complex r = u_new / u_old, whatever each plane's dynamics;
+    the weights at the detection were that optimum for u_old (what the contact path's LMS did to
+    them since is dropped).  Pressed, the rotor's response is not the levitated one Ĝ maps, so its own block
     cannot give the step (docs/lms.md, "After a mass shed").  None when the levitated plane's
     weights are below SHED_RATIO_MIN of the clamp (their phase is the converged LMS's jitter,
     not the imbalance's) or r is not finite."""
@@ -348,7 +405,7 @@ def _shed_ratio(m, S, A, taps, rnum, rden):
         return
     so = A + _w_sync(taps)
     w = complex(m[so], m[so + 1])
-    dw = (r - 1.0) * w
+    dw = r * complex(m[A + _SH_W0R], m[A + _SH_W0I]) - w
     _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
 
 
@@ -374,7 +431,7 @@ def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
     """
     trigger = _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt)
     if trigger and omega > 0.0:
-        _shed_start(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
+        _shed_start(m, n, O_S, O_A, axl, G, taps, tach_ok, omega, dt)
     if omega > 0.0:
         _shed_liftoff(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
     _shed_measure(m, n, O_S, O_A, axl, taps, c, sn)

@@ -347,6 +347,34 @@ def test_one_plane_pressed_takes_the_other_planes_change_of_imbalance():
     assert np.all(resid[-1] < 0.05 * change)
 
 
+def test_a_plane_lifting_off_first_steps_while_the_other_is_still_pressed():
+    """Unit level (runs without the JIT): both planes ride the backup bearing through the
+    event's first block (no step anywhere); the y plane lifts off at 60 ticks, the x plane stays
+    pressed until 250.  The planes are uncoupled, so the y plane measures at its own lift-off and
+    steps, and the pressed x plane takes its change of imbalance from the weights it had at the
+    detection (r·W₀; what the contact path's LMS did to them since is dropped); at the x plane's
+    lift-off it measures and steps too.  Before (a lift-off only once no axis touched), the y
+    plane waited for the x plane: in the plant, paper 90° shed 2.5-6 s after the enable, the x
+    plane then sat at the clamp (1x 1.5 V, 2x −1.5 V) for 0.22-0.45 s, 20 dB at 0.29-0.56 s."""
+    d0 = D0
+    d1 = d0 * np.exp(1j * math.pi / 2)
+    shed = 1200
+    pressed = np.array([250, 60, 250, 60])
+    bank, states, resid = _phasor_plant_run(shed, 1600, d0, d1, pressed=pressed)
+    _one_event_no_fault(bank)
+    assert np.all(states[shed + 100:shed + 250, [0, 2]] == B.STATE_TOUCHDOWN)
+    change = np.abs(d1 - d0)
+    # y: lift-off at +60, a revolution clear (10 ticks), a 40-tick block: stepped by +115
+    y_after = resid[shed + 120, [1, 3]]
+    assert np.all(y_after < 0.05 * change[[1, 3]]), (y_after, change)
+    # x, still pressed: the y plane's change applied to its weights at the detection (measured:
+    # 7 % and 8 % of the change left on 1x and 2x at +118, 19 % and 26 % at +130 as the contact
+    # path's LMS on the pressed sensors moves them; before: 111 % and 116 %, no step until +250)
+    x_pressed = resid[shed + 130, [0, 2]]
+    assert np.all(x_pressed < 0.4 * change[[0, 2]]), (x_pressed, change)
+    assert np.all(resid[-1] < 0.05 * change)
+
+
 @pytest.mark.needs_jit
 @pytest.mark.slow
 @pytest.mark.parametrize("k", [4, 17])
@@ -363,6 +391,23 @@ def test_mass_shed_one_plane_pressed_lifts_off_in_time(k):
     assert r["events"] == [1] * 4, r
     assert r["contact"] > 0, r
     assert 0.0 < r["lift_s"] <= 0.1, r
+    assert r["t20"] <= 0.3, r
+
+
+@pytest.mark.needs_jit
+@pytest.mark.slow
+@pytest.mark.parametrize("t_shed", [2.5, 4.81])
+def test_mass_shed_long_after_the_enable_lifts_off_plane_by_plane(t_shed):
+    """The paper 90° step at 12,000 rpm 2.0 and 4.3 s after the enable (the daemon's shed comes
+    tens of seconds after it): both planes ride the backup bearing through the first block, the
+    y plane lifts off first.  Before, its new block waited for the x plane, whose weights the
+    contact path's LMS held at the clamp: pressed 447 and 287 ms, 20 dB at 0.56 and 0.40 s.
+    Now the y plane measures and steps at its own lift-off and the x plane takes its change of
+    imbalance: lift-off at +136 and +104 ms, 20 dB at 0.20 and 0.18 s."""
+    r = shed_case("paper", 1.0, 90.0, t_shed=t_shed, seconds=t_shed + 0.8)
+    assert r["faults"] == [None] * 4, r
+    assert r["events"] == [1] * 4, r
+    assert 0.0 < r["lift_s"] <= 0.2, r
     assert r["t20"] <= 0.3, r
 
 
