@@ -17,8 +17,9 @@ it did at once and kicked all four axes into ``error_growth``.)
 The figures, from the daemon's full-rate record (:func:`shed_figures`): the uncontrolled 1×
 runout per axis (sensor volts → metres, the exact inverse of eq. 7, projected on the loop's
 rotor angle) over the last ``BASELINE_S`` before the enable; after the shed the same on
-``WINDOW_S`` (0.2 s) windows every 10 ms, the time stamped at each window's end (as
-``hil_sim.closed_loop.time_to`` does on the true displacement, whose windows are 0.05 s); the
+windows every 10 ms, the time stamped at each window's end (as ``hil_sim.closed_loop.time_to``
+does on the true displacement, whose windows are 0.05 s), the window 0.05, 0.1 or 0.2 s by the
+sensor noise's floor against the run's 20 dB limit (:data:`WINDOWS_S`, :func:`choose_window`); the
 time back to 20 dB of the *new* uncontrolled runout (the old one × the factor: the plant is
 linear in the imbalance); the fault codes, the state codes, the largest sensor excursion after
 the shed; the daemon's ``reconverge_events`` and loop counters.
@@ -44,13 +45,20 @@ CONVERGE_S = 0.2
 T_SHED = 45.0
 AFTER_S = 1.2           # record this long after the shed
 BASELINE_S = 0.3        # uncontrolled rows before the enable
-#: the runout windows, every STEP_S: 0.2 s (the daemon summary's runout window), not
-#: closed_loop.time_to's 0.05 s.  That works on the plant's true displacement; the record has
-#: the sensor, whose noise (0.4 µm rms) puts a 1× floor of ~2σ/√(fs·W) under every window.
-#: Measured, natural imbalance converged at 12,000 rpm (the second before the shed): 0.05 s
-#: windows reach 0.12-0.17 µm, above the 20 dB limit of the × 0.3 shed (0.10-0.15 µm); 0.2 s
-#: windows stay at or below 0.055 µm.  ``floor_um`` reports it for every run.
-WINDOW_S = 0.2
+#: the runout windows, every STEP_S: the shortest of WINDOWS_S whose floor is at most
+#: FLOOR_FRAC of the 20 dB limit on every axis, else the longest.  closed_loop.time_to (the
+#: offline figure) uses 0.05 s windows on the plant's true displacement; the record has the
+#: sensor, whose noise (0.4 µm rms) puts a 1× floor of ~2σ/√(fs·W) under every window, and the
+#: *floor* is measured per run: the largest window in the converged second before the shed.
+#: Measured at 12,000 rpm: 0.05 s windows reach 0.12-0.21 µm there, 0.2 s windows 0.04-0.09
+#: µm.  The natural × 0.3 shed's limit (0.10-0.15 µm) is above neither by FLOOR_FRAC: it takes
+#: 0.2 s windows (the floor then up to 0.8 of the limit, reported beside it).  The paper
+#: sheds' limits (1.5-7.5 µm) are 7-50× the 0.05 s floor: they take 0.05 s windows, the
+#: offline figure's, where a 0.2 s window would add up to 0.15 s of its own length to the time
+#: (paper 90° in one run: 0.19 s on 0.05 s windows, 0.33 s on 0.2 s ones).  ``t20_by_window``
+#: reports every window's time for every run.
+WINDOWS_S = (0.05, 0.1, 0.2)
+FLOOR_FRAC = 1.0 / 3.0
 STEP_S = 0.01
 TARGET_DB = 20.0
 TARGET_S = 0.3          # issue 12: back to 20 dB within 0.3 s
@@ -173,21 +181,44 @@ def _runout_um(cols, rows):
             for a in AXES]
 
 
-def _track(c, t0: float, t1: float, t_shed: float):
-    """1× runout (µm) per axis on WINDOW_S windows every STEP_S from ``t0`` to ``t1``:
+def _track(c, t0: float, t1: float, t_shed: float, window_s: float):
+    """1× runout (µm) per axis on ``window_s`` windows every STEP_S from ``t0`` to ``t1``:
     (window ends − t_shed, (m, 4)); a window with less than 80 % of its rows is left out."""
     import numpy as np
     t = c["t"]
     ends, vals = [], []
     k = 0
-    while t0 + k * STEP_S + WINDOW_S <= t1 + 1e-9:
+    while t0 + k * STEP_S + window_s <= t1 + 1e-9:
         ts = t0 + k * STEP_S
-        rows = np.flatnonzero((t >= ts) & (t < ts + WINDOW_S))
-        if rows.size >= 0.8 * WINDOW_S * FS:
-            ends.append(ts + WINDOW_S - t_shed)
+        rows = np.flatnonzero((t >= ts) & (t < ts + window_s))
+        if rows.size >= 0.8 * window_s * FS:
+            ends.append(ts + window_s - t_shed)
             vals.append(_runout_um(c, rows))
         k += 1
     return ends, np.array(vals).reshape(-1, 4)
+
+
+def _t20(ends, vals, lim) -> float:
+    """Seconds after the shed from which every axis stays at or below ``lim`` (window ends;
+    ``inf`` if not at the record's end, ``nan`` if no window)."""
+    import numpy as np
+    ok = np.all(vals <= lim, axis=1)
+    if ok.size == 0:
+        return math.nan          # not measured: no full window after the shed in the record
+    if not ok[-1]:
+        return math.inf
+    bad = np.flatnonzero(~ok)
+    return float(ends[bad[-1] + 1]) if bad.size else float(ends[0])
+
+
+def choose_window(floors: dict, lim) -> float:
+    """The shortest window of ``floors`` (window s → floor per axis, µm) whose floor is at most
+    FLOOR_FRAC of ``lim`` on every axis, else the longest (:data:`WINDOWS_S`)."""
+    for w in sorted(floors):
+        f = floors[w]
+        if f is not None and len(f) and all(x <= FLOOR_FRAC * y for x, y in zip(f, lim)):
+            return w
+    return max(floors)
 
 
 def shed_figures(run: dict) -> dict:
@@ -211,16 +242,16 @@ def shed_figures(run: dict) -> dict:
     new = before * run["factor"]
     lim = new * 10.0 ** (-TARGET_DB / 20.0)
     t_last = float(t[-1]) if t.size else math.nan
-    ends, vals = _track(c, t_shed, t_last, t_shed)
-    _, floor = _track(c, t_shed - 1.0, t_shed, t_shed)          # converged, before the shed
-    ok = np.all(vals <= lim, axis=1)
-    if ok.size == 0:
-        t20 = math.nan          # not measured: no full window after the shed in the record
-    elif not ok[-1]:
-        t20 = math.inf
-    else:
-        bad = np.flatnonzero(~ok)
-        t20 = float(ends[bad[-1] + 1]) if bad.size else float(ends[0])
+    tracks, floors, t20s = {}, {}, {}
+    for w in WINDOWS_S:
+        tracks[w] = _track(c, t_shed, t_last, t_shed, w)
+        floors[w] = _track(c, t_shed - 1.0, t_shed, t_shed, w)[1]   # converged, before the shed
+        t20s[w] = _t20(*tracks[w], lim)
+    window = choose_window({w: (v.max(axis=0).tolist() if v.size else None)
+                            for w, v in floors.items()}, lim)
+    ends, vals = tracks[window]
+    floor = floors[window]
+    t20 = t20s[window]
     after = t >= t_shed
     from lms_core.measure import sensor_volts_to_metres
     dc = {a: float(np.mean(sensor_volts_to_metres(c[f"sensor_{a}"][base]))) if base.size else 0.0
@@ -239,6 +270,8 @@ def shed_figures(run: dict) -> dict:
     return {
         "before_um": before.round(3).tolist(), "new_um": new.round(3).tolist(),
         "t_on": t_on, "on_before_shed_s": t_shed - t_on, "t20": t20,
+        # the window the time is measured on (choose_window) and the time on each of WINDOWS_S
+        "window_s": window, "t20_by_window": t20s,
         # how far the record reaches past the shed, and the runout windows measured in it
         "record_after_s": round(t_last - t_shed, 4), "windows_after": len(ends),
         "lim_um": lim.round(3).tolist(),

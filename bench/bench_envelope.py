@@ -173,8 +173,8 @@ def _shed_rt_section(quick: bool) -> list[str]:
     import tempfile
 
     from bench._procs import busy_cores, warm_numba_cache
-    from bench._shed_rt import (CASES, T_SHED, WINDOW_S, LateStart, change_label, run_shed_in_time,
-                                shed_figures)
+    from bench._shed_rt import (CASES, FLOOR_FRAC, T_SHED, WINDOWS_S, LateStart, change_label,
+                                run_shed_in_time, shed_figures)
 
     warm_numba_cache()
     cases = (CASES[0], CASES[4]) if quick else CASES
@@ -183,9 +183,12 @@ def _shed_rt_section(quick: bool) -> list[str]:
              "mass_shed@45:factor=F,phase_deg=P` in real time, `ambd --driver serial` over its pty "
              "with `axes.default.converge_s: 0.2`, enabled once up (6-25 s of plant time), one busy "
              "process per core beside it.  From the daemon's full-rate record: the 1× runout of "
-             f"the sensors on {WINDOW_S:g} s windows every 10 ms (the sensor noise puts a floor "
-             "under shorter ones; *floor*: the largest window in the converged second before the "
-             "shed), time back to 20 dB of the new uncontrolled runout (window ends), the fault "
+             "the sensors on windows every 10 ms, the *window* the shortest of "
+             f"{', '.join(f'{w:g}' for w in WINDOWS_S)} s whose *floor* (the sensor noise's: the "
+             "largest window in the converged second before the shed) is at most "
+             f"{FLOOR_FRAC:.2g} of the 20 dB limit on every axis, else the longest (0.05 s is the "
+             "offline table's window), time back to 20 dB of the new uncontrolled runout "
+             "(window ends; and on 0.2 s windows, whose own length adds up to 0.15 s), the fault "
              "codes in any row from the enable on, the daemon's `reconverge_events`, the largest "
              "sensor excursion after the shed, the samples the loop lost (and the telemetry records "
              "the supervisor lost: the record's missing ticks; the run needs 95 % of the rows "
@@ -194,28 +197,30 @@ def _shed_rt_section(quick: bool) -> list[str]:
              "the loaded chain held the correction).  *ambd up*: seconds from the bench's ready "
              "line to a locked tach; a daemon up too late for the shed at "
              f"{T_SHED:g} s ran once more with a later shed (both times shown).", "",
-             "| imbalance | change | 20 dB limit (1x,1y,2x,2y) | floor | time to 20 dB | faults | "
+             "| imbalance | change | 20 dB limit (1x,1y,2x,2y) | window | floor | time to 20 dB | on 0.2 s windows | faults | "
              "events | peak after (sensor) | samples lost (telemetry lost) | unbridged after | ambd up |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for imb, f, d in cases:
         with tempfile.TemporaryDirectory(prefix="shed_rt_") as tmp, busy_cores():
             try:
                 r = shed_figures(run_shed_in_time(tmp, imb, f, d, error=RuntimeError))
             except (RuntimeError, LateStart) as e:     # late twice on a loaded machine: this row only
-                lines.append(f"| {imb} | {change_label(f, d)} | run failed: {str(e)[:200]} |||||||||")
+                lines.append(f"| {imb} | {change_label(f, d)} | run failed: {str(e)[:200]} |||||||||||")
                 continue
         print(f"bench_envelope: real-time shed {imb} {change_label(f, d)}: "
               f"{ {k: v for k, v in r.items() if k != 'axis_faults'} }", file=sys.stderr)
-        if math.isnan(r["t20"]):        # run_shed refuses a short record; kept as a guard
-            t = f"not measured (the record ends {r['record_after_s']:.2f} s after the shed)"
-        else:
-            t = f"{r['t20']:.2f} s" if math.isfinite(r["t20"]) else "never"
+        def _t(x):
+            if math.isnan(x):        # run_shed refuses a short record; kept as a guard
+                return f"not measured (the record ends {r['record_after_s']:.2f} s after the shed)"
+            return f"{x:.2f} s" if math.isfinite(x) else "never"
+        t = _t(r["t20"])
+        t02 = _t(r["t20_by_window"][0.2])
         up = (f"{r['late_up_s']:.1f} s, then {r['up_s']:.1f} s (shed at {r['t_shed']:g} s)"
               if r["late_up_s"] is not None else f"{r['up_s']:.1f} s")
         fl = ", ".join(r["fault_codes"]) or "none"
         lim = ", ".join(f"{x:.2f}" for x in r["lim_um"])
         floor = ", ".join(f"{x:.2f}" for x in r["floor_um"] or ())
-        lines.append(f"| {imb} | {change_label(f, d)} | {lim} µm | {floor} µm | {t} | {fl} | "
+        lines.append(f"| {imb} | {change_label(f, d)} | {lim} µm | {r['window_s']:g} s | {floor} µm | {t} | {t02} | {fl} | "
                      f"{r['reconverge_events']} | {r['peak_um']:.0f} µm | {r['samples_lost']} ({r['telemetry_lost']}) | "
                      f"{r['unbridged_after_s']:.2f} s | {up} |")
     lines.append("")
