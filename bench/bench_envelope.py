@@ -292,8 +292,10 @@ def _uniform_section(quick: bool) -> list[str]:
                          f"(factor {max(fin) / min(fin):.2f})")
     lines.append(f"\nThe sensor noise's floor under any 1× estimate (2σ/√N, the plant's sensor noise): "
                  f"{estimate_floor_um(0.3):.4f} µm after 0.3 s of data, {estimate_floor_um(1.5):.4f} µm "
-                 f"after the 1.5 s the balancer is on here.  A 20 dB level below it cannot be reached "
-                 f"in that time by any balancer that learns from the sensor (docs/lms.md, "
+                 f"after the 1.5 s the balancer is on here; pooling a bearing's x and y sensors (one "
+                 f"imbalance seen twice, as an isotropic rotor allows) divides it by √2 at most: "
+                 f"{estimate_floor_um(0.6):.4f} µm after 0.3 s.  A 20 dB level below it cannot be "
+                 f"reached in that time by any balancer that learns from the sensors (docs/lms.md, "
                  f"\"Convergence schedule\").")
     lines.append("")
     return lines
