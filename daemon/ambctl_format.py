@@ -127,5 +127,11 @@ def describe_change(key: str, res: dict) -> str:
                 parts.append(f"{name} {fmt_value(ch.get('old'))} -> {fmt_value(ch.get('new'))}")
             else:
                 parts.append(f"{name} {fmt_value(ch)}")
-        return f"{res.get('key', key)}: " + ", ".join(parts)
+        text = f"{res.get('key', key)}: " + ", ".join(parts)
+        cs = (res.get("also") or {}).get("converge_s")
+        if isinstance(cs, dict) and cs:
+            text += ("\nconverge_s: " + ", ".join(f"{n} {fmt_value(c.get('old'))} -> "
+                                                 f"{fmt_value(c.get('new'))}" for n, c in cs.items())
+                     + " (raw mu now; `ambctl set converge_s 0.2` schedules mu again)")
+        return text
     return f"{key}: " + json.dumps(res)

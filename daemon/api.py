@@ -318,19 +318,30 @@ class ControlAPI:
             if field == "error":        # the attenuation reference was in the other signal
                 self._baseline.forget([a for a in axes if s.axes[a].error != v])
             new_axes = dict(s.axes)
+            also = {}
             for a in axes:
                 ax = new_axes[a]
                 if field == "mu" and not (ax.mu_min <= v <= ax.mu_max):
                     raise ControlError(f"mu {v!r} for {a} is outside the allowed range "
                                        f"[{ax.mu_min:g}, {ax.mu_max:g}]")
-                new_axes[a] = dataclasses.replace(ax, **{field: v})
+                ch = {field: v}
+                if field == "mu" and ax.converge_s > 0.0:
+                    # the schedule does not use mu: a μ set live is meant to be used, so the
+                    # axis goes to raw μ (set converge_s again to schedule)
+                    ch["converge_s"] = 0.0
+                    also[a] = {"old": ax.converge_s, "new": 0.0}
+                new_axes[a] = dataclasses.replace(ax, **ch)
             old = {a: getattr(s.axes[a], field) for a in axes}
             s.apply(axes=new_axes)
         for a in axes:
             log.info("set", key=field, axis=a, old=_listed(old[a]), new=_listed(v),
+                     **({"converge_s_old": also[a]["old"], "converge_s_new": 0.0} if a in also else {}),
                      **peer_fields(peer))
-        return {"key": field, "axes": {a: {"old": _listed(old[a]), "new": _listed(v)}
-                                       for a in axes}}
+        res = {"key": field, "axes": {a: {"old": _listed(old[a]), "new": _listed(v)}
+                                      for a in axes}}
+        if also:
+            res["also"] = {"converge_s": also}
+        return res
 
     def enable(self, axes=None, peer: dict | None = None) -> dict:
         axes = _axes_arg(axes)

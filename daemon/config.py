@@ -219,6 +219,19 @@ def _expand_axes(raw: dict, errs: _Errors, inherited: set | None = None) -> dict
     return raw
 
 
+def _explicit_mu_is_raw(raw: dict):
+    """An axis whose configuration gives ``mu`` (in ``axes.default``, its own entry or an
+    override) and no ``converge_s`` runs on that raw μ: ``converge_s`` 0.  The shipped default
+    is the convergence schedule (``converge_s`` 0.2 s), which does not use ``mu``; a μ written
+    down is meant to be used (docs/config.md)."""
+    axes = raw.get("axes")
+    if not isinstance(axes, dict):
+        return
+    for a, v in axes.items():
+        if isinstance(v, dict) and "mu" in v and "converge_s" not in v:
+            axes[a] = {**v, "converge_s": 0.0}
+
+
 def _normalise_mode(raw: dict):
     c = raw.get("control")
     if isinstance(c, dict) and isinstance(c.get("mode"), str):
@@ -260,6 +273,7 @@ def build_config(raw: Mapping | None, overrides: list[_Override] = ()) -> Config
             else:
                 text_paths.discard(p)
     _normalise_mode(raw)
+    _explicit_mu_is_raw(raw)
     cfg = _build(Config, raw, "", errs, sources, text_paths)
     # cross-key checks too, but none that involves a key already reported (it was defaulted)
     reported = {ln.split(":", 1)[0].split("[", 1)[0] for ln in errs.items}

@@ -79,10 +79,13 @@ class AxisConfig:
         "sync", "`paper`: eq. 11-12 FIR LMS; `fxlms`: filtered-x LMS with the secondary-path "
         "model; `sync`: synchronous quadrature canceller.")
     mu: float = opt(0.01, "Step size μ; must lie in [mu_min, mu_max].", lo=0.0)
-    converge_s: float = opt(0.0, "`sync`: the time to 20 dB to schedule μ for over speed, s (the "
+    converge_s: float = opt(0.2, "`sync`: the time to 20 dB to schedule μ for over speed, s (the "
                             "path table picks μ and the per-axis or plane form; `mu` and the "
-                            "bank's mimo are then not used); 0 = raw `mu` (docs/lms.md, "
-                            "\"Convergence schedule\").", lo=0.0, hi=60.0)
+                            "bank's mimo are then not used; it also arms the mass-shed "
+                            "detector); 0 = raw `mu`. An axis whose file gives `mu` and no "
+                            "`converge_s` runs raw `mu`, and `ambctl set mu` switches the axes "
+                            "it sets to raw `mu` (docs/lms.md, \"Convergence schedule\").",
+                            lo=0.0, hi=60.0)
     mu_min: float = opt(0.0, "Smallest μ a live `set` may choose.", lo=0.0)
     mu_max: float = opt(0.1, "Largest μ a live `set` may choose.", lo=0.0, lo_open=True)
     taps: int = opt(20, "FIR taps of `paper`/`fxlms` (paper: 20); one length for the whole bank, "

@@ -175,7 +175,9 @@ def judge(summary: dict, safety: dict, cfg, target: float) -> dict:
     never = [a for a in short if axes[a].get("runout_um_before") is None]
     if never:
         reasons.append("the LMS was never switched on for " + ", ".join(never))
-    mu0 = [a for a in short if cfg.axes[a].mu == 0.0]
+    # raw μ only: the convergence schedule (sync with converge_s > 0) does not use mu
+    mu0 = [a for a in short if cfg.axes[a].mu == 0.0
+           and not (cfg.axes[a].algorithm == "sync" and cfg.axes[a].converge_s > 0.0)]
     if mu0:
         reasons.append("mu = 0 on " + ", ".join(mu0) + " (the weights never adapt)")
     bad = [f"{a} {axes[a]['state']}" + (f" ({axes[a]['fault']})" if axes[a].get("fault") else "")

@@ -19,7 +19,8 @@ axes:
     enabled: false
     algorithm: sync            # quadrature canceller; paper = eq. 11-12 FIR LMS
     reference: sine
-    mu: 0.01
+    converge_s: 0.2           # sync: μ scheduled over speed for 20 dB in 0.2 s (0 = raw mu)
+    mu: 0.01                  # raw μ: used with converge_s 0 (paper/fxlms always)
     mu_max: 0.1
     taps: 20
     clamp_v: 1.5

@@ -81,6 +81,19 @@ def test_live_daemon_mu_and_twenty_clients(tmp_path, cpu_noise):
         assert r.returncode == 2
         assert c.call("get", key="mu", axis="1x")["mu"]["1x"] == 0.01
 
+        # the example file schedules μ (converge_s 0.2, which does not use mu): a μ set live is
+        # meant to be used, so the axes it sets go to raw μ, and the reply and the text say so
+        assert c.call("get", key="converge_s")["converge_s"] == {a: 0.2 for a in AXES}
+        r = subprocess.run([sys.executable, "-m", "daemon.ambctl", "--socket", sock, "set", "mu",
+                            "0.01", "--axis", "2y"], capture_output=True, text=True, env=env)
+        assert r.returncode == 0, r.stderr
+        assert "mu: 2y 0.01 -> 0.01" in r.stdout and "converge_s: 2y 0.2 -> 0" in r.stdout, r.stdout
+        assert "raw mu now" in r.stdout, r.stdout
+        res = c.call("set", key="mu", value=0.01, axes=["1x", "2y"])
+        assert res["also"] == {"converge_s": {"1x": {"old": 0.2, "new": 0.0}}}, res
+        assert c.call("get", key="converge_s")["converge_s"] == {"1x": 0.0, "1y": 0.2, "2x": 0.2,
+                                                                 "2y": 0.0}
+
         # convergence: slow mu, then (after disable + reset) a 10x larger one
         traces = {}
         for mu in (0.0005, 0.02):

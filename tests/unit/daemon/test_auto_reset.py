@@ -136,8 +136,11 @@ def test_displacement_fault_is_reset_automatically_then_the_budget_runs_out(monk
     (a real latch, on bearing 1).  With max_resets 2: the first two latches are reset by the
     supervisor 1 s (loop time) later and the axis re-converges; the third stays latched with
     an `auto_reset_exhausted` error line."""
+    # raw μ: with the convergence schedule (the default) the mass-shed detector takes the
+    # drop-out's swing for an imbalance change, an event whose widened guard it stays inside
     sup, log = _supervisor(monkeypatch, {"auto_reset": {"max_resets": 2, "after_s": 1.0,
                                                         "window_s": 600.0}},
+                           axes={"default": {"enabled": True, "converge_s": 0.0}},
                            KICK_AT="8000,20000,32000", KICK_TICKS=6)
     try:
         sup.start()
@@ -194,7 +197,9 @@ def test_no_auto_reset_of_a_disabled_axis_nor_during_a_safe_state(monkeypatch):
     """One kick; the operator disables 1x while its fault waits; the board then falls silent
     (samples_lost) for 0.5 s of wall time (5 read timeouts of 0.1 s).  1x is never reset automatically; the other
     latched axes are, but only after the samples are back."""
+    # raw μ, as the displacement test above: the kick must latch
     sup, log = _supervisor(monkeypatch, {"auto_reset": {"after_s": 2.0}},
+                           axes={"default": {"enabled": True, "converge_s": 0.0}},
                            KICK_AT="8000", KICK_TICKS=6, SILENT_AT=8300, SILENT_READS=5)
     seen = {"disabled": False, "safe_wall": []}
 

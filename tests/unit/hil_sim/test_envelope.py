@@ -116,10 +116,17 @@ def test_config_and_settable_accept_converge_s():
     from daemon.errors import ConfigError
     from daemon.params import settings_block
 
-    cfg = build_config({"axes": {"1x": {"converge_s": 0.2}}})
-    assert cfg.axes["1x"].converge_s == 0.2 and cfg.axes["1y"].converge_s == 0.0
+    # the shipped default is the schedule (0.2 s); an axis given a mu and no converge_s runs
+    # on that raw mu; an axis given both keeps both (the schedule then does not use mu)
+    cfg = build_config({"axes": {"1x": {"converge_s": 0.5}, "1y": {"mu": 0.02},
+                                 "2x": {"mu": 0.02, "converge_s": 0.3}}})
+    assert [cfg.axes[a].converge_s for a in ("1x", "1y", "2x", "2y")] == [0.5, 0.0, 0.3, 0.2]
     s = settings_block(cfg, dict(cfg.axes.items()), {a: True for a in ("1x", "1y", "2x", "2y")})
-    assert s[0, B.SET_CONVERGE_S] == 0.2 and s[1, B.SET_CONVERGE_S] == 0.0
+    assert list(s[:, B.SET_CONVERGE_S]) == [0.5, 0.0, 0.3, 0.2]
+    # axes.default's mu counts for every axis that gives no converge_s of its own
+    cfg = build_config({"axes": {"default": {"mu": 0.005}, "2y": {"converge_s": 0.2}}})
+    assert [cfg.axes[a].converge_s for a in ("1x", "1y", "2x", "2y")] == [0.0, 0.0, 0.0, 0.2]
+    assert build_config({}).axes["1x"].converge_s == 0.2
     with pytest.raises(ConfigError, match=r"axes\.1x\.converge_s"):
         build_config({"axes": {"1x": {"converge_s": -1}}})
     assert SETTABLE["converge_s"] == "converge_s"
