@@ -261,6 +261,20 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
     return bank, states, resid
 
 
+def _quarter_turn(pressed, ticks):
+    """The phasor plant with every axis's imbalance turned by 90° at tick ``SHED_TICK``, the rotor
+    pressed ``pressed`` ticks from then (``_phasor_plant_run``); one event per axis and no fault
+    asserted.  Returns (per-tick states, the residual per axis per tick, |the change| per axis)."""
+    d1 = D0 * np.exp(1j * math.pi / 2)
+    bank, states, resid = _phasor_plant_run(SHED_TICK, ticks, D0, d1, pressed=pressed)
+    _one_event_no_fault(bank)
+    return states, resid, np.abs(d1 - D0)
+
+
+#: the tick of the change in the phasor-plant shed tests
+SHED_TICK = 1200
+
+
 def test_reconverge_newton_step_on_a_phasor_plant():
     """Unit level (runs without the JIT): the innovation detector fires once on every axis at
     the step of D, the state is ``reconverging``, and the plane-inverse step leaves a residual
@@ -315,16 +329,11 @@ def test_touchdown_at_one_bearing_holds_the_event_on_every_axis():
     four measure again and step together: 30 ms later 1-3 % of the change is left on every
     axis.  Before (each axis's event its own), the three were back to plain LMS at +0.1 s and
     2y measured and stepped alone."""
-    d0 = D0
-    d1 = d0 * np.exp(1j * math.pi / 2)
-    shed = 1200
-    pressed = np.array([60, 60, 60, 250])
-    bank, states, resid = _phasor_plant_run(shed, 1700, d0, d1, pressed=pressed)
-    _one_event_no_fault(bank)
+    shed = SHED_TICK
+    states, resid, change = _quarter_turn(np.array([60, 60, 60, 250]), 1700)
     assert np.all(states[shed + 210:shed + 250, :3] == B.STATE_RECONVERGING)
     assert np.all(states[shed + 210:shed + 250, 3] == B.STATE_TOUCHDOWN)
     lift = shed + 250
-    change = np.abs(d1 - d0)
     after = resid[lift + 60]
     assert np.all(after < 0.05 * change), (after, change)
 
@@ -336,14 +345,9 @@ def test_one_plane_pressed_takes_the_other_planes_change_of_imbalance():
     take the same complex change r = W_new/W_old, so its residual is small while it is still
     pressed, where before (a contact anywhere voided every step) the x plane kept all of the
     change until lift-off and the y plane most of it (frozen through the block)."""
-    d0 = D0
-    d1 = d0 * np.exp(1j * math.pi / 2)
-    shed = 1200
-    pressed = np.array([120, 0, 120, 0])
-    bank, states, resid = _phasor_plant_run(shed, 1500, d0, d1, pressed=pressed)
-    _one_event_no_fault(bank)
+    shed = SHED_TICK
+    states, resid, change = _quarter_turn(np.array([120, 0, 120, 0]), 1500)
     assert np.all(states[shed + 5:shed + 100, [0, 2]] == B.STATE_TOUCHDOWN)
-    change = np.abs(d1 - d0)
     # the first block ends 2 + 40 ticks after the change: both planes stepped, x still pressed
     # (measured: 2 % of the change left on 1y and 2y, 6 % and 11 % on 1x and 2x, where the
     # contact-direction LMS on the pressed sensors moves the weights r·W started from; before:
@@ -363,14 +367,9 @@ def test_a_plane_lifting_off_first_steps_while_the_other_is_still_pressed():
     lift-off it measures and steps too.  Before (a lift-off only once no axis touched), the y
     plane waited for the x plane: in the plant, paper 90° shed 2.5-6 s after the enable, the x
     plane then sat at the clamp (1x 1.5 V, 2x −1.5 V) for 0.22-0.45 s, 20 dB at 0.29-0.56 s."""
-    d0 = D0
-    d1 = d0 * np.exp(1j * math.pi / 2)
-    shed = 1200
-    pressed = np.array([250, 60, 250, 60])
-    bank, states, resid = _phasor_plant_run(shed, 1600, d0, d1, pressed=pressed)
-    _one_event_no_fault(bank)
+    shed = SHED_TICK
+    states, resid, change = _quarter_turn(np.array([250, 60, 250, 60]), 1600)
     assert np.all(states[shed + 100:shed + 250, [0, 2]] == B.STATE_TOUCHDOWN)
-    change = np.abs(d1 - d0)
     # y: lift-off at +60, a revolution clear (10 ticks), a 40-tick block: stepped by +115
     y_after = resid[shed + 120, [1, 3]]
     assert np.all(y_after < 0.05 * change[[1, 3]]), (y_after, change)
