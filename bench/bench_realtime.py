@@ -3,8 +3,9 @@ OS's own limit, at 2, 10 and 20 kHz.
 
 For each sample rate: the secondary path is identified at that rate (``python -m
 hil_sim.identify --fs``; the shipped table is for 2 kHz, and a path identified at another rate
-adapts against the wrong phase), μ is scaled as 0.01 × 2000 / fs (μ is per sample: the same
-adaptation per second), and the same settings run
+adapts against the wrong phase), the axes run as shipped (the convergence schedule,
+``converge_s`` 0.2 s: its step per sample follows the rate, the same adaptation per second),
+and the same settings run
 
 * ``ambd --sim`` in real time and ``ambd --sim --lockstep`` (the embedded rig; lockstep has no
   clock: the ratio of the two is what host timing costs),
@@ -93,9 +94,11 @@ def _path_for(fs: float) -> Path:
 
 
 def _config(tmp: Path, fs: float) -> Path:
+    """The rate and its identified path; the axes as shipped (the convergence schedule,
+    ``converge_s`` 0.2 s, whose step follows the rate: before it was the default, this wrote a
+    raw μ of 0.01·2000/fs)."""
     cfg = tmp / f"ambd-{int(fs)}.yaml"
-    cfg.write_text(f"fs: {fs}\nlms:\n  secondary_path_file: {_path_for(fs)}\n"
-                   f"axes:\n  default:\n    mu: {0.01 * 2000.0 / fs:.6g}\n")
+    cfg.write_text(f"fs: {fs}\nlms:\n  secondary_path_file: {_path_for(fs)}\n")
     return cfg
 
 
@@ -257,7 +260,7 @@ def run(quick: bool = False, only_links: bool = False) -> str:
         "## Real time: the balancer on this host vs. lockstep and vs. cyclictest",
         "",
         f"Loop at SCHED_FIFO {PRIORITY}, `amb-hil serve` at {BENCH_PRIORITY}; LMS (sync) on all four "
-        "axes at 1 s; the secondary path identified at each rate and μ = 0.01 × 2000 / fs. "
+        "axes at 1 s; the secondary path identified at each rate; μ scheduled as shipped (`converge_s` 0.2 s). "
         "Attenuation = 1× runout before / at the end (min of the four axes, then 1x / 1y / 2x / 2y). "
         "Samples: sent by the board (in the span the daemon saw), processed by the loop, lost (never "
         "arrived); late = periods the board bridged with a prediction; unbridged = periods with "
