@@ -2,8 +2,8 @@
 a mass shed"): detect the step in the error, measure the new 1× error phasor over whole
 revolutions, take one full plane-inverse step of the 1× weights; when the rotor touched down
 during that measurement, that plane gives no step (the other, uncoupled, does, and the pressed
-plane takes its change of imbalance), and the event measures again once the rotor has lifted
-off (the LMS going on meanwhile) and steps from there.
+plane takes its change of imbalance), and each plane measures again once it has lifted off
+(the LMS going on meanwhile) and steps from there.
 
 Owns: :func:`_shed_tick` (once per tick, between the first pass that forms the errors and the
 second that updates), the per-axis columns ``_SH_*`` and ``_EAC``'s use as the innovation,
@@ -22,9 +22,8 @@ from numba import njit
 from lms_core.bank_auto import _force_error
 from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_OK, _SH_AGE,
                                   _SH_COUNT, _SH_EI, _SH_ER, _SH_K, _SH_LIVE, _SH_MODE, _SH_N,
-                                  _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN, _SH_W0I, _SH_W0R, _SH_WI, _SH_WR,
-                                  _TD_COUNT,
-                                  _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
+                                  _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN, _SH_W0I, _SH_W0R, _SH_WI,
+                                  _SH_WR, _TD_COUNT, _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
                                   N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
                                   SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
 from lms_core.bank_tuning import (SHED_ARM_S, SHED_BLOCK_S, SHED_EVENT_S, SHED_FLOOR_V, SHED_K,
@@ -297,8 +296,9 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
     """The step of each axis whose block ended this tick: ΔW = −Ĝ⁻¹E with the plane's 2×2
     inverse where the partner measured the same error signal too, else −E/Ĝ_aa (marked −2:
     the partner still reads E this tick).  A plane whose block rode the backup bearing gives no
-    step; when the other plane's (frozen) block was levitated, the pressed plane's 1× weights
-    take that plane's change of imbalance, W ← r·W (:func:`_shed_ratio`)."""
+    step; when the other plane's block was levitated (the first block, or its block after its
+    own lift-off while this one is still pressed), the pressed plane's 1× weights take that
+    plane's change of imbalance, W ← r·W₀ (:func:`_shed_ratio`)."""
     f1 = omega / (2.0 * math.pi)
     # a touchdown at one bearing changes the response at every sensor of its plane (one rigid
     # rotor), so a block that rode the backup bearing (more than TD_BLOCK_FRAC of its ticks on
@@ -313,8 +313,9 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
                 pressed0 = True
             else:
                 pressed1 = True
-    # the levitated plane's change of imbalance, r = Σ conj(W)·W_new / Σ |W|² over its axes
-    # whose frozen block stepped (least squares: the axes with the larger weights weigh more)
+    # the levitated plane's change of imbalance, r = Σ conj(W₀)·W_new / Σ |W₀|² over its axes
+    # that step this tick, W₀ the weight at the detection, W_new where the step lands (least
+    # squares: the axes with the larger weights weigh more)
     rnum = 0j
     rden = 0.0
     for a in range(n):
@@ -378,8 +379,8 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
     if rden > 0.0:
         # a plane still pressed since its first block, waiting for its lift-off, takes the change
         # the other plane's block (after that one's lift-off) measured: its own weights are the
-        # contact path's LMS's, which pressed it on (measured: paper 90° at 12,000 rpm, 2.5-4 s
-        # after the enable, the x plane at the clamp, 1x 1.5 V and 2x −1.5 V, for 0.2-0.45 s)
+        # contact path's LMS's, which pressed it on (measured: paper 90° at 12,000 rpm, 2.5-6 s
+        # after the enable, the x plane at the clamp, 1x 1.5 V and 2x −1.5 V, for 0.22-0.45 s)
         for a in range(n):
             A = O_A + a * axl
             if m[A + _SH_RETRY] != 0.0 and m[A + _SH_K] == 0.0 and m[A + _SH_T] > 0.0:
@@ -393,8 +394,8 @@ def _shed_ratio(m, S, A, taps, rnum, rden):
     imbalance, one rotating vector: a change of it multiplies the optimum 1× weight of every
     axis, x and y alike, by the same complex r = u_new / u_old, whatever each plane's dynamics;
     the weights at the detection were that optimum for u_old (what the contact path's LMS did to
-    them since is dropped).  Pressed, the rotor's response is not the levitated one Ĝ maps, so its own block
-    cannot give the step (docs/lms.md, "After a mass shed").  None when the levitated plane's
+    them since is dropped).  Pressed, the rotor's response is not the levitated one Ĝ maps, so
+    its own block cannot give the step (docs/lms.md, "After a mass shed").  None when the levitated plane's
     weights are below SHED_RATIO_MIN of the clamp (their phase is the converged LMS's jitter,
     not the imbalance's) or r is not finite."""
     clamp_v = m[S + SET_CLAMP_V]
