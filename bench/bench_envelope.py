@@ -86,7 +86,7 @@ def estimate_floor_um(t_s: float, fs: float = 2000.0) -> float:
     return 2.0 * sigma_um / math.sqrt(t_s * fs)
 
 
-def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
+def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3, seed=0):
     """12,000 rpm, converged (sync, ``converge_s`` 0.2 s, on at 0.5 s), the imbalance × ``factor``
     and turned by ``dphase`` degrees at ``t_shed``: the time back to 20 dB of the new
     uncontrolled runout (the old one × factor, the plant is linear in it), the faults, the
@@ -99,7 +99,7 @@ def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3):
     from lms_core import bank as B
 
     cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
-    pl = Plant(rpm=12000.0, imbalance=imbalance, seed=0)
+    pl = Plant(rpm=12000.0, imbalance=imbalance, seed=seed)
     k_shed = int(round(t_shed * pl.fs))
 
     def hook(k, p):
@@ -133,7 +133,7 @@ def _shed_section(quick: bool) -> list[str]:
         lines.append(f"| {imb} | {ch} | {SHED_BEFORE[(imb, f, d)]} | {t} | {fl} | {r['events']} | "
                      f"{r['peak_um']:.0f} µm | {r['contact']} | {lift} | {after} | {r['touchdowns']} |")
     if not quick:
-        lines += [""] + _shed_spread_lines()
+        lines += [""] + _shed_spread_lines() + [""] + _shed_late_lines()
     lines += ["", "Lift-off: the end of the last contact tick after the change; 20 dB after lift-off: the "
               "time to 20 dB less that (its 0.05 s windows included).  Touchdowns: the bank's count of "
               "entries into state `touchdown` (in an event, the sensor past `disp_limit_v`; "
@@ -164,6 +164,30 @@ def _shed_spread_lines() -> list[str]:
             f"{SPREAD_T_S[0]:g}-{SPREAD_T_S[1]:g} s (the enable at 0.5 s; seed {SPREAD_SEED}): "
             f"time to 20 dB {rng_s}, {over} of {SPREAD_N} over 0.3 s, lift-off after {lift_s}, "
             f"{faults} with a fault."]
+
+
+#: the paper 90° shed with a late PC (bench/_late_pc.py): these seeds (plant noise and the PC's
+#: stalls) at these instants
+LATE_SEEDS, LATE_T_S = tuple(range(16)), (2.5, 4.1)
+
+
+def _shed_late_lines() -> list[str]:
+    from bench._late_pc import MAX_STALL, P_STALL, shed_case_late
+
+    rs = [shed_case_late("paper", 1.0, 90.0, t_shed=t, seed=k) for t in LATE_T_S for k in LATE_SEEDS]
+    t20 = [r["t20"] for r in rs]
+    fin = [x for x in t20 if math.isfinite(x)]
+    lift = [r["lift_s"] for r in rs if r["contact"]]
+    over = sum(1 for x in t20 if not x <= 0.3)
+    faults = sum(1 for r in rs if any(r["faults"]))
+    bridged = sum(r["bridged"] for r in rs) / len(rs)
+    rng_s = f"{min(fin):.2f}-{max(fin):.2f} s" if fin else "never"
+    lift_s = f"{min(lift) * 1e3:.1f}-{max(lift) * 1e3:.1f} ms" if lift else "no contact"
+    return [f"Paper 90° with a late PC (bench/_late_pc.py: the daemon's default config, the board "
+            f"bridging; {P_STALL:.0%} of the periods start a stall of 1-{MAX_STALL} periods), "
+            f"{len(LATE_SEEDS)} seeds at {', '.join(f'{t:g}' for t in LATE_T_S)} s: time to 20 dB "
+            f"{rng_s}, {over} of {len(rs)} over 0.3 s, lift-off after {lift_s}, {faults} with a "
+            f"fault; {bridged:.0f} periods bridged per run."]
 
 
 def _shed_rt_section(quick: bool) -> list[str]:

@@ -456,7 +456,7 @@ def _axis_main(m, a, S, A, SP, AP, P, G, taps, tach_state, omega, pulse, dt):
     m[A + ST_FADE] = gain
     # frozen while a re-convergence block measures, except the one after lift-off (bank_shed)
     adapting = running and gain >= 1.0 and math.isfinite(e) and \
-        (m[A + _SH_K] == 0.0 or m[A + _SH_LIVE] != 0.0)
+        (m[A + _SH_K] == 0.0 or m[A + _SH_LIVE] != 0.0) and m[A + _SH_RETRY] < 2.0
 
     if algo != ALGO_SYNC:
         y, wn2, sat_now = _fir_pass(m, a, S, A, P, G, algo, mode, hmask, taps, pulse, omega, dt, k1,

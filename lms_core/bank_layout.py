@@ -270,7 +270,9 @@ _TD_S = AXIS.field("_TD_S")              #   touchdown hold left (s; state TOUCH
 _TD_COUNT = AXIS.field("_TD_COUNT")      #   since construction or reset (Bank.touchdown_count),
 _SH_TDN = AXIS.field("_SH_TDN")          #   the open block's touchdown ticks, 1 = the event's
 _SH_RETRY = AXIS.field("_SH_RETRY")      #   block rode the backup bearing (measure again at
-_SH_LIVE = AXIS.field("_SH_LIVE")        #   lift-off), 1 = the open block adapts (after lift-off)
+                                         #   lift-off; 2: meanwhile the weights on W = r·W₀,
+                                         #   bank_shed._shed_contact, their own LMS frozen)
+_SH_LIVE = AXIS.field("_SH_LIVE")        #   1 = the open block adapts (after lift-off)
 _SH_WR = AXIS.field("_SH_WR")            #   and sums the Hann-weighted 1× weight (re, im) too
 _SH_WI = AXIS.field("_SH_WI")
 _SH_W0R = AXIS.field("_SH_W0R")          #   the 1× weight (re, im) at the event's detection: the old

@@ -1,9 +1,11 @@
 """Re-convergence after a sudden imbalance change (mass shed, tool change; docs/lms.md, "After
 a mass shed"): detect the step in the error, measure the new 1× error phasor over whole
 revolutions, take one full plane-inverse step of the 1× weights; when the rotor touched down
-during that measurement, that plane gives no step (the other, uncoupled, does, and the pressed
-plane takes its change of imbalance), and each plane measures again once it has lifted off
-(the LMS going on meanwhile) and steps from there.
+during that measurement, that plane gives no step (the other, uncoupled, does), and each plane
+measures again once it has lifted off and steps from there.  Until then a pressed plane's
+weights stay on W = r·W₀ (one imbalance, one rotating vector): r the levitated plane's change
+of imbalance, or, both planes pressed, one r adapted on the backup bearing; a plane that
+touches down again after its step waits for a new lift-off the same way.
 
 Owns: :func:`_shed_tick` (once per tick, between the first pass that forms the errors and the
 second that updates), the per-axis columns ``_SH_*`` and ``_EAC``'s use as the innovation,
@@ -25,10 +27,11 @@ from lms_core.bank_layout import (_CLAMPFRAC, _DC0, _EAC, _LATCH, _PSLOW, _SET_O
                                   _SH_OVER, _SH_RETRY, _SH_T, _SH_TDN, _SH_W0I, _SH_W0R, _SH_WI,
                                   _SH_WR, _TD_COUNT, _TD_NOW, _TD_S, _VS, _w_sync, ALGO_SYNC, G_HOLD, MAX_HARMONICS,
                                   N_SETTINGS, SET_ALGORITHM, SET_CLAMP_V, SET_CONVERGE_S,
-                                  SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, ST_FADE, ST_ON_S)
+                                  SET_DISP_LIMIT_V, SET_ENABLE, SET_HARMONICS, SET_NORMALISE, ST_FADE, ST_MU,
+                                  ST_ON_S, ST_PATH_IM, ST_PATH_RE, _E)
 from lms_core.bank_tuning import (SHED_ARM_S, SHED_BLOCK_S, SHED_EVENT_S, SHED_FLOOR_V, SHED_K,
                                   SHED_RATIO_MIN, SHED_TICKS, TD_BLOCK_FRAC, TD_HOLD_S, TD_MAX_S)
-from lms_core.kernels import _hyp
+from lms_core.kernels import _hyp, _phase_correction
 from lms_core.path import gain_at
 
 
@@ -175,6 +178,35 @@ def _shed_start(m, n, O_S, O_A, axl, G, taps, tach_ok, omega, dt):
 
 
 @njit(cache=True, inline="always")
+def _shed_retouch(m, n, O_S, O_A, axl):
+    """A plane that touches down again after its step, inside the event (within TD_MAX_S of
+    the detection; no block open, no lift-off awaited), waits for a new lift-off along
+    W = r·W₀ (``_SH_RETRY`` 2, :func:`_shed_contact`) and measures again then
+    (:func:`_shed_liftoff`), when its weights at the detection carry the imbalance
+    (Σ|W₀|² over the plane > (SHED_RATIO_MIN·clamp)²)."""
+    for q in range(2):
+        touch = False
+        idle = True
+        den = 0.0
+        lim = 0.0
+        for a in range(q, n, 2):
+            A = O_A + a * axl
+            if m[A + _SH_T] <= 0.0 or m[A + _SH_AGE] >= TD_MAX_S:
+                idle = False
+                break
+            if m[A + _SH_K] != 0.0 or m[A + _SH_RETRY] != 0.0:
+                idle = False
+                break
+            if m[A + _TD_NOW] != 0.0:
+                touch = True
+            den += m[A + _SH_W0R] ** 2 + m[A + _SH_W0I] ** 2
+            lim = max(lim, SHED_RATIO_MIN * m[O_S + a * N_SETTINGS + SET_CLAMP_V])
+        if touch and idle and den > lim * lim:
+            for a in range(q, n, 2):
+                m[O_A + a * axl + _SH_RETRY] = 2.0
+
+
+@njit(cache=True, inline="always")
 def _plane_clear(m, n, O_A, axl, q, rev_s):
     """No axis of plane ``q`` (x: 1x, 2x; y: 1y, 2y) has had a touchdown tick for a whole
     revolution (the pressed rotor meets the bearing once a revolution: a revolution clear is a
@@ -298,7 +330,9 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
     the partner still reads E this tick).  A plane whose block rode the backup bearing gives no
     step; when the other plane's block was levitated (the first block, or its block after its
     own lift-off while this one is still pressed), the pressed plane's 1× weights take that
-    plane's change of imbalance, W ← r·W₀ (:func:`_shed_ratio`)."""
+    plane's change of imbalance, W ← r·W₀ (:func:`_shed_ratio`); with no such plane they
+    start from r = 0 (W ← 0), when the weights at the detection carry the imbalance
+    (Σ|W₀|² > (SHED_RATIO_MIN·clamp)²), and :func:`_shed_contact` adapts r from there."""
     f1 = omega / (2.0 * math.pi)
     # a touchdown at one bearing changes the response at every sensor of its plane (one rigid
     # rotor), so a block that rode the backup bearing (more than TD_BLOCK_FRAC of its ticks on
@@ -365,26 +399,44 @@ def _shed_newton(m, n, O_S, O_A, axl, P, taps, omega):
             rden += w0.real * w0.real + w0.imag * w0.imag
         clamp_v = m[S + SET_CLAMP_V]
         _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
+    w0den = 0.0
+    for a in range(n):
+        A = O_A + a * axl
+        if m[A + _SH_K] == -1.0:
+            w0den += m[A + _SH_W0R] ** 2 + m[A + _SH_W0I] ** 2
     for a in range(n):
         A = O_A + a * axl
         if m[A + _SH_K] != -1.0:
             continue
-        # measured on the backup bearing: not the levitated response Ĝ maps; no Newton step (the
-        # LMS goes on in the contact path's direction until lift-off, then a new block)
+        # measured on the backup bearing: not the levitated response Ĝ maps; no Newton step;
+        # until lift-off (then a new block) the weights stay on W = r·W₀ (_shed_contact) when
+        # the weights at the detection carry the imbalance, else the LMS goes on in the contact
+        # path's direction per axis (bank_sync)
         m[A + _SH_K] = -2.0
         m[A + _SH_RETRY] = 1.0
         if m[A + _SH_LIVE] == 0.0:
-            _shed_ratio(m, O_S + a * N_SETTINGS, A, taps, rnum, rden)
+            S = O_S + a * N_SETTINGS
+            if _shed_ratio(m, S, A, taps, rnum, rden):
+                m[A + _SH_RETRY] = 2.0
+            elif w0den > (SHED_RATIO_MIN * m[S + SET_CLAMP_V]) ** 2:
+                # no levitated plane measured the change: r from nothing (W ← 0·W₀), then
+                # adapted on the backup bearing along W = r·W₀ (_shed_contact)
+                so = A + _w_sync(taps)
+                m[so] = 0.0
+                m[so + 1] = 0.0
+                m[A + _SH_RETRY] = 2.0
         m[A + _SH_LIVE] = 0.0
     if rden > 0.0:
         # a plane still pressed since its first block, waiting for its lift-off, takes the change
-        # the other plane's block (after that one's lift-off) measured: its own weights are the
-        # contact path's LMS's, which pressed it on (measured: paper 90° at 12,000 rpm, 2.5-6 s
-        # after the enable, the x plane at the clamp, 1x 1.5 V and 2x −1.5 V, for 0.22-0.45 s)
+        # the other plane's block (after that one's lift-off) measured (measured before: paper
+        # 90° at 12,000 rpm, 2.5-6 s after the enable, the contact path's LMS held the x plane
+        # at the clamp, 1x 1.5 V and 2x −1.5 V, for 0.22-0.45 s); _shed_contact then follows
+        # that plane's weights
         for a in range(n):
             A = O_A + a * axl
             if m[A + _SH_RETRY] != 0.0 and m[A + _SH_K] == 0.0 and m[A + _SH_T] > 0.0:
-                _shed_ratio(m, O_S + a * N_SETTINGS, A, taps, rnum, rden)
+                if _shed_ratio(m, O_S + a * N_SETTINGS, A, taps, rnum, rden):
+                    m[A + _SH_RETRY] = 2.0
 
 
 @njit(cache=True, inline="always")
@@ -400,14 +452,97 @@ def _shed_ratio(m, S, A, taps, rnum, rden):
     not the imbalance's) or r is not finite."""
     clamp_v = m[S + SET_CLAMP_V]
     if not (rden > (SHED_RATIO_MIN * clamp_v) ** 2):
-        return
+        return False
     r = rnum / rden
     if not (math.isfinite(r.real) and math.isfinite(r.imag)):
-        return
+        return False
     so = A + _w_sync(taps)
     w = complex(m[so], m[so + 1])
     dw = r * complex(m[A + _SH_W0R], m[A + _SH_W0I]) - w
     _shed_step(m, A, taps, clamp_v, dw.real, dw.imag)
+    return True
+
+
+@njit(cache=True, inline="always")
+def _pressed_axis(m, A):
+    """The axis at ``A`` rides the backup bearing in an event, its weights on the family
+    W = r·W₀ until its lift-off (``_SH_RETRY`` 2, no block open)."""
+    return m[A + _SH_RETRY] == 2.0 and m[A + _SH_K] == 0.0 and m[A + _SH_T] > 0.0
+
+
+@njit(cache=True, inline="always")
+def _plane_r(m, n, O_S, O_A, axl, taps, q):
+    """The change of imbalance that levitated plane ``q``'s weights carry now,
+    r = Σ conj(W₀)·W / Σ|W₀|² over its axes in the event (least squares), when every one of
+    them has stepped (no lift-off awaited, no frozen first block) and Σ|W₀|² exceeds
+    (SHED_RATIO_MIN·clamp)²; else NaN."""
+    num = 0j
+    den = 0.0
+    lim = 0.0
+    for a in range(q, n, 2):
+        A = O_A + a * axl
+        if m[A + _SH_T] <= 0.0 or m[A + _SH_RETRY] != 0.0 or m[A + _TD_NOW] != 0.0 \
+                or (m[A + _SH_K] > 0.0 and m[A + _SH_LIVE] == 0.0):
+            return complex(math.nan, math.nan)
+        so = A + _w_sync(taps)
+        w0 = complex(m[A + _SH_W0R], m[A + _SH_W0I])
+        num += w0.conjugate() * complex(m[so], m[so + 1])
+        den += w0.real * w0.real + w0.imag * w0.imag
+        lim = max(lim, SHED_RATIO_MIN * m[O_S + a * N_SETTINGS + SET_CLAMP_V])
+    if not den > lim * lim:
+        return complex(math.nan, math.nan)
+    return num / den
+
+
+@njit(cache=True, inline="always")
+def _shed_contact(m, n, O_S, O_A, axl, taps, c, sn):
+    """The weights of the axes riding the backup bearing until their lift-off
+    (:func:`_pressed_axis`; RT-safe).  One imbalance, one rotating vector: they stay on the
+    family W = r·W₀ (W₀ their weights at the detection), with
+    * r the change the other plane's weights carry (:func:`_plane_r`) while that plane is
+      levitated and has stepped: measured there, and followed as its LMS goes on;
+    * else (both planes pressed) one r for every pressed axis, adapted by the contact path's
+      LMS step of each (−H on its own error, as bank_sync's contact branch does per axis)
+      projected on the family, Δr = Σ conj(W₀)·ΔW / Σ|W₀|²: the per-axis step drove axes
+      whose optimum is ~0 to the clamp and held the rotor pressed (measured: paper 90° at
+      12,000 rpm with a late PC, bearing 2's weights 1.5 V for 0.1-0.2 s).
+    Their own LMS is frozen meanwhile (bank_axis)."""
+    rq0 = _plane_r(m, n, O_S, O_A, axl, taps, 0)
+    rq1 = _plane_r(m, n, O_S, O_A, axl, taps, 1)
+    rnum = 0j
+    gnum = 0j
+    den = 0.0
+    for a in range(n):
+        A = O_A + a * axl
+        if not _pressed_axis(m, A):
+            continue
+        other = rq1 if _plane_of(a) == 0 else rq0
+        if math.isfinite(other.real):
+            continue
+        S = O_S + a * N_SETTINGS
+        so = A + _w_sync(taps)
+        w0 = complex(m[A + _SH_W0R], m[A + _SH_W0I])
+        rnum += w0.conjugate() * complex(m[so], m[so + 1])
+        den += w0.real * w0.real + w0.imag * w0.imag
+        e = m[A + _E]
+        if math.isfinite(e):
+            hr, hi = _phase_correction(m[A + ST_PATH_RE], m[A + ST_PATH_IM],
+                                       m[S + SET_NORMALISE] > 0.5)
+            g = m[A + ST_MU] * complex(hr, hi) * complex(2.0 * e * c, -2.0 * e * sn)
+            gnum += w0.conjugate() * g
+    rg = (rnum + gnum) / den if den > 0.0 else complex(math.nan, math.nan)
+    for a in range(n):
+        A = O_A + a * axl
+        if not _pressed_axis(m, A):
+            continue
+        r = rq1 if _plane_of(a) == 0 else rq0
+        if not math.isfinite(r.real):
+            r = rg
+        if not (math.isfinite(r.real) and math.isfinite(r.imag)):
+            continue
+        so = A + _w_sync(taps)
+        dw = r * complex(m[A + _SH_W0R], m[A + _SH_W0I]) - complex(m[so], m[so + 1])
+        _shed_step(m, A, taps, m[O_S + a * N_SETTINGS + SET_CLAMP_V], dw.real, dw.imag)
 
 
 @njit(cache=True)
@@ -428,15 +563,19 @@ def _shed_tick(m, n, O_S, O_A, axl, G, P, taps, tach_ok, c, sn, omega, dt):
     block rode the backup bearing gives no step (:func:`_shed_newton`; with the other plane
     levitated it takes that plane's change of imbalance, :func:`_shed_ratio`); the event then
     lasts on every axis while any touches
-    (:func:`_shed_detect`) and a new block opens after lift-off (:func:`_shed_liftoff`).
+    (:func:`_shed_detect`) and a new block opens after lift-off (:func:`_shed_liftoff`); until
+    then the pressed weights stay on W = r·W₀ (:func:`_shed_contact`), and a plane that touches
+    down again after its step waits for a new lift-off so too (:func:`_shed_retouch`).
     """
     trigger = _shed_detect(m, n, O_S, O_A, axl, G, tach_ok, dt)
     if trigger and omega > 0.0:
         _shed_start(m, n, O_S, O_A, axl, G, taps, tach_ok, omega, dt)
+    _shed_retouch(m, n, O_S, O_A, axl)
     if omega > 0.0:
         _shed_liftoff(m, n, O_S, O_A, axl, G, tach_ok, omega, dt)
     _shed_measure(m, n, O_S, O_A, axl, taps, c, sn)
     _shed_newton(m, n, O_S, O_A, axl, P, taps, omega)
+    _shed_contact(m, n, O_S, O_A, axl, taps, c, sn)
     for a in range(n):
         A = O_A + a * axl
         if m[A + _SH_K] == -2.0:

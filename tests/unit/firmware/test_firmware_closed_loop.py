@@ -27,6 +27,7 @@ from drivers import protocol as P
 from drivers import sample as S
 from hil_sim import board as B
 from hil_sim import cboard as C
+from hil_sim import late_pc
 
 from tests._firmware_cases import TOL_V, _COUNTERS
 
@@ -41,68 +42,29 @@ pytestmark = pytest.mark.needs_jit
 
 
 def _closed_loop(board_cls, decode, seed: int):
-    from daemon.config import AXES, build_config
-    from daemon.loop import build_bank, horizon_periods
-    from daemon.params import settings_block
+    from bench._late_pc import daemon_bank
+    from daemon.config import build_config
     from hil_sim.params import load_params
     from hil_sim.plant import Plant
-    from lms_core import bank as LB
 
     cfg = build_config({})
     plant = Plant(load_params(None), fs=FS, rpm=12000.0, imbalance="paper", seed=0, noise=True)
     plant.warmup()
     board = board_cls(plant, FS)
-    bank = build_bank(cfg)
-    h = horizon_periods(cfg)
-    bank.set_horizon(min(LB.MAX_HORIZON, h + 1) if h > S.AHEAD else S.AHEAD)
-    bank.warmup()
-    bank.apply(settings_block(cfg, cfg.axes, {a: False for a in AXES}))
-    on = settings_block(cfg, cfg.axes, {a: True for a in AXES})
-    rng = random.Random(seed)
-    buf = bytearray(P.COMMAND_FRAME_LEN)
+    bank, h, on = daemon_bank(cfg)
     n_tot = int(SECONDS * FS)
     sens = np.zeros((n_tot, S.N_AXES))
     outs = np.zeros((n_tot, S.N_AXES))
-    backlog: list[np.ndarray] = []
-    stall, armed = 0, False
 
-    def send(n: int, t: float) -> None:
-        board.on_status(decode(memoryview(buf)[:n], board.rec), t)
-
-    for k in range(n_tot):
-        s = board.tick()
+    def on_period(k, s):
         outs[k] = board.u
         sens[k] = s[S.SENSOR:S.SENSOR + S.N_AXES]
-        backlog.append(s.copy())
         if k == int(ENABLE_AT * FS):
             bank.apply(on)
-        if k == int(BIG_STALL_AT * FS):
-            stall = BIG_STALL
-        if stall:
-            stall -= 1
-            continue
-        if rng.random() < 0.03:
-            stall = rng.randint(1, 12)
-            continue
-        t = board.t + 0.2 / FS                 # the answers land inside the running period
-        if int(backlog[-1][S.FLAGS]) & S.FLAG_WATCHDOG_TRIPPED:
-            armed = False                      # the daemon re-arms a tripped board
-        for smp in backlog:
-            bank.sample[:] = smp
-            bank.step()
-            seq = int(smp[S.SEQ])
-            if seq < board.n - h:              # deep in the backlog: its periods are all past
-                continue
-            if not armed:
-                armed = True
-                send(P.encode_command_into(buf, seq, 0.0, 0.0, 0.0, 0.0, flags=P.CMD_ARM,
-                                           sync=False), t)
-            o = bank.out
-            rot = float(bank.rot[0])
-            send(P.encode_command_into(buf, seq, o[0], o[1], o[2], o[3], sync=False,
-                                       ahead=bank.ahead, rot=rot if abs(rot) <= 1.0 else math.nan,
-                                       lead=int(bank.lead[0])), t)
-        backlog.clear()
+        return BIG_STALL if k == int(BIG_STALL_AT * FS) else None
+
+    late_pc.run(board, bank, h, decode, n_tot, rng=random.Random(seed), p_stall=0.03,
+                max_stall=12, on_period=on_period)
     return board, sens, outs
 
 

@@ -225,7 +225,7 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
     on (one number, or one per axis) the rotor rides the backup bearing: the sensor reads its
     offset (1 V, past ``disp_limit_v``) and a small 1× orbit (0.25·D) that the weights do not
     move.  Returns
-    (bank, per-tick states, the residual |D + Ĝ W| per axis per tick)."""
+    (bank, per-tick states, the residual |D + Ĝ W| per axis per tick, the 1× weights W per tick)."""
     from drivers.sample import SENSOR, TACH, TACH_EDGE_AGE, TACH_EDGES, new_command, new_sample
     fs = 2000.0
     f = rpm / 60.0
@@ -239,6 +239,7 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
     smp, out = new_sample(), new_command()
     states = np.zeros((ticks, 4))
     resid = np.zeros((ticks, 4))
+    weights = np.zeros((ticks, 4), complex)
     w = np.zeros(4, complex)
     for k in range(ticks):
         if k == 100:
@@ -258,7 +259,8 @@ def _phasor_plant_run(shed_at, ticks, d0, d1, rpm=12000.0, pressed=0):
         w = bank._ax[:, so] + 1j * bank._ax[:, so + 1]
         states[k] = bank.status[:, B.ST_STATE]
         resid[k] = np.abs(d + G @ w)
-    return bank, states, resid
+        weights[k] = w
+    return bank, states, resid, weights
 
 
 def _quarter_turn(pressed, ticks):
@@ -266,7 +268,7 @@ def _quarter_turn(pressed, ticks):
     pressed ``pressed`` ticks from then (``_phasor_plant_run``); one event per axis and no fault
     asserted.  Returns (per-tick states, the residual per axis per tick, |the change| per axis)."""
     d1 = D0 * np.exp(1j * math.pi / 2)
-    bank, states, resid = _phasor_plant_run(SHED_TICK, ticks, D0, d1, pressed=pressed)
+    bank, states, resid, _ = _phasor_plant_run(SHED_TICK, ticks, D0, d1, pressed=pressed)
     _one_event_no_fault(bank)
     return states, resid, np.abs(d1 - D0)
 
@@ -283,7 +285,7 @@ def test_reconverge_newton_step_on_a_phasor_plant():
     d0 = D0
     d1 = d0 * 0.3 * np.exp(1j * math.pi / 2)
     shed = 1200
-    bank, states, resid = _phasor_plant_run(shed, 1320, d0, d1)
+    bank, states, resid, _ = _phasor_plant_run(shed, 1320, d0, d1)
     _one_event_no_fault(bank)
     assert np.all(states[shed - 50:shed] != B.STATE_RECONVERGING)
     assert np.all(states[shed + 5:shed + 60] == B.STATE_RECONVERGING)
@@ -303,18 +305,28 @@ def test_touchdown_block_is_measured_again_after_lift_off():
     new block measures the levitated error on every axis, in the same event, while the LMS
     goes on (the block also sums the weights it measured with), and its plane-inverse step from
     their mean leaves 1-3 % of the change 30 ms after lift-off; before (no block after lift-off,
-    the LMS alone) 27-45 % was still there then."""
+    the LMS alone) 27-45 % was still there then.
+
+    Both planes pressed, no levitated plane measures the change: until the lift-off the weights
+    stay on the family W = r·W₀ (one imbalance, one rotating vector; r adapted on the backup
+    bearing, bank_shed._shed_contact).  Before, each axis's contact-direction LMS went its own
+    way (on the plant, bearing 2's weights, whose optimum is ~0, to the 1.5 V clamp)."""
     d0 = D0
     d1 = d0 * np.exp(1j * math.pi / 2)
     shed, pressed = 1200, 60
-    bank, states, resid = _phasor_plant_run(shed, 1500, d0, d1, pressed=pressed)
+    bank, states, resid, w = _phasor_plant_run(shed, 1500, d0, d1, pressed=pressed)
     assert [bank.reconverge_count(a) for a in range(4)] == [1] * 4
     assert [bank.touchdown_count(a) for a in range(4)] == [1] * 4
     assert [bank.fault_name(a) for a in range(4)] == [None] * 4
     assert np.all(states[shed + 5:shed + pressed] == B.STATE_TOUCHDOWN)
     change = np.abs(d1 - d0)
     lift = shed + pressed
-    assert np.all(resid[lift + 1] > 0.8 * change), (resid[lift + 1], change)   # no step yet
+    # no Newton step yet; the pressed weights moved (r from 0), all by one complex factor
+    w0 = bank._ax[:, L._SH_W0R] + 1j * bank._ax[:, L._SH_W0I]      # the weights at the detection
+    for k in (shed + 50, lift - 1, lift + 1):
+        r = w[k] / w0
+        assert np.all(np.abs(r - r.mean()) < 1e-9 * np.abs(w0).max()), (k, r)
+    assert np.all(np.abs(w[lift + 1] - w0) > 0.1 * np.abs(w0)), (w[lift + 1], w0)
     # the LMS is not frozen while the new block measures, and the event lasts through it
     assert np.all(resid[lift + 48] < 0.9 * resid[lift + 11]), (resid[lift + 48], resid[lift + 11])
     assert np.all(np.isin(states[lift:lift + 60], (B.STATE_TOUCHDOWN, B.STATE_RECONVERGING)))
