@@ -12,19 +12,20 @@ guard for growth (1.7 s before a shed); those are asserted to be the chain's, no
 chain allows (``T20_SLACK_S`` and the unbridged periods): the balance figure itself (20 dB of
 the new runout, held to the end of the record) is asserted as is.
 
-Case here: the natural imbalance with × 0.3 and a 90° step at once (the suite's time: a run
-is a minute); the bench table (``bench/bench_envelope.py`` ``_shed_rt_section``) runs all six.
-Not here: the paper 90° step, with its touchdown.  Since the per-plane lift-off (987c941) and
-measured on the window the record's noise allows (0.05 s for it, the offline table's;
-``bench/_shed_rt.py`` ``choose_window``) it took 0.15-0.19 s in seven runs, no fault, but 0.40 s
-in an eighth (the suite's run with it as the case): bearing 1 pressed in both planes for 330 ms
+Case here: the paper imbalance with a 90° step, the one that touches down (both planes of a
+bearing can ride the backup bearing; the suite's time: a run is a minute); the bench table
+(``bench/bench_envelope.py`` ``_shed_rt_section``) runs all six.  It was not the case here from
+b001bd0: since the per-plane lift-off (987c941) and measured on the window the record's noise
+allows (0.05 s for it, the offline table's; ``bench/_shed_rt.py`` ``choose_window``) it took
+0.15-0.19 s in seven runs but 0.40 s in an eighth: bearing 1 pressed in both planes for 330 ms
 while the contact-direction LMS drove 1x and 2x to the clamp, opposite (+1.5 and −1.5 V; 2x's
-optimum ~0), the case the per-plane lift-off does not reach (no plane levitated to take the
-change from).  Offline the same step at 46 instants 1.5-26 s after the enable took 0.08-0.21 s
-(docs/lms.md).  At the test's bound (0.3 s + 0.1 s) that would be a coin toss, so the suite
-keeps the natural case and the offline tests (``tests/unit/hil_sim/test_envelope.py``) cover the
-touchdown.  A daemon that comes up too late for the bench's shed runs once more with a later
-one (``run_shed_in_time``).
+optimum ~0).  A late PC reproduced that offline (``tests/unit/hil_sim/test_shed_late_pc.py``),
+and a pressed plane's weights now stay on one imbalance's family W = r·W₀ (docs/lms.md, "After
+a mass shed"): 0.11, 0.11, 0.14 and 0.11 s in four real-time runs of ``bench/_shed_rt.py``'s
+code with busy processes beside.  The natural imbalance's cases (the 0.2 s windows their noise
+floor needs) are in the bench table and ``tests/unit/bench/test_shed_figures.py``.  A daemon
+that comes up too late for the bench's shed runs once more with a later one
+(``run_shed_in_time``).
 """
 
 from __future__ import annotations
@@ -50,10 +51,10 @@ T20_SLACK_S = 0.1
 T_SHED_SUITE = 25.0
 
 
-#: one case in the suite (each run is ~30 s of board time): the natural imbalance with both
-#: changes at once (module docstring); the bench table (``bench/bench_envelope.py``
+#: one case in the suite (each run is ~30 s of board time): the paper imbalance's 90° step, with
+#: its touchdown (module docstring); the bench table (``bench/bench_envelope.py``
 #: ``_shed_rt_section``) runs all six
-@pytest.mark.parametrize("imbalance,factor,phase_deg", [("natural", 0.3, 90.0)])
+@pytest.mark.parametrize("imbalance,factor,phase_deg", [("paper", 1.0, 90.0)])
 def test_mass_shed_through_the_daemon_in_real_time(tmp_path, cpu_noise, imbalance, factor, phase_deg):
     # ambd may come up after the bench's scheduled shed (a loaded host: 99.8 s to a locked tach
     # once, 6-33 s usually): a timing bound, widened once -- the shed later, same figures
