@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 import _bank_stream as T
 from drivers import sample as S
@@ -30,7 +30,8 @@ def _toy_loop(bank, s, rpm, adapt_ticks, events, total):
     ``rpm``: the tach's speed and angle are exact, so a prediction can be checked to ~1e-12).
     ``s`` (enable column 1) is applied at tick 0; μ is set to 0 at ``adapt_ticks`` (the weights
     are then exactly fixed: ``w ← 1·w − 0·…``); ``events`` maps a tick to a new enable column.
-    Returns out float64[total, 4], ahead float64[total, 4, 4], lead float64[total]."""
+    Returns out float64[total, 4], ahead float64[total, 4, 4], lead float64[total]; the
+    per-tick fault codes are left in ``bank.fault_track`` float64[total, 4]."""
     f = rpm / 60.0
     ph = np.array([0.0, 1.0, 2.0, 3.0])
     smp = new_sample()
@@ -41,6 +42,7 @@ def _toy_loop(bank, s, rpm, adapt_ticks, events, total):
     outs = np.zeros((total, 4))
     aheads = np.zeros((total, 4, 4))
     leads = np.zeros(total)
+    bank.fault_track = np.zeros((total, 4))
     for k in range(total):
         if k == adapt_ticks:
             s[:, B.SET_MU] = 0.0
@@ -62,20 +64,27 @@ def _toy_loop(bank, s, rpm, adapt_ticks, events, total):
         outs[k] = out
         aheads[k] = bank.ahead
         leads[k] = bank.lead[0]
+        bank.fault_track[k] = bank.status[:, B.ST_FAULT]
     return outs, aheads, leads
 
 
-def _worst(outs, aheads, leads, lead, first, events):
+def _worst(outs, aheads, leads, lead, first, events, faults=None):
     """Largest |row j computed at tick k with this lead − out(k + lead + j)| over the ticks
-    k >= first whose span (k, k+lead+3] has no enable change; and how many rows were compared."""
+    k >= first whose span (k, k+lead+3] has no enable change; and how many rows were compared.
+    ``faults`` (per-tick fault codes, float64[total, 4]): an axis whose guard latches inside a
+    span is left out of that span (the latch depends on samples after k: no row can know it;
+    the fade after it is predicted and compared)."""
     worst = 0.0
     n = 0
     ev = sorted(events)
     for k in range(first, outs.shape[0] - lead - 3):
         if leads[k] != lead or any(k < e <= k + lead + 3 for e in ev):
             continue
+        ok = np.ones(4, dtype=bool) if faults is None else faults[k] == faults[k + lead + 3]
+        if not ok.any():
+            continue
         for j in range(4):
-            worst = max(worst, float(np.abs(aheads[k, j] - outs[k + lead + j]).max()))
+            worst = max(worst, float(np.abs(aheads[k, j] - outs[k + lead + j])[ok].max()))
             n += 1
     return worst, n
 
@@ -135,6 +144,8 @@ def test_rows_at_a_lead_equal_the_outputs_the_bank_writes_that_many_ticks_later(
 
 
 @settings(max_examples=25, deadline=None)
+# found by CI (2026-12-18): the one-tap FIR diverges and latches displacement_limit on 1x
+@example(taps=1, lead=2, rpm=5000.0, algo=B.ALGO_FXLMS, ref=B.REF_SINE, harm=2)
 @given(taps=st.integers(1, 48), lead=st.integers(2, B.MAX_LEAD), rpm=st.floats(4000.0, 30000.0),
        algo=st.sampled_from([B.ALGO_PAPER, B.ALGO_FXLMS]),
        ref=st.sampled_from([B.REF_PULSE, B.REF_PULSE_ZERO_MEAN, B.REF_SINE]), harm=st.integers(1, 7))
@@ -148,7 +159,9 @@ def test_fir_rows_are_exact_for_any_taps_and_lead(taps, lead, rpm, algo, ref, ha
     outs, aheads, leads = _toy_loop(bank, _settings(algo, ref, float(harm), 0.01), rpm, freeze, {}, total)
     assert np.abs(outs[freeze:]).max() > 1e-3
     for L in (1, lead):
-        worst, n = _worst(outs, aheads, leads, L, freeze, {})
+        # a one-tap FIR can diverge here and latch a guard (taps 1, 5,000 rpm, 2nd harmonic:
+        # displacement_limit on 1x in the compared stretch); those spans are left out
+        worst, n = _worst(outs, aheads, leads, L, freeze, {}, bank.fault_track)
         assert n > 0
         assert worst < 1e-9, (L, worst)
 
