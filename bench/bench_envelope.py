@@ -86,8 +86,8 @@ def estimate_floor_um(t_s: float, fs: float = 2000.0) -> float:
     return 2.0 * sigma_um / math.sqrt(t_s * fs)
 
 
-def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3, seed=0):
-    """12,000 rpm, converged (sync, ``converge_s`` 0.2 s, on at 0.5 s), the imbalance × ``factor``
+def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3, seed=0, rpm=12000.0):
+    """``rpm`` (12,000), converged (sync, ``converge_s`` 0.2 s, on at 0.5 s), the imbalance × ``factor``
     and turned by ``dphase`` degrees at ``t_shed``: the time back to 20 dB of the new
     uncontrolled runout (the old one × factor, the plant is linear in it), the faults, the
     re-convergence events, the peak displacement and the contact ticks after the change, the
@@ -99,7 +99,7 @@ def shed_case(imbalance, factor, dphase, t_shed=1.5, seconds=2.3, seed=0):
     from lms_core import bank as B
 
     cfg = CL.LmsConfig(on_at=0.5, converge_s=0.2)
-    pl = Plant(rpm=12000.0, imbalance=imbalance, seed=seed)
+    pl = Plant(rpm=rpm, imbalance=imbalance, seed=seed)
     k_shed = int(round(t_shed * pl.fs))
 
     def hook(k, p):

@@ -501,9 +501,10 @@ def _shed_contact(m, n, O_S, O_A, axl, taps, c, sn):
     family W = r·W₀ (W₀ their weights at the detection), with
     * r the change the other plane's weights carry (:func:`_plane_r`) while that plane is
       levitated and has stepped: measured there, and followed as its LMS goes on;
-    * else (both planes pressed) one r for every pressed axis, adapted by the contact path's
-      LMS step of each (−H on its own error, as bank_sync's contact branch does per axis)
-      projected on the family, Δr = Σ conj(W₀)·ΔW / Σ|W₀|²: the per-axis step drove axes
+    * else (both planes pressed) one r for every pressed axis, adapted by each one's LMS step
+      as bank_sync takes it per axis (on its own error: the contact path's −H on a touchdown
+      tick, the levitated +H on the others) projected on the family,
+      Δr = Σ conj(W₀)·ΔW / Σ|W₀|²: the per-axis step drove axes
       whose optimum is ~0 to the clamp and held the rotor pressed (measured: paper 90° at
       12,000 rpm with a late PC, bearing 2's weights 1.5 V for 0.1-0.2 s).
     Their own LMS is frozen meanwhile (bank_axis)."""
@@ -529,6 +530,11 @@ def _shed_contact(m, n, O_S, O_A, axl, taps, c, sn):
             hr, hi = _phase_correction(m[A + ST_PATH_RE], m[A + ST_PATH_IM],
                                        m[S + SET_NORMALISE] > 0.5)
             g = m[A + ST_MU] * complex(hr, hi) * complex(2.0 * e * c, -2.0 * e * sn)
+            if m[A + _TD_NOW] == 0.0:
+                # not past disp_limit_v this tick: the levitated path's direction, as bank_sync
+                # takes it per axis (measured: −H on every tick drove bearing 1's weights to the
+                # clamp at 6,000 rpm while bearing 2 rode its backup bearing: displacement_limit)
+                g = -g
             gnum += w0.conjugate() * g
     rg = (rnum + gnum) / den if den > 0.0 else complex(math.nan, math.nan)
     for a in range(n):

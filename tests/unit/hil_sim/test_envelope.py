@@ -429,6 +429,22 @@ def test_mass_shed_long_after_the_enable_lifts_off_plane_by_plane(t_shed):
     assert r["t20"] <= 0.3, r
 
 
+@pytest.mark.needs_jit
+@pytest.mark.parametrize("dphase", [90.0, 180.0])
+def test_mass_shed_at_6000_rpm_recovers_both_planes_pressed(dphase):
+    """The paper imbalance turned at 6,000 rpm (above both rigid-body criticals): bearing 2
+    rides its backup bearing, where the weights at the detection are ~0, and bearing 1's sensors
+    are not past the limit.  Before, the pressed weights' step took the contact direction on
+    every tick, drove bearing 1's weights to the clamp 50-60° off the new optimum and ended in
+    ``displacement_limit`` on all four axes (90°: 508 contact ticks, 180°: 598).  Each axis's
+    step now takes the direction bank_sync takes (contact only on its touchdown ticks): 20 dB
+    after 0.14 and 0.17 s."""
+    r = shed_case("paper", 1.0, dphase, rpm=6000.0)
+    assert r["faults"] == [None] * 4, r
+    assert r["events"] == [1] * 4, r
+    assert r["t20"] <= 0.25, r
+
+
 def test_mass_shed_inject_phase_and_simulate_option(capsys):
     from hil_sim.cli import main
     from hil_sim.inject import InjectError, parse_spec
