@@ -9,7 +9,7 @@ each axis's contact-direction LMS drove bearing 2's weights (optimum ~0) to the 
 and held the rotor pressed: lift-off after 156-208 ms, 20 dB at 0.29-0.32 s in the cases
 below.  Now the pressed weights stay on the family W = r·W₀ (r followed from the levitated
 plane, or adapted on the bearing when both are pressed) and a plane that touches down again
-after its step waits for a new lift-off: 56-82 ms, 0.12-0.14 s."""
+after its step waits for a new lift-off: 52-104 ms, 0.11-0.17 s."""
 
 from __future__ import annotations
 
