@@ -508,6 +508,12 @@ def _shed_contact(m, n, O_S, O_A, axl, taps, c, sn):
       whose optimum is ~0 to the clamp and held the rotor pressed (measured: paper 90° at
       12,000 rpm with a late PC, bearing 2's weights 1.5 V for 0.1-0.2 s).
     Their own LMS is frozen meanwhile (bank_axis)."""
+    anyp = False
+    for a in range(n):
+        if _pressed_axis(m, O_A + a * axl):
+            anyp = True
+    if not anyp:
+        return                  # the common tick: nothing pressed, no plane's r to form
     rq0 = _plane_r(m, n, O_S, O_A, axl, taps, 0)
     rq1 = _plane_r(m, n, O_S, O_A, axl, taps, 1)
     rnum = 0j
