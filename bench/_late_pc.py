@@ -22,14 +22,12 @@ def daemon_bank(cfg):
     every axis configured and off.  Returns ``(bank, horizon periods, the settings with every
     axis on)``."""
     from daemon.config import AXES
-    from daemon.loop import build_bank, horizon_periods
+    from daemon.loop import bank_horizon, build_bank, horizon_periods
     from daemon.params import settings_block
-    from drivers import sample as S
-    from lms_core import bank as LB
 
     bank = build_bank(cfg)
     h = horizon_periods(cfg)
-    bank.set_horizon(min(LB.MAX_HORIZON, h + 1) if h > S.AHEAD else S.AHEAD)
+    bank.set_horizon(bank_horizon(h))
     bank.warmup()
     bank.apply(settings_block(cfg, cfg.axes, {a: False for a in AXES}))
     return bank, h, settings_block(cfg, cfg.axes, {a: True for a in AXES})

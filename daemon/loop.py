@@ -44,6 +44,16 @@ def horizon_periods(cfg) -> int:
     return max(S.AHEAD, min(254, int(round(cfg.loop.horizon_ms * 1e-3 * cfg.fs))))
 
 
+def bank_horizon(horizon: int) -> int:
+    """The horizon to ask of the bank for a prediction horizon of ``horizon`` periods
+    (:func:`horizon_periods`): the rows alternate between lead 1 and lead H-3 (rows up to
+    n+H), so after a near command a stall is covered for H-1 periods; one more than the
+    horizon is asked (at most the bank's ``MAX_HORIZON``), the four-period look-ahead at
+    least."""
+    from lms_core import bank as B
+    return min(B.MAX_HORIZON, horizon + 1) if horizon > S.AHEAD else S.AHEAD
+
+
 def build_bank(cfg, path=None):
     """The lms_core bank for ``cfg`` (allocates; not RT).  ``path``: a secondary-path JSON file
     (the supervisor passes ``lms.secondary_path_file`` once it has checked it loads), else the
@@ -70,11 +80,8 @@ def loop_main(cfg, names: dict, conn) -> int:
         from lms_core import tach as T
 
         bank = build_bank(cfg, names.get("path_file"))
-        B_MAX_HORIZON = B.MAX_HORIZON
         horizon = horizon_periods(cfg)
-        # the rows alternate between lead 1 and lead H-3 (rows up to n+H): after a near
-        # command a stall is covered for H-1 periods, so ask for one more than the horizon
-        bank.set_horizon(min(B_MAX_HORIZON, horizon + 1) if horizon > S.AHEAD else S.AHEAD)
+        bank.set_horizon(bank_horizon(horizon))
         st[shm.S_HORIZON] = horizon
         bank.warmup()
         ident = None
