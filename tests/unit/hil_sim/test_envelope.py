@@ -361,9 +361,10 @@ def test_one_plane_pressed_takes_the_other_planes_change_of_imbalance():
     states, resid, change = _quarter_turn(np.array([120, 0, 120, 0]), 1500)
     assert np.all(states[shed + 5:shed + 100, [0, 2]] == B.STATE_TOUCHDOWN)
     # the first block ends 2 + 40 ticks after the change: both planes stepped, x still pressed
-    # (measured: 2 % of the change left on 1y and 2y, 6 % and 11 % on 1x and 2x, where the
-    # contact-direction LMS on the pressed sensors moves the weights r·W started from; before:
-    # 102 % and 103 % on 1x and 2x, 83 % and 78 % on 1y and 2y)
+    # (measured: 2 % of the change left on 1y and 2y, 8 % and 12 % on 1x and 2x, whose weights
+    # follow the y plane's r·W₀ while they are pressed (bank_shed._shed_contact; 6 % and 11 %
+    # when the contact-direction LMS moved them from r·W₀ instead); before: 102 % and 103 % on
+    # 1x and 2x, 83 % and 78 % on 1y and 2y)
     after = resid[shed + 60]
     assert np.all(after[[1, 3]] < 0.05 * change[[1, 3]]), (after, change)
     assert np.all(after[[0, 2]] < 0.2 * change[[0, 2]]), (after, change)
